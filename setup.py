@@ -1,0 +1,57 @@
+"""Install torch_flatten; builds the optional fused kernels (torch_flatten._C).
+
+The extension is built when torch is importable at build time (use
+``pip install --no-build-isolation -e .``), with CUDA when a CUDA toolkit is found or
+``FORCE_CUDA=1``, and never when ``TORCH_FLATTEN_NO_EXT=1``.  Without it the package runs
+on plain torch.
+"""
+import glob
+import os
+
+from setuptools import find_packages, setup
+
+ext_modules, cmdclass = [], {}
+if os.environ.get("TORCH_FLATTEN_NO_EXT", "") in ("", "0"):
+    try:
+        import torch  # noqa: F401
+        from torch.utils import cpp_extension as ce
+    except ImportError:
+        ce = None
+        print("torch_flatten: torch is not importable at build time; building without the "
+              "compiled kernels (use pip install --no-build-isolation)")
+    if ce is not None:
+        here = os.path.dirname(os.path.abspath(__file__))
+        cpp = sorted(glob.glob(os.path.join("csrc", "**", "*.cpp"), recursive=True))
+        cu = sorted(glob.glob(os.path.join("csrc", "**", "*.cu"), recursive=True))
+        with_cuda = bool(cu) and (os.environ.get("FORCE_CUDA", "0") == "1"
+                                  or (ce.CUDA_HOME is not None
+                                      and os.environ.get("TORCH_FLATTEN_NO_CUDA", "0") != "1"
+                                      and torch.version.cuda is not None))
+        if cpp:
+            extra = {"cxx": ["-O3", "-std=c++17", "-fopenmp"]}
+            define = []
+            sources = cpp
+            Ext = ce.CppExtension
+            if with_cuda:
+                Ext = ce.CUDAExtension
+                sources = cpp + cu
+                extra["nvcc"] = ["-O3", "-std=c++17", "--use_fast_math"]
+                define = [("WITH_CUDA", None)]
+            ext_modules = [Ext("torch_flatten._C", sources, include_dirs=[os.path.join(here, "csrc")],
+                               extra_compile_args=extra, define_macros=define,
+                               extra_link_args=["-fopenmp"], py_limited_api=False)]
+            cmdclass = {"build_ext": ce.BuildExtension.with_options(use_ninja=True)}
+
+setup(
+    name="torch_flatten",
+    version="0.1.0",
+    description="Flip-free volumetric flattening of the placenta (MRI) in PyTorch",
+    packages=find_packages(include=["torch_flatten", "torch_flatten.*"]),
+    python_requires=">=3.10",
+    install_requires=["torch>=2.4", "numpy", "scipy", "trimesh", "pytetwild", "pyvista",
+                      "nibabel", "scikit-image", "matplotlib"],
+    extras_require={"test": ["pytest"], "bench": ["libigl"]},
+    entry_points={"console_scripts": ["torch-flatten=torch_flatten.cli:main"]},
+    ext_modules=ext_modules,
+    cmdclass=cmdclass,
+)

@@ -1,0 +1,142 @@
+"""The custom ops of torch_flatten (``torch.ops.torch_flatten.*``).
+
+Each op is a ``torch.library.custom_op`` with a fake (meta) implementation and, where it
+is differentiable, an analytic backward registered with ``register_autograd``.  The
+implementation runs the fused kernel of the compiled extension when one exists for the
+tensors' device (``torch.ops.torch_flatten_C.*``, see ``csrc/``) and the pure-torch
+reference otherwise, so autograd, ``opcheck`` and ``torch.compile`` see one op whichever
+backend runs.
+
+Shapes: ``verts``/``direction`` (N, 3) float, ``tets`` (K, 4) int64, ``rest_inv`` (K, 3, 3)
+of the same dtype as ``verts``.
+"""
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from . import _ext
+from .step_bound import flip_free_step_reference
+from .symmetric_dirichlet import sd_density_backward_reference, sd_density_reference
+from .template import template_density_backward_reference, template_density_reference
+
+__all__ = ["sd_density", "sd_density_backward", "template_density", "flip_free_step",
+           "sd_energy"]
+
+
+def _kernel(name: str, device: torch.device):
+    """The compiled kernel ``name`` for ``device``, or None."""
+    if _ext.has_kernel(device):
+        return getattr(torch.ops.torch_flatten_C, name)
+    return None
+
+
+def _check_mesh_args(verts, tets, rest_inv=None):
+    torch._check(verts.dim() == 2 and verts.shape[1] == 3, lambda: "verts must be (N, 3)")
+    torch._check(tets.dim() == 2 and tets.shape[1] == 4, lambda: "tets must be (K, 4)")
+    torch._check(tets.dtype == torch.int64, lambda: "tets must be int64")
+    if rest_inv is not None:
+        torch._check(rest_inv.shape == (tets.shape[0], 3, 3), lambda: "rest_inv must be (K, 3, 3)")
+        torch._check(rest_inv.dtype == verts.dtype, lambda: "rest_inv dtype must match verts")
+
+
+# ---- symmetric Dirichlet density ---------------------------------------------------------
+@torch.library.custom_op("torch_flatten::sd_density", mutates_args=())
+def sd_density(verts: Tensor, tets: Tensor, rest_inv: Tensor) -> Tensor:
+    """(K,) symmetric Dirichlet density ``||J||^2 + ||J^-1||^2`` (inf if det J <= 0)."""
+    _check_mesh_args(verts, tets, rest_inv)
+    k = _kernel("sd_density", verts.device)
+    if k is not None:
+        return k(verts.contiguous(), tets.contiguous(), rest_inv.contiguous())
+    return sd_density_reference(verts, tets, rest_inv)
+
+
+@sd_density.register_fake
+def _(verts, tets, rest_inv):
+    return verts.new_empty(tets.shape[0])
+
+
+@torch.library.custom_op("torch_flatten::sd_density_backward", mutates_args=())
+def sd_density_backward(grad_density: Tensor, verts: Tensor, tets: Tensor,
+                        rest_inv: Tensor) -> Tensor:
+    """(N, 3) gradient of ``sum_k grad_density[k] * D_k`` w.r.t. ``verts`` (analytic)."""
+    _check_mesh_args(verts, tets, rest_inv)
+    k = _kernel("sd_density_backward", verts.device)
+    if k is not None:
+        return k(grad_density.contiguous(), verts.contiguous(), tets.contiguous(),
+                 rest_inv.contiguous())
+    return sd_density_backward_reference(grad_density, verts, tets, rest_inv)
+
+
+@sd_density_backward.register_fake
+def _(grad_density, verts, tets, rest_inv):
+    return torch.empty_like(verts)
+
+
+def _sd_setup(ctx, inputs, output):
+    verts, tets, rest_inv = inputs
+    ctx.save_for_backward(verts, tets, rest_inv)
+
+
+def _sd_backward(ctx, grad):
+    verts, tets, rest_inv = ctx.saved_tensors
+    g = sd_density_backward(grad, verts, tets, rest_inv) if ctx.needs_input_grad[0] else None
+    return g, None, None
+
+
+sd_density.register_autograd(_sd_backward, setup_context=_sd_setup)
+
+
+def sd_energy(verts: Tensor, tets: Tensor, rest_inv: Tensor, weights: Tensor) -> Tensor:
+    """Volume-weighted symmetric Dirichlet energy ``sum_k weights[k] * D_k`` (scalar)."""
+    return (weights * sd_density(verts, tets, rest_inv)).sum()
+
+
+# ---- template term -----------------------------------------------------------------------
+@torch.library.custom_op("torch_flatten::template_density", mutates_args=())
+def template_density(verts: Tensor, target: Tensor, weight: Tensor) -> Tensor:
+    """(N,) per-vertex template term ``weight * (z - target)^2``."""
+    torch._check(verts.dim() == 2 and verts.shape[1] == 3, lambda: "verts must be (N, 3)")
+    torch._check(target.shape == verts.shape[:1] and weight.shape == verts.shape[:1],
+                 lambda: "target and weight must be (N,)")
+    return template_density_reference(verts, target, weight)
+
+
+@template_density.register_fake
+def _(verts, target, weight):
+    return verts.new_empty(verts.shape[0])
+
+
+def _tpl_setup(ctx, inputs, output):
+    ctx.save_for_backward(*inputs)
+
+
+def _tpl_backward(ctx, grad):
+    verts, target, weight = ctx.saved_tensors
+    gv = template_density_backward_reference(grad, verts, target, weight)
+    gt = -gv[:, 2] if ctx.needs_input_grad[1] else None
+    return (gv if ctx.needs_input_grad[0] else None), gt, None
+
+
+template_density.register_autograd(_tpl_backward, setup_context=_tpl_setup)
+
+
+# ---- flip-free step bound ----------------------------------------------------------------
+@torch.library.custom_op("torch_flatten::flip_free_step", mutates_args=())
+def flip_free_step(verts: Tensor, direction: Tensor, tets: Tensor) -> Tensor:
+    """(K,) float64 largest step ``t`` keeping ``det(X_k B + s P_k B) > 0`` on ``[0, t)``.
+
+    ``inf`` where the cubic has no positive root, ``0`` for tets already inverted.
+    Computed in float64 whatever the input precision.
+    """
+    _check_mesh_args(verts, tets)
+    torch._check(direction.shape == verts.shape, lambda: "direction must match verts")
+    k = _kernel("flip_free_step", verts.device)
+    if k is not None:
+        return k(verts.contiguous(), direction.contiguous(), tets.contiguous())
+    return flip_free_step_reference(verts, direction, tets)
+
+
+@flip_free_step.register_fake
+def _(verts, direction, tets):
+    return verts.new_empty(tets.shape[0], dtype=torch.float64)

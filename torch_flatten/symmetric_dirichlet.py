@@ -1,0 +1,91 @@
+"""Symmetric Dirichlet energy density per tet: the pure-torch reference.
+
+For tet ``k`` with rest edge matrix ``Z_k B`` and current edge matrix ``X_k B`` (columns
+``x_i - x_0``), the Jacobian is ``J = (X_k B)(Z_k B)^{-1}`` and
+
+    D(J) = ||J||_F^2 + ||J^{-1}||_F^2,      dD/dJ = 2 J - 2 J^{-T} J^{-1} J^{-T}.
+
+``D`` is ``+inf`` where ``det J <= 0`` (an inverted or collapsed tet), which makes the
+energy a barrier that a line search cannot cross.  These functions are the reference the
+compiled kernels are tested against and the fallback when the extension is missing.
+"""
+from __future__ import annotations
+
+import torch
+
+__all__ = ["edge_matrices", "jacobians", "det3", "adjugate3", "sd_density_reference",
+           "sd_density_backward_reference", "scatter_edge_gradients"]
+
+
+def edge_matrices(verts: torch.Tensor, tets: torch.Tensor) -> torch.Tensor:
+    """(K, 3, 3) edge matrices: column ``j`` is ``x[tets[:, j+1]] - x[tets[:, 0]]``."""
+    v = verts[tets]                                   # (K, 4, 3)
+    return (v[:, 1:] - v[:, :1]).transpose(1, 2)
+
+
+def jacobians(verts, tets, rest_inv):
+    """(K, 3, 3) per-tet Jacobians ``J = (X_k B)(Z_k B)^{-1}``."""
+    return edge_matrices(verts, tets) @ rest_inv
+
+
+def det3(a: torch.Tensor) -> torch.Tensor:
+    """Determinants of (..., 3, 3) matrices by cofactor expansion."""
+    return (a[..., 0, 0] * (a[..., 1, 1] * a[..., 2, 2] - a[..., 1, 2] * a[..., 2, 1])
+            - a[..., 0, 1] * (a[..., 1, 0] * a[..., 2, 2] - a[..., 1, 2] * a[..., 2, 0])
+            + a[..., 0, 2] * (a[..., 1, 0] * a[..., 2, 1] - a[..., 1, 1] * a[..., 2, 0]))
+
+
+def adjugate3(a: torch.Tensor) -> torch.Tensor:
+    """Adjugates of (..., 3, 3) matrices, ``adj(A) A = det(A) I``."""
+    c = torch.cross(a[..., :, 1], a[..., :, 2], dim=-1)   # rows of adj are cross products
+    d = torch.cross(a[..., :, 2], a[..., :, 0], dim=-1)
+    e = torch.cross(a[..., :, 0], a[..., :, 1], dim=-1)
+    return torch.stack([c, d, e], dim=-2)
+
+
+def sd_density_reference(verts, tets, rest_inv):
+    """Symmetric Dirichlet density of every tet.
+
+    Parameters
+    ----------
+    verts : (N, 3) float tensor, current positions.
+    tets : (K, 4) int64 tensor.
+    rest_inv : (K, 3, 3) float tensor, ``(Z_k B)^{-1}``.
+
+    Returns
+    -------
+    (K,) tensor of ``||J||^2 + ||J^{-1}||^2`` (``inf`` where ``det J <= 0``).
+    """
+    j = jacobians(verts, tets, rest_inv)
+    det = det3(j)
+    adj = adjugate3(j)
+    inv_sq = (adj * adj).sum((-1, -2)) / (det * det)
+    out = (j * j).sum((-1, -2)) + inv_sq
+    return torch.where(det > 0, out, torch.full_like(out, float("inf")))
+
+
+def scatter_edge_gradients(grad_edges: torch.Tensor, tets: torch.Tensor, n_verts: int):
+    """Vertex gradients (N, 3) from gradients w.r.t. the edge matrices (K, 3, 3).
+
+    Column ``j`` of an edge matrix is ``x_{j+1} - x_0``: vertex ``j+1`` receives column
+    ``j`` and vertex 0 minus their sum.  ``index_add_`` keeps the sum deterministic on CPU.
+    """
+    cols = grad_edges.transpose(1, 2)                          # (K, 3 cols, 3 xyz)
+    per_vertex = torch.cat([-cols.sum(1, keepdim=True), cols], dim=1)  # (K, 4, 3)
+    out = torch.zeros(n_verts, 3, dtype=grad_edges.dtype, device=grad_edges.device)
+    return out.index_add_(0, tets.reshape(-1), per_vertex.reshape(-1, 3))
+
+
+def sd_density_backward_reference(grad_density, verts, tets, rest_inv):
+    """Vertex gradient (N, 3) of ``sum_k grad_density[k] * D_k`` (analytic).
+
+    ``dD/dJ = 2J - 2 J^{-T} J^{-1} J^{-T}`` and ``dD/d(X_k B) = dD/dJ (Z_k B)^{-T}``.
+    Tets with a zero weight contribute nothing, even when inverted.
+    """
+    j = jacobians(verts, tets, rest_inv)
+    jinv = adjugate3(j) / det3(j)[:, None, None]
+    jinv_t = jinv.transpose(1, 2)
+    g_j = 2.0 * j - 2.0 * jinv_t @ jinv @ jinv_t
+    g_edges = (g_j @ rest_inv.transpose(1, 2)) * grad_density[:, None, None]
+    g_edges = torch.where(grad_density[:, None, None] != 0, g_edges, torch.zeros_like(g_edges))
+    return scatter_edge_gradients(g_edges, tets, verts.shape[0])
