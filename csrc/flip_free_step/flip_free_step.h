@@ -1,0 +1,55 @@
+// Per-tet largest flip-free step along a direction (Smith & Schaefer 2015).
+// Dispatches to the CPU kernel (flip_free_step_cpu.cpp) or, built WITH_CUDA, the CUDA
+// kernel (flip_free_step.cu).
+//
+// Shapes: verts (N, 3) and direction (N, 3) float32/float64 (computed in float64 whatever
+// the input precision; mixed dtypes are promoted to float64), tets (K, 4) int64 in [0, N),
+// one device; non-contiguous inputs are made contiguous.
+//   flip_free_step(verts, direction, tets) -> (K,) float64
+// Per tet, A = E(verts), B = E(direction) (column j = p[t[j+1]] - p[t[0]]) and
+// det(A + tB) = d0 + d1 t + d2 t^2 + d3 t^3; the result is the smallest positive root
+// (from the largest real root u of the monic cubic in u = 1/t), +inf when none is
+// positive, 0 where d0 <= 0 (tet already inverted or collapsed).
+#pragma once
+
+#include <ATen/ATen.h>
+
+namespace torch_flatten {
+
+at::Tensor flip_free_step_cpu(const at::Tensor& verts, const at::Tensor& direction,
+                              const at::Tensor& tets);
+#ifdef WITH_CUDA
+at::Tensor flip_free_step_cuda(const at::Tensor& verts, const at::Tensor& direction,
+                               const at::Tensor& tets);
+#endif
+
+inline at::Tensor flip_free_step(const at::Tensor& verts, const at::Tensor& direction,
+                                 const at::Tensor& tets) {
+  TORCH_CHECK(verts.dim() == 2 && verts.size(1) == 3, "flip_free_step: verts must be (N, 3)");
+  TORCH_CHECK(direction.sizes() == verts.sizes(),
+              "flip_free_step: direction must have verts' shape");
+  TORCH_CHECK(at::isFloatingType(verts.scalar_type()) &&
+                  at::isFloatingType(direction.scalar_type()),
+              "flip_free_step: verts and direction must be floating point");
+  TORCH_CHECK(tets.dim() == 2 && tets.size(1) == 4, "flip_free_step: tets must be (K, 4)");
+  TORCH_CHECK(tets.scalar_type() == at::kLong, "flip_free_step: tets must be int64");
+  TORCH_CHECK(direction.device() == verts.device() && tets.device() == verts.device(),
+              "flip_free_step: all tensors must be on one device");
+  // float32 and float64 run natively; anything else (or mixed) is promoted to float64.
+  at::Tensor v = verts, d = direction;
+  const auto st = verts.scalar_type();
+  if (st != direction.scalar_type() || (st != at::kFloat && st != at::kDouble)) {
+    v = verts.to(at::kDouble);
+    d = direction.to(at::kDouble);
+  }
+  if (v.is_cuda()) {
+#ifdef WITH_CUDA
+    return flip_free_step_cuda(v, d, tets);
+#else
+    TORCH_CHECK(false, "torch_flatten._C was built without CUDA");
+#endif
+  }
+  return flip_free_step_cpu(v, d, tets);
+}
+
+}  // namespace torch_flatten

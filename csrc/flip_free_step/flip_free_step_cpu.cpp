@@ -1,0 +1,41 @@
+// CPU kernel of the per-tet flip-free step (see flip_free_step.h).
+#include "flip_free_step/flip_free_step.h"
+
+#include <ATen/Dispatch.h>
+#include <ATen/Parallel.h>
+
+#include "common/gather.h"
+#include "common/tet_math.h"
+
+namespace torch_flatten {
+
+at::Tensor flip_free_step_cpu(const at::Tensor& verts_, const at::Tensor& direction_,
+                              const at::Tensor& tets_) {
+  auto verts = verts_.contiguous();
+  auto direction = direction_.contiguous();
+  auto tets = tets_.contiguous();
+  const int64_t n_tets = tets.size(0), n_verts = verts.size(0);
+  auto out = at::empty({n_tets}, verts.options().dtype(at::kDouble));
+  AT_DISPATCH_FLOATING_TYPES(verts.scalar_type(), "flip_free_step_cpu", [&] {
+    const scalar_t* x = verts.data_ptr<scalar_t>();
+    const scalar_t* p = direction.data_ptr<scalar_t>();
+    const int64_t* tp = tets.data_ptr<int64_t>();
+    double* o = out.data_ptr<double>();
+    at::parallel_for(0, n_tets, 2048, [&](int64_t k0, int64_t k1) {
+      for (int64_t k = k0; k < k1; ++k) {
+        const int64_t* t = tp + 4 * k;
+        check_tet_indices(t, n_verts, k);
+        double a[3][3], b[3][3];
+        for (int j = 0; j < 3; ++j)
+          for (int i = 0; i < 3; ++i) {
+            a[i][j] = static_cast<double>(x[3 * t[j + 1] + i]) - static_cast<double>(x[3 * t[0] + i]);
+            b[i][j] = static_cast<double>(p[3 * t[j + 1] + i]) - static_cast<double>(p[3 * t[0] + i]);
+          }
+        o[k] = tet::flip_free_step_of(a, b);
+      }
+    });
+  });
+  return out;
+}
+
+}  // namespace torch_flatten
