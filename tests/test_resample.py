@@ -1,0 +1,193 @@
+"""Unit tests of torch_flatten.resample: point location and resampling both ways."""
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import rotation
+from torch_flatten.phantoms import curved_slab_mesh
+from torch_flatten import resample as rs
+
+
+def _small_mesh():
+    verts, tets, truth = curved_slab_mesh(semi_axes=(14.0, 10.0), half_thickness=4.0,
+                                          spacing=4.0, layers=2, shape="bowl", radius=30.0)
+    return verts, tets, truth
+
+
+def _brute_force(points, verts, tets, tol):
+    """For each point: the set of containing tets and the best score (reference)."""
+    v = verts[tets]
+    T = np.transpose(v[:, 1:] - v[:, :1], (0, 2, 1))
+    tinv = np.linalg.inv(T)
+    d = points[:, None, :] - v[None, :, 0, :]                 # (P, K, 3)
+    b = np.einsum("kij,pkj->pki", tinv, d)
+    bary = np.concatenate([1 - b.sum(2, keepdims=True), b], 2)
+    score = bary.min(2)                                       # (P, K)
+    return score, bary
+
+
+@pytest.mark.parametrize("device", ["cpu"] + (["cuda"] if torch.cuda.is_available() else []))
+def test_locate_grid_matches_brute_force(device):
+    verts, tets, _ = _small_mesh()
+    # A grid in an oblique anisotropic frame: voxel coordinates of the vertices.
+    aff = np.eye(4)
+    aff[:3, :3] = rotation(0.3, 0.2, -0.5) * np.array([1.7, 2.1, 1.3])
+    aff[:3, 3] = verts.min(0) - 4.0
+    vox = rs.world_to_voxel(verts, aff)
+    shape = tuple(int(np.ceil(x)) + 2 for x in vox.max(0))
+    tet, bary = rs.locate_grid(torch.as_tensor(vox, device=device), tets, shape,
+                               chunk_pairs=997)          # many small chunks
+    tet, bary = tet.cpu().numpy(), bary.cpu().numpy()
+    pts = np.stack(np.unravel_index(np.arange(np.prod(shape)), shape), 1).astype(float)
+    score, ref_bary = _brute_force(pts, vox, tets, rs.LOCATE_TOL)
+    inside_ref = (score >= -rs.LOCATE_TOL).any(1)
+    assert inside_ref.sum() > 100
+    np.testing.assert_array_equal(tet >= 0, inside_ref)
+    idx = np.flatnonzero(inside_ref)
+    best = score[idx].max(1)
+    np.testing.assert_allclose(score[idx, tet[idx]], best, atol=1e-12)
+    # Deterministic tie break: lowest tet index among the best.
+    first = np.argmax(score[idx] >= best[:, None] - 0.0, axis=1)
+    np.testing.assert_array_equal(tet[idx], first)
+    np.testing.assert_allclose(bary[idx], ref_bary[idx, tet[idx]], atol=1e-10)
+    assert np.all(bary[idx].min(1) >= -rs.LOCATE_TOL)
+    np.testing.assert_allclose(bary[idx].sum(1), 1.0, atol=1e-12)
+
+
+def test_locate_grid_candidates_and_empty():
+    verts, tets, _ = _small_mesh()
+    vox = verts - verts.min(0) + 1.0
+    shape = tuple(int(np.ceil(x)) + 2 for x in vox.max(0))
+    full, _ = rs.locate_grid(vox, tets, shape)
+    cand = np.zeros(shape, bool)
+    cand[::2] = True
+    part, _ = rs.locate_grid(vox, tets, shape, candidates=cand)
+    full, part = full.numpy(), part.numpy()
+    np.testing.assert_array_equal(part[cand.ravel()], full[cand.ravel()])
+    assert np.all(part[~cand.ravel()] == -1)
+    # A grid away from the mesh: nothing located.
+    none, _ = rs.locate_grid(vox + 1000.0, tets, shape)
+    assert (none.numpy() == -1).all()
+
+
+def test_locate_points_extrapolates_near_surface():
+    verts, tets, _ = _small_mesh()
+    cent = verts[tets].mean(1)
+    t, b = rs.locate_points(cent[:50], verts, tets)
+    np.testing.assert_array_equal(t.numpy(), np.arange(50))
+    np.testing.assert_allclose(b.numpy(), 0.25, atol=1e-12)
+    # A point slightly outside: barycentrics of the chosen tet reproduce it exactly.
+    p = verts[np.argmax(verts[:, 2])] + np.array([0, 0, 0.3])
+    t, b = rs.locate_points(p[None], verts, tets)
+    back = (b.numpy()[0][:, None] * verts[tets[t.numpy()[0]]]).sum(0)
+    np.testing.assert_allclose(back, p, atol=1e-10)
+    assert b.numpy().min() < 0
+
+
+def _affine_case():
+    """Rest mesh bent; 'flat' = a known affine map of it; a linear image on an oblique grid."""
+    verts, tets, truth = _small_mesh()
+    A = rotation(0.4, -0.3, 0.8) @ np.diag([1.2, 0.9, 1.1])
+    t = np.array([3.0, -2.0, 1.0])
+    flat = verts @ A.T + t
+    in_aff = np.eye(4)
+    in_aff[:3, :3] = rotation(-0.2, 0.35, 0.1) * np.array([1.5, 1.2, 2.0])
+    # Place the grid so the mesh is well inside (margin >= 2 voxels).
+    in_aff[:3, 3] = 0.0
+    v = rs.world_to_voxel(verts, in_aff)
+    in_aff[:3, 3] = in_aff[:3, :3] @ (v.min(0) - 3.0)
+    v = rs.world_to_voxel(verts, in_aff)
+    shape = tuple(int(np.ceil(x)) + 4 for x in v.max(0))
+    c = np.array([0.7, -1.3, 2.1])
+    ijk = np.stack(np.meshgrid(*[np.arange(s) for s in shape], indexing="ij"), -1)
+    world = ijk @ in_aff[:3, :3].T + in_aff[:3, 3]
+    image = (world @ c + 50.0).astype(np.float64)
+    res = SimpleNamespace(verts=flat, rest_verts=verts, tets=tets, labels=truth["labels"])
+    return res, A, t, c, image, in_aff, shape
+
+
+def test_known_affine_map_resamples_linear_image_exactly():
+    res, A, t, c, image, in_aff, shape = _affine_case()
+    fm = rs.FlatMap.from_result(res, shape, in_aff, spacing=1.0)
+    flat_img = fm.to_template(image)
+    mask = fm.flat_mask().astype(bool)
+    assert mask.sum() > 200
+    ijk = np.stack(np.nonzero(mask), 1).astype(float)
+    q = ijk @ fm.template_affine[:3, :3].T + fm.template_affine[:3, 3]
+    p = (q - t) @ np.linalg.inv(A).T                       # rest-space point
+    expect = p @ c + 50.0
+    np.testing.assert_allclose(flat_img[mask], expect, rtol=0, atol=2e-3)  # float32 image
+    assert np.all(flat_img[~mask] == 0)
+    # 4D: every frame with the same map.
+    four = np.stack([image, 2 * image - 7.0], -1)
+    flat4 = fm.to_template(four)
+    assert flat4.shape == flat_img.shape + (2,)
+    np.testing.assert_allclose(flat4[..., 0], flat_img, atol=1e-4)
+    np.testing.assert_allclose(flat4[..., 1][mask], 2 * flat_img[mask] - 7.0, atol=5e-3)
+
+
+def test_coords_and_inverse_map_of_known_affine():
+    res, A, t, c, image, in_aff, shape = _affine_case()
+    fm = rs.FlatMap.from_result(res, shape, in_aff, spacing=1.0)
+    # Input voxels inside the rest mesh: the mask; coords there are exactly A p + t.
+    src = rs.world_to_voxel(res.rest_verts, in_aff)
+    tet, _ = rs.locate_grid(src, res.tets, shape)
+    mask = (tet.numpy() >= 0).reshape(shape)
+    # Add a ring of voxels just outside the mesh to exercise the extrapolation.
+    import scipy.ndimage as ndi
+    mask2 = ndi.binary_dilation(mask)
+    coords, info = fm.coords(mask2)
+    assert info["voxels"] == mask2.sum()
+    assert info["extrapolated_voxels"] == (mask2 & ~mask).sum() > 0
+    ijk = np.stack(np.nonzero(mask2), 1).astype(float)
+    world = ijk @ in_aff[:3, :3].T + in_aff[:3, 3]
+    # Extrapolated affine maps are exact for a globally affine map.
+    np.testing.assert_allclose(coords[mask2], world @ A.T + t, atol=1e-3)
+    assert np.isnan(coords[~mask2]).all()
+    # Template volume linear in template mm comes back as the same function of A p + t.
+    tshape, taff = fm.template_shape, fm.template_affine
+    tijk = np.stack(np.meshgrid(*[np.arange(s) for s in tshape], indexing="ij"), -1)
+    tq = tijk @ taff[:3, :3].T + taff[:3, 3]
+    g = np.array([0.5, 1.5, -1.0])
+    tvol = (tq @ g).astype(np.float32)
+    back = fm.to_original(tvol, coords, order=1)
+    np.testing.assert_allclose(back[mask2], (world @ A.T + t) @ g, atol=2e-3)
+    # Labels (nearest): a label volume comes back with the labels of the nearest voxel.
+    lab = (tq[..., 2] > np.median(tq[..., 2])).astype(np.uint8) + 1
+    lb = fm.to_original(lab, coords, order=0)
+    assert lb.dtype == np.uint8
+    assert set(np.unique(lb[mask2])) <= {1, 2}
+    assert np.all(lb[~mask2] == 0)
+
+
+def test_template_grid_and_labels():
+    verts, tets, truth = curved_slab_mesh(semi_axes=(14.0, 10.0), half_thickness=4.0,
+                                          spacing=4.0, layers=2, shape="flat")
+    shape, aff = rs.template_grid(verts, 1.0)
+    lo = aff[:3, 3]
+    hi = lo + (np.array(shape) - 1) * 1.0
+    assert np.all(lo <= verts.min(0) - 1.0 + 1e-9) and np.all(hi >= verts.max(0) + 1.0 - 1e-9)
+    res = SimpleNamespace(verts=verts, rest_verts=verts, tets=tets, labels=truth["labels"])
+    fm = rs.FlatMap.from_result(res, (4, 4, 4), np.eye(4), spacing=1.0)
+    lab = fm.flat_labels()
+    mask = fm.flat_mask().astype(bool)
+    np.testing.assert_array_equal(lab > 0, mask)
+    ijk = np.stack(np.nonzero(mask), 1)
+    z = (ijk @ aff[:3, :3].T + aff[:3, 3])[:, 2]
+    vals = lab[mask]
+    assert np.all(z[vals == 1] >= 4.0 - 1.0 - 1e-9)
+    assert np.all(z[vals == 2] <= -4.0 + 1.0 + 1e-9)
+    assert (vals == 4).sum() > 0 and (vals == 1).sum() > 0 and (vals == 2).sum() > 0
+
+
+def test_sample_linear_and_nearest():
+    vol = np.arange(4 * 5 * 6, dtype=np.float32).reshape(4, 5, 6)
+    pts = torch.tensor([[1.0, 2.0, 3.0], [1.5, 2.5, 3.5], [-5.0, 0, 0], [2.49, 3.51, 0.2]])
+    lin = rs.sample_linear(vol, pts).numpy()
+    assert lin[0] == vol[1, 2, 3]
+    assert np.isclose(lin[1], vol[1:3, 2:4, 3:5].mean())
+    assert lin[2] == 0
+    near = rs.sample_nearest(vol, pts).numpy()
+    assert near[0] == vol[1, 2, 3] and near[2] == 0 and near[3] == vol[2, 4, 0]

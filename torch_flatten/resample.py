@@ -1,0 +1,529 @@
+"""Barycentric maps between the original (scanner) grid and the template grid, both ways.
+
+All of it is vectorised torch (runs on the solver's device) and deterministic.
+
+* :func:`locate_grid` finds, for every voxel centre of a regular grid, the tet that
+  contains it and its barycentric coordinates: each tet enumerates the voxels of its
+  bounding box (``torch.repeat_interleave`` over per-tet counts, in chunks that bound
+  memory); a voxel inside several tets (on a shared face, within the tolerance) keeps the
+  tet where it lies deepest (largest smallest barycentric), ties to the lowest tet index.
+  Barycentric coordinates are invariant under affine maps, so the search runs in the
+  grid's voxel index space: anisotropic and oblique grids need nothing special.
+* :func:`sample_linear` / :func:`sample_nearest` sample a (X, Y, Z[, T]) volume at
+  points given in its voxel index space (all frames at once), 0 outside.
+* :class:`FlatMap` holds one subject's map (rest mesh, flat mesh, both grids) and
+  resamples either way: :meth:`FlatMap.to_template` (image -> template, Sec. 2 of the
+  paper) and :meth:`FlatMap.to_original` (a template-space volume -> input grid).
+* :func:`map_to_original` is the one call for a saved result folder (the paper's Fig. 3:
+  a landmark drawn in the template mapped back into the curved placenta).
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+__all__ = ["tet_inverse_matrices", "barycentric", "locate_grid", "locate_points",
+           "sample_linear", "sample_nearest", "template_grid", "world_to_voxel",
+           "FlatMap", "map_to_original", "boundary_face_labels", "label_template_voxels",
+           "LOCATE_TOL"]
+
+# Barycentric tolerance of point location (points this far outside a tet still count).
+LOCATE_TOL = 1e-6
+# Voxel-tet candidate pairs per chunk of point location (bounds memory, ~100 B a pair).
+CHUNK_PAIRS = 1 << 21
+
+
+def _t(a, device=None, dtype=torch.float64):
+    if isinstance(a, torch.Tensor):
+        return a.to(device=device if device is not None else a.device, dtype=dtype)
+    return torch.as_tensor(np.asarray(a), dtype=dtype, device=device)
+
+
+def world_to_voxel(points, affine):
+    """Map (P, 3) world points (mm) to voxel index coordinates of a grid with ``affine``."""
+    inv = np.linalg.inv(np.asarray(affine, np.float64))
+    if isinstance(points, torch.Tensor):
+        inv_t = torch.as_tensor(inv, dtype=points.dtype, device=points.device)
+        return points @ inv_t[:3, :3].T + inv_t[:3, 3]
+    return np.asarray(points) @ inv[:3, :3].T + inv[:3, 3]
+
+
+def tet_inverse_matrices(verts, tets):
+    """Per-tet origin ``v0`` (K, 3) and inverse edge matrix (K, 3, 3) (columns v_i - v0).
+
+    ``bary[1:] = Tinv @ (p - v0)``, ``bary[0] = 1 - sum(bary[1:])``.
+    """
+    verts = _t(verts)
+    tets = _t(tets, verts.device, torch.long)
+    v = verts[tets]
+    edges = (v[:, 1:] - v[:, :1]).transpose(1, 2)         # (K, 3, 3) columns
+    return v[:, 0], torch.linalg.inv(edges)
+
+
+def barycentric(points, verts, tets, tet_index):
+    """(P, 4) barycentric coordinates of ``points`` (P, 3) in tets ``tet_index`` (P,)."""
+    points = _t(points)
+    verts = _t(verts, points.device)
+    tets = _t(tets, points.device, torch.long)
+    tet_index = _t(tet_index, points.device, torch.long)
+    v0, tinv = tet_inverse_matrices(verts, tets[tet_index])
+    b = torch.einsum("pij,pj->pi", tinv, points - v0)
+    return torch.cat([1.0 - b.sum(1, keepdim=True), b], 1)
+
+
+def locate_grid(verts_vox, tets, shape, *, tol=LOCATE_TOL, candidates=None,
+                chunk_pairs=CHUNK_PAIRS):
+    """Locate every voxel centre of a grid in a tet mesh.
+
+    Parameters
+    ----------
+    verts_vox : (N, 3) vertex positions in the grid's voxel index space (tensor or array;
+        its device is used).
+    tets : (K, 4) int.
+    shape : (X, Y, Z) grid shape.
+    tol : barycentric tolerance (points with all barycentrics >= -tol are inside).
+    candidates : optional (X, Y, Z) bool: only these voxels are located (others -1).
+
+    Returns
+    -------
+    tet : (X*Y*Z,) int64 tensor, containing tet of each voxel (C order), -1 outside.
+    bary : (X*Y*Z, 4) float64 tensor, barycentric coordinates (0 where outside).
+    """
+    verts_vox = _t(verts_vox)
+    dev = verts_vox.device
+    tets = _t(tets, dev, torch.long)
+    shape = tuple(int(s) for s in shape)
+    P = shape[0] * shape[1] * shape[2]
+    dims = torch.tensor(shape, device=dev)
+    v0, tinv = tet_inverse_matrices(verts_vox, tets)
+    tv = verts_vox[tets]                                    # (K, 4, 3)
+    slack = 1e-9 + tol * (tv.max(1).values - tv.min(1).values).max(1).values[:, None]
+    lo = torch.ceil(tv.min(1).values - slack).clamp(min=0).long()
+    hi = torch.minimum(torch.floor(tv.max(1).values + slack).long(), dims - 1)
+    n = (hi - lo + 1).clamp(min=0)                          # (K, 3)
+    counts = n.prod(1)
+    best_score = torch.full((P,), -torch.inf, dtype=torch.float64, device=dev)
+    best_tet = torch.full((P,), -1, dtype=torch.long, device=dev)
+    cand_score = torch.full((P,), -torch.inf, dtype=torch.float64, device=dev)
+    cand_tet = torch.full((P,), torch.iinfo(torch.long).max, dtype=torch.long, device=dev)
+    cmask = None if candidates is None else _t(candidates, dev, torch.bool).reshape(-1)
+    strides = torch.tensor([shape[1] * shape[2], shape[2], 1], device=dev)
+    # Split the tets into chunks of about chunk_pairs candidate pairs.
+    csum = torch.cumsum(counts, 0)
+    total = int(csum[-1]) if len(csum) else 0
+    bounds = [0]
+    if total:
+        if total > chunk_pairs:
+            cuts = torch.arange(chunk_pairs, total, chunk_pairs, device=dev)
+            bounds += torch.searchsorted(csum, cuts, right=True).tolist()
+    bounds.append(len(tets))
+    bounds = sorted(set(bounds))
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        if b <= a:
+            continue
+        c = counts[a:b]
+        m = int(c.sum())
+        if m == 0:
+            continue
+        tid = torch.repeat_interleave(torch.arange(a, b, device=dev), c)
+        start = torch.cumsum(c, 0) - c
+        off = torch.arange(m, device=dev) - torch.repeat_interleave(start, c)
+        nt = n[tid]
+        k = off % nt[:, 2]
+        j = (off // nt[:, 2]) % nt[:, 1]
+        i = off // (nt[:, 2] * nt[:, 1])
+        ijk = lo[tid] + torch.stack([i, j, k], 1)
+        lin = (ijk * strides).sum(1)
+        if cmask is not None:
+            keep = cmask[lin]
+            tid, ijk, lin = tid[keep], ijk[keep], lin[keep]
+        bb = torch.einsum("pij,pj->pi", tinv[tid], ijk.to(torch.float64) - v0[tid])
+        score = torch.minimum(1.0 - bb.sum(1), bb.min(1).values)
+        inside = score >= -tol
+        tid, lin, score = tid[inside], lin[inside], score[inside]
+        if len(lin) == 0:
+            continue
+        cand_score.scatter_reduce_(0, lin, score, reduce="amax")
+        top = score == cand_score[lin]
+        cand_tet.scatter_reduce_(0, lin[top], tid[top], reduce="amin")
+        ul = torch.unique(lin)
+        better = cand_score[ul] > best_score[ul]
+        upd = ul[better]
+        best_score[upd] = cand_score[upd]
+        best_tet[upd] = cand_tet[upd]
+        cand_score[ul] = -torch.inf
+        cand_tet[ul] = torch.iinfo(torch.long).max
+    bary = torch.zeros((P, 4), dtype=torch.float64, device=dev)
+    found = torch.nonzero(best_tet >= 0).squeeze(1)
+    if len(found):
+        pts = torch.stack(torch.unravel_index(found, shape), 1).to(torch.float64)
+        bary[found] = barycentric(pts, verts_vox, tets, best_tet[found])
+    return best_tet, bary
+
+
+def locate_points(points, verts, tets, *, k=16):
+    """Nearest-tet location of arbitrary points (for points outside or near the mesh).
+
+    Among the ``k`` tets with the nearest centroids, the one where the point lies deepest
+    (largest smallest barycentric coordinate, possibly negative: outside) is taken.
+
+    Returns ``(tet (P,) int64, bary (P, 4) float64)`` tensors; barycentrics may be
+    negative (the tet's affine map extrapolated).
+    """
+    from scipy.spatial import cKDTree
+
+    points = _t(points)
+    dev = points.device
+    verts = _t(verts, dev)
+    tets = _t(tets, dev, torch.long)
+    if len(points) == 0:
+        return (torch.zeros(0, dtype=torch.long, device=dev),
+                torch.zeros((0, 4), dtype=torch.float64, device=dev))
+    cent = verts[tets].mean(1).cpu().numpy()
+    k = int(min(k, len(cent)))
+    _, idx = cKDTree(cent).query(points.cpu().numpy(), k=k)
+    idx = torch.as_tensor(np.asarray(idx).reshape(len(points), k), device=dev)
+    P = len(points)
+    b = barycentric(points.repeat_interleave(k, 0), verts, tets, idx.reshape(-1)).reshape(P, k, 4)
+    score = b.min(2).values
+    best = torch.argmax(score, 1)                            # first max: deterministic
+    ar = torch.arange(P, device=dev)
+    return idx[ar, best], b[ar, best]
+
+
+def _gather_frames(flat, lin, valid):
+    out = flat[lin.clamp(0, flat.shape[0] - 1)]
+    return out * valid[:, None].to(out.dtype)
+
+
+def sample_linear(volume, points_vox, *, chunk=1 << 20):
+    """Trilinear samples of ``volume`` (X, Y, Z[, T]) at (P, 3) voxel index coordinates.
+
+    Voxels outside the grid count as 0 (like ``grid_sample`` with zero padding).
+    Returns (P,) or (P, T) tensors in the volume's dtype (float).
+    """
+    vol = volume if isinstance(volume, torch.Tensor) else torch.as_tensor(np.asarray(volume))
+    pts = _t(points_vox, vol.device)
+    if not torch.is_floating_point(vol):
+        vol = vol.to(torch.float32)
+    shape = vol.shape[:3]
+    frames = vol.shape[3:]
+    flat = vol.reshape(shape[0] * shape[1] * shape[2], -1)
+    dims = torch.tensor(shape, device=vol.device)
+    strides = torch.tensor([shape[1] * shape[2], shape[2], 1], device=vol.device)
+    outs = []
+    for s in range(0, len(pts), chunk):
+        p = pts[s:s + chunk]
+        base = torch.floor(p)
+        frac = (p - base).to(flat.dtype)
+        base = base.long()
+        acc = torch.zeros((len(p), flat.shape[1]), dtype=flat.dtype, device=vol.device)
+        for corner in range(8):
+            off = torch.tensor([(corner >> 2) & 1, (corner >> 1) & 1, corner & 1], device=vol.device)
+            idx = base + off
+            valid = ((idx >= 0) & (idx < dims)).all(1)
+            w = torch.where(off.bool(), frac, 1.0 - frac).prod(1)
+            acc += _gather_frames(flat, (idx * strides).sum(1), valid) * w[:, None]
+        outs.append(acc)
+    out = torch.cat(outs) if outs else torch.zeros((0, flat.shape[1]), dtype=flat.dtype, device=vol.device)
+    return out.reshape((len(pts),) + tuple(frames))
+
+
+def sample_nearest(volume, points_vox, fill=0):
+    """Nearest-voxel samples of ``volume`` (X, Y, Z[, T]) at (P, 3) voxel coordinates
+    (for label maps); ``fill`` outside the grid.  Keeps the volume's dtype."""
+    vol = volume if isinstance(volume, torch.Tensor) else torch.as_tensor(np.asarray(volume))
+    pts = _t(points_vox, vol.device)
+    shape = vol.shape[:3]
+    flat = vol.reshape(shape[0] * shape[1] * shape[2], -1)
+    idx = torch.floor(pts + 0.5).long()
+    dims = torch.tensor(shape, device=vol.device)
+    valid = ((idx >= 0) & (idx < dims)).all(1)
+    strides = torch.tensor([shape[1] * shape[2], shape[2], 1], device=vol.device)
+    out = flat[(idx * strides).sum(1).clamp(0, flat.shape[0] - 1)]
+    out = torch.where(valid[:, None], out, torch.as_tensor(fill, dtype=out.dtype, device=out.device))
+    return out.reshape((len(pts),) + tuple(vol.shape[3:]))
+
+
+def template_grid(flat_verts, spacing, margin_vox=1):
+    """Template grid around the flattened mesh.
+
+    Isotropic ``spacing`` (mm); the bounding box of ``flat_verts`` plus ``margin_vox``
+    voxels on every side.  Returns ``(shape, affine)``, the affine mapping voxel indices
+    to template mm (axes aligned with the template's x, y, z).
+    """
+    v = np.asarray(flat_verts.cpu() if isinstance(flat_verts, torch.Tensor) else flat_verts,
+                   np.float64)
+    s = float(spacing)
+    lo = np.floor(v.min(0) / s) * s - margin_vox * s
+    hi = np.ceil(v.max(0) / s) * s + margin_vox * s
+    shape = tuple(int(round(x)) + 1 for x in (hi - lo) / s)
+    affine = np.diag([s, s, s, 1.0])
+    affine[:3, 3] = lo
+    return shape, affine
+
+
+def boundary_face_labels(tets, labels):
+    """Outward boundary faces (F, 3) and their labels: 1 (fetal) or 2 (maternal) when all
+    three vertices carry that label, else 3 (rim)."""
+    from .mesh import boundary_faces
+
+    tets = np.asarray(tets)
+    labels = np.asarray(labels)
+    faces = boundary_faces(tets)
+    fl = labels[faces]
+    lab = np.full(len(faces), 3, np.int64)
+    for side in (1, 2):
+        lab[(fl == side).all(1)] = side
+    return faces, lab
+
+
+def label_template_voxels(points, flat_verts, tets, labels, spacing):
+    """Voxel labels of template points inside the flattened mesh.
+
+    A point within one voxel (``spacing``) of a fetal / maternal / rim boundary face gets
+    that face's label (1, 2, 3), the rest 4 (interior).  Distances to the faces are
+    measured to a dense sampling of the faces (at most a third of a voxel apart).
+
+    Returns (P,) uint8.
+    """
+    from scipy.spatial import cKDTree
+
+    points = np.asarray(points, np.float64)
+    out = np.full(len(points), 4, np.uint8)
+    if len(points) == 0:
+        return out
+    v = np.asarray(flat_verts, np.float64)
+    faces, flab = boundary_face_labels(tets, labels)
+    tri = v[faces]
+    longest = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max()
+    nsub = int(min(max(np.ceil(longest / (spacing / 3.0)), 1), 24))
+    ii, jj = np.meshgrid(np.arange(nsub + 1), np.arange(nsub + 1), indexing="ij")
+    keep = ii + jj <= nsub
+    b1, b2 = ii[keep] / nsub, jj[keep] / nsub
+    bw = np.stack([1 - b1 - b2, b1, b2], 1)                 # (S, 3)
+    samples = np.einsum("sc,fcd->fsd", bw, tri).reshape(-1, 3)
+    slab = np.repeat(flab, len(bw))
+    dist, idx = cKDTree(samples).query(points, distance_upper_bound=float(spacing))
+    near = np.isfinite(dist)
+    out[near] = slab[idx[near]]
+    return out
+
+
+@dataclass
+class FlatMap:
+    """One subject's map between the input grid and the template grid.
+
+    Attributes
+    ----------
+    rest_verts : (N, 3) world mm (input space); flat_verts : (N, 3) template mm;
+    tets : (K, 4); labels : (N,) solver vertex labels (0..3).
+    input_shape, input_affine : the input grid (voxel -> world mm).
+    template_shape, template_affine : the template grid (voxel -> template mm).
+    device : where the resampling runs.
+    """
+
+    rest_verts: np.ndarray
+    flat_verts: np.ndarray
+    tets: np.ndarray
+    labels: np.ndarray
+    input_shape: tuple
+    input_affine: np.ndarray
+    template_shape: tuple
+    template_affine: np.ndarray
+    device: str = "cpu"
+
+    @classmethod
+    def from_result(cls, result, input_shape, input_affine, spacing=None, device="cpu"):
+        """Build from a :class:`~torch_flatten.FlattenResult`; template spacing defaults
+        to the smallest input voxel size."""
+        from .imaging import voxel_sizes
+
+        if spacing is None:
+            spacing = float(voxel_sizes(input_affine).min())
+        shape, affine = template_grid(result.verts, spacing)
+        return cls(np.asarray(result.rest_verts, np.float64), np.asarray(result.verts, np.float64),
+                   np.asarray(result.tets, np.int64), np.asarray(result.labels),
+                   tuple(int(s) for s in input_shape[:3]), np.asarray(input_affine, np.float64),
+                   shape, affine, str(device))
+
+    # ---- template side -----------------------------------------------------------
+    def locate_template(self):
+        """(tet, bary) of every template voxel centre in the flattened mesh (cached)."""
+        if not hasattr(self, "_tmpl"):
+            vox = world_to_voxel(_t(self.flat_verts, self.device), self.template_affine)
+            self._tmpl = locate_grid(vox, self.tets, self.template_shape)
+        return self._tmpl
+
+    def flat_mask(self):
+        """(X', Y', Z') uint8 template mask: 1 where the voxel centre is in the flat mesh."""
+        tet, _ = self.locate_template()
+        return (tet >= 0).reshape(self.template_shape).to(torch.uint8).cpu().numpy()
+
+    def template_source_points(self):
+        """(P_in, 3) input voxel coordinates of the template voxels inside the flat mesh,
+        and their (P_in,) linear template indices."""
+        tet, bary = self.locate_template()
+        inside = torch.nonzero(tet >= 0).squeeze(1)
+        src = world_to_voxel(_t(self.rest_verts, self.device), self.input_affine)
+        tt = _t(self.tets, self.device, torch.long)[tet[inside]]     # (P, 4)
+        pts = (bary[inside][:, :, None] * src[tt]).sum(1)
+        return pts, inside
+
+    def to_template(self, volume, order=1):
+        """Resample an input-grid volume (X, Y, Z[, T]) into the template grid.
+
+        ``order=1`` trilinear (intensities, all frames at once), ``0`` nearest (labels).
+        Voxels outside the flattened mesh are 0.  Returns a numpy array (float32 for
+        ``order=1``, the input dtype for ``order=0``).
+        """
+        vol = np.asarray(volume)
+        if vol.shape[:3] != tuple(self.input_shape):
+            raise ValueError(f"volume grid {vol.shape[:3]} is not the input grid {self.input_shape}")
+        pts, inside = self.template_source_points()
+        P = int(np.prod(self.template_shape))
+        frames = vol.shape[3:]
+        if order == 1:
+            vt = torch.as_tensor(np.ascontiguousarray(vol, dtype=np.float32), device=self.device)
+            vals = sample_linear(vt, pts)
+            out = torch.zeros((P,) + tuple(frames), dtype=torch.float32, device=self.device)
+        else:
+            vt = torch.as_tensor(np.ascontiguousarray(vol), device=self.device)
+            vals = sample_nearest(vt, pts)
+            out = torch.zeros((P,) + tuple(frames), dtype=vt.dtype, device=self.device)
+        out[inside] = vals.to(out.dtype)
+        return out.reshape(tuple(self.template_shape) + tuple(frames)).cpu().numpy()
+
+    def flat_labels(self):
+        """(X', Y', Z') uint8 template labels: 1 fetal, 2 maternal, 3 rim (voxels within
+        one voxel of those boundary faces), 4 interior, 0 outside the flat mesh."""
+        tet, _ = self.locate_template()
+        inside = torch.nonzero(tet >= 0).squeeze(1).cpu().numpy()
+        ijk = np.stack(np.unravel_index(inside, self.template_shape), 1).astype(np.float64)
+        pts = ijk @ self.template_affine[:3, :3].T + self.template_affine[:3, 3]
+        out = np.zeros(int(np.prod(self.template_shape)), np.uint8)
+        out[inside] = label_template_voxels(pts, self.flat_verts, self.tets, self.labels,
+                                            float(self.template_affine[0, 0]))
+        return out.reshape(self.template_shape)
+
+    # ---- original side -----------------------------------------------------------
+    def coords(self, mask):
+        """Template coordinates (mm) of every input voxel centre inside ``mask``.
+
+        Voxels inside the mesh use the containing tet's barycentric map; voxels of the
+        mask outside the mesh (the meshed surface lies up to about half a voxel inside or
+        outside the mask boundary) use the affine map of the nearest tet, extrapolated
+        (see :func:`locate_points`).  NaN outside the mask.
+
+        Returns ``(coords (X, Y, Z, 3) float32, info dict)`` with the counts of located
+        and extrapolated voxels and the largest extrapolation (barycentric units).
+        """
+        mask = np.asarray(mask, bool)
+        if mask.shape != tuple(self.input_shape):
+            raise ValueError(f"mask grid {mask.shape} is not the input grid {self.input_shape}")
+        dev = self.device
+        src = world_to_voxel(_t(self.rest_verts, dev), self.input_affine)
+        tets = _t(self.tets, dev, torch.long)
+        tet, bary = locate_grid(src, tets, self.input_shape, candidates=mask)
+        m = torch.as_tensor(mask.reshape(-1), device=dev)
+        missing = torch.nonzero(m & (tet < 0)).squeeze(1)
+        extrap = 0.0
+        if len(missing):
+            pts = torch.stack(torch.unravel_index(missing, self.input_shape), 1).to(torch.float64)
+            t2, b2 = locate_points(pts, src, tets)
+            tet[missing] = t2
+            bary[missing] = b2
+            extrap = float(-b2.min()) if len(b2) else 0.0
+        sel = torch.nonzero(m).squeeze(1)
+        flat = _t(self.flat_verts, dev)
+        vals = (bary[sel][:, :, None] * flat[tets[tet[sel]]]).sum(1)
+        out = torch.full((int(np.prod(self.input_shape)), 3), float("nan"), dtype=torch.float32,
+                         device=dev)
+        out[sel] = vals.to(torch.float32)
+        info = {"voxels": int(len(sel)), "extrapolated_voxels": int(len(missing)),
+                "max_extrapolation_bary": extrap}
+        return out.reshape(tuple(self.input_shape) + (3,)).cpu().numpy(), info
+
+    def to_original(self, template_volume, coords, order=0, fill=0):
+        """Map a volume on this map's template grid onto the input grid, given the
+        ``coords`` from :meth:`coords`.  ``order`` 0 nearest (labels), 1 trilinear."""
+        return _coords_to_original(coords, template_volume, self.template_affine, order, fill)
+
+
+def _coords_to_original(coords, template_volume, template_affine, order=0, fill=0):
+    """Sample a template volume at the template coordinates ``coords`` (X, Y, Z, 3; NaN
+    outside) of the input grid: nearest (``order=0``) or trilinear (``order=1``)."""
+    coords = np.asarray(coords)
+    vol = np.asarray(template_volume)
+    shape = coords.shape[:3]
+    flat = coords.reshape(-1, 3)
+    ok = np.isfinite(flat).all(1)
+    frames = vol.shape[3:]
+    dtype = vol.dtype if order == 0 else np.float32
+    out = np.full((flat.shape[0],) + frames, fill, dtype=dtype)
+    if ok.any():
+        vox = world_to_voxel(torch.as_tensor(flat[ok].astype(np.float64)), template_affine)
+        vt = torch.as_tensor(np.ascontiguousarray(vol if order == 0 else vol.astype(np.float32)))
+        vals = sample_nearest(vt, vox, fill=fill) if order == 0 else sample_linear(vt, vox)
+        out[ok] = vals.numpy().astype(dtype)
+    return out.reshape(shape + frames)
+
+
+def map_to_original(source, template_volume, order=0, *, template_affine=None, fill=0,
+                    out_path=None, coords=None):
+    """Map a template-space volume back onto the original (input) grid.
+
+    Parameters
+    ----------
+    source : a result folder written by :func:`torch_flatten.pipeline.flatten_subject`
+        (its ``coords.nii.gz`` and ``flat_mask.nii.gz`` are read), or a :class:`FlatMap`
+        together with ``coords`` (from :meth:`FlatMap.coords`).
+    template_volume : (X', Y', Z'[, T]) array in template space, or the path of a NIfTI
+        file in template space (any grid: its own affine maps its voxels to template mm).
+    order : 0 nearest (labels, a drawn landmark), 1 trilinear (intensities, statistics).
+    template_affine : voxel -> template mm of ``template_volume`` when it is an array
+        (default: the result's template grid).
+    fill : value outside the segmentation (0).
+    out_path : when given, also write the result as NIfTI with the input header/affine.
+
+    Returns
+    -------
+    (X, Y, Z[, T]) numpy array on the input grid.
+    """
+    import nibabel as nib
+
+    header = None
+    if isinstance(source, FlatMap):
+        if coords is None:
+            raise ValueError("map_to_original(FlatMap, ...) needs coords= (from FlatMap.coords)")
+        tmpl_aff = source.template_affine
+        in_aff = source.input_affine
+    else:
+        d = os.fspath(source)
+        cimg = nib.load(os.path.join(d, "coords.nii.gz"))
+        coords = np.asarray(cimg.dataobj, np.float32)
+        in_aff, header = cimg.affine, cimg.header
+        tmpl_aff = nib.load(os.path.join(d, "flat_mask.nii.gz")).affine
+    if isinstance(template_volume, (str, os.PathLike)):
+        timg = nib.load(os.fspath(template_volume))
+        vol = np.asarray(timg.dataobj)
+        tmpl_aff = timg.affine
+    else:
+        vol = np.asarray(template_volume)
+        if template_affine is not None:
+            tmpl_aff = np.asarray(template_affine, np.float64)
+    out = _coords_to_original(coords, vol, tmpl_aff, order=order, fill=fill)
+    if out_path is not None:
+        from .outputs import write_nifti
+
+        dtype = out.dtype if order == 0 else np.float32
+        if dtype == np.bool_:
+            dtype = np.uint8
+        hdr = header.copy() if header is not None else None
+        if hdr is not None:
+            hdr.set_intent("none")
+        write_nifti(out_path, out, in_aff, hdr, dtype=dtype)
+    return out
