@@ -35,7 +35,7 @@ if os.environ.get("TORCH_FLATTEN_NO_EXT", "") in ("", "0"):
             if with_cuda:
                 Ext = ce.CUDAExtension
                 sources = cpp + cu
-                extra["nvcc"] = ["-O3", "-std=c++17", "--use_fast_math"]
+                extra["nvcc"] = ["-O3", "-std=c++17"]  # no fast-math: parity with the reference
                 define = [("WITH_CUDA", None)]
             ext_modules = [Ext("torch_flatten._C", sources, include_dirs=[os.path.join(here, "csrc")],
                                extra_compile_args=extra, define_macros=define,
