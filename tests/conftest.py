@@ -40,8 +40,19 @@ def bowl_coords(world, radius=70.0):
     return d[..., 0] * scale, d[..., 1] * scale, w
 
 
+def bowl_points(flat, radius=70.0):
+    """Object-frame points of flat (u, v, w): the forward map of :func:`bowl_coords`."""
+    u, v, w = flat.T
+    r = radius - w
+    rho = np.hypot(u, v)
+    th = rho / radius
+    scale = np.where(rho > 0, np.sin(th) / np.where(rho > 0, rho, 1.0), 1.0 / radius)
+    return np.stack([r * scale * u, r * scale * v, radius - r * np.cos(th)], axis=1)
+
+
 def make_phantom(zooms=(2.5, 2.5, 3.5), semi_axes=(36.0, 26.0), half_thickness=7.5,
-                 grid_rot=(0.2, 0.1, -0.4), frames=None, margin_mm=8.0, perm=None, flip=None):
+                 grid_rot=(0.2, 0.1, -0.4), frames=None, margin_mm=8.0, perm=None, flip=None,
+                 radius=70.0):
     """Sample the bowl phantom on a voxel grid.
 
     Returns ``seg`` (uint8, 1 inside), ``image`` (float32 ramp through the thickness plus
@@ -58,9 +69,8 @@ def make_phantom(zooms=(2.5, 2.5, 3.5), semi_axes=(36.0, 26.0), half_thickness=7
     pts = []
     for w in (-half_thickness, half_thickness):
         uu, vv = np.meshgrid(u, v, indexing="ij")
-        from torch_flatten.phantoms import bend_points
         flat = np.stack([uu.ravel(), vv.ravel(), np.full(uu.size, w)], 1)
-        pts.append(bend_points(flat, "bowl", 70.0))
+        pts.append(bowl_points(flat, radius))
     pts = np.concatenate(pts) @ OBJ_ROT.T + OBJ_CENTRE
     local = pts @ r                                   # grid frame coordinates
     lo = local.min(0) - margin_mm
@@ -71,7 +81,7 @@ def make_phantom(zooms=(2.5, 2.5, 3.5), semi_axes=(36.0, 26.0), half_thickness=7
     affine[:3, 3] = r @ lo
     ijk = np.stack(np.meshgrid(*[np.arange(s) for s in shape], indexing="ij"), -1).reshape(-1, 3)
     world = ijk @ affine[:3, :3].T + affine[:3, 3]
-    uu, vv, ww = bowl_coords(world)
+    uu, vv, ww = bowl_coords(world, radius)
     inside = (np.abs(ww) <= half_thickness) & ((uu / a) ** 2 + (vv / b) ** 2 <= 1.0)
     seg = inside.reshape(shape).astype(np.uint8)
     ramp = 100.0 + 40.0 * ww / half_thickness + 10.0 * np.sin(uu / 9.0) * np.cos(vv / 7.0)
@@ -81,7 +91,8 @@ def make_phantom(zooms=(2.5, 2.5, 3.5), semi_axes=(36.0, 26.0), half_thickness=7
         image = np.stack([image * (1.0 + 0.1 * t) + 5.0 * t for t in range(frames)], -1)
     if perm is not None or flip is not None:
         seg, image, w, affine = reorient(seg, image, w, affine, perm, flip)
-    return {"seg": seg, "image": image, "affine": affine, "w": w, "h": half_thickness}
+    return {"seg": seg, "image": image, "affine": affine, "w": w, "h": half_thickness,
+            "radius": radius}
 
 
 def reorient(seg, image, w, affine, perm=None, flip=None):

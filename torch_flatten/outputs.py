@@ -48,11 +48,12 @@ def atomic_path(path):
         raise
 
 
-def write_nifti(path, data, affine, header=None, dtype=np.float32):
+def write_nifti(path, data, affine, header=None, dtype=np.float32, tr=None, intent=None):
     """Write ``data`` as NIfTI-1 with ``affine`` (sform and qform set, mm units).
 
-    With ``header`` (the input's), its fields (units, description, ...) are kept and the
-    data type and shape are set from ``data``.
+    With ``header`` (the input's), its fields (description, ...) are kept and the data
+    type and shape are set from ``data``.  ``tr``: the 4th zoom (seconds) of a 4D image;
+    ``intent``: a NIfTI intent name (e.g. ``"vector"`` for coordinate maps).
     """
     import nibabel as nib
 
@@ -67,6 +68,11 @@ def write_nifti(path, data, affine, header=None, dtype=np.float32):
     img.set_qform(np.asarray(affine, np.float64), code=1)
     # Never inherit a rescale slope/intercept from the input header.
     img.header.set_slope_inter(1.0, 0.0)
+    if data.ndim == 4:
+        z = list(img.header.get_zooms()[:3]) + [float(tr) if tr else 1.0]
+        img.header.set_zooms(z)
+    if intent is not None:
+        img.header.set_intent(intent)
     with atomic_path(path) as tmp:
         nib.save(img, tmp)
 
