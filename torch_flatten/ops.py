@@ -21,7 +21,7 @@ from .symmetric_dirichlet import sd_density_backward_reference, sd_density_refer
 from .template import template_density_backward_reference, template_density_reference
 
 __all__ = ["sd_density", "sd_density_backward", "template_density", "flip_free_step",
-           "sd_energy"]
+           "sd_energy", "sd_energy_fused", "sd_energy_and_grad"]
 
 
 def _kernel(name: str, device: torch.device):
@@ -90,6 +90,82 @@ sd_density.register_autograd(_sd_backward, setup_context=_sd_setup)
 def sd_energy(verts: Tensor, tets: Tensor, rest_inv: Tensor, weights: Tensor) -> Tensor:
     """Volume-weighted symmetric Dirichlet energy ``sum_k weights[k] * D_k`` (scalar)."""
     return (weights * sd_density(verts, tets, rest_inv)).sum()
+
+
+# ---- fused weighted energy (one pass; kernels in csrc/sd_density) ------------------------
+def _sd_energy_fused_reference(verts, tets, rest_inv, weights):
+    d = sd_density_reference(verts, tets, rest_inv)
+    return torch.where(weights != 0, weights * d, torch.zeros_like(d)).sum()
+
+
+def _check_weights(tets, weights, verts):
+    torch._check(weights.shape == tets.shape[:1], lambda: "weights must be (K,)")
+    torch._check(weights.dtype == verts.dtype, lambda: "weights dtype must match verts")
+
+
+@torch.library.custom_op("torch_flatten::sd_energy_fused", mutates_args=())
+def sd_energy_fused(verts: Tensor, tets: Tensor, rest_inv: Tensor, weights: Tensor) -> Tensor:
+    """Scalar ``sum_{k: w_k != 0} w_k D_k`` in one fused pass (no (K,) intermediate).
+
+    Tets of zero weight contribute exactly 0 (even inverted ones, unlike
+    ``(weights * sd_density(...)).sum()`` which gives NaN there); ``inf`` when a tet of
+    nonzero weight is inverted.  The compiled CPU kernel accumulates in float64 over fixed
+    chunks, so the value is reproducible bit for bit whatever the thread count.
+    Differentiable w.r.t. ``verts`` and ``weights``.
+    """
+    _check_mesh_args(verts, tets, rest_inv)
+    _check_weights(tets, weights, verts)
+    k = _kernel("sd_energy", verts.device)
+    if k is not None:
+        return k(verts.contiguous(), tets.contiguous(), rest_inv.contiguous(),
+                 weights.contiguous())
+    return _sd_energy_fused_reference(verts, tets, rest_inv, weights)
+
+
+@sd_energy_fused.register_fake
+def _(verts, tets, rest_inv, weights):
+    return verts.new_empty(())
+
+
+def _sde_setup(ctx, inputs, output):
+    ctx.save_for_backward(*inputs)
+
+
+def _sde_backward(ctx, grad):
+    verts, tets, rest_inv, weights = ctx.saved_tensors
+    gv = gw = None
+    if ctx.needs_input_grad[0]:
+        gv = sd_density_backward(grad * weights, verts, tets, rest_inv)
+    if ctx.needs_input_grad[3]:
+        d = sd_density(verts, tets, rest_inv)
+        gw = torch.where(weights != 0, grad * d, torch.zeros_like(d))
+    return gv, None, None, gw
+
+
+sd_energy_fused.register_autograd(_sde_backward, setup_context=_sde_setup)
+
+
+@torch.library.custom_op("torch_flatten::sd_energy_and_grad", mutates_args=())
+def sd_energy_and_grad(verts: Tensor, tets: Tensor, rest_inv: Tensor,
+                       weights: Tensor) -> tuple[Tensor, Tensor]:
+    """``(sd_energy_fused(...), d/dverts)`` in one fused pass: scalar and (N, 3).
+
+    Not differentiable itself (it *is* the gradient); for solvers that need both.
+    """
+    _check_mesh_args(verts, tets, rest_inv)
+    _check_weights(tets, weights, verts)
+    k = _kernel("sd_energy_and_grad", verts.device)
+    if k is not None:
+        e, g = k(verts.contiguous(), tets.contiguous(), rest_inv.contiguous(),
+                 weights.contiguous())
+        return e, g
+    return (_sd_energy_fused_reference(verts, tets, rest_inv, weights),
+            sd_density_backward_reference(weights, verts, tets, rest_inv))
+
+
+@sd_energy_and_grad.register_fake
+def _(verts, tets, rest_inv, weights):
+    return verts.new_empty(()), torch.empty_like(verts)
 
 
 # ---- template term -----------------------------------------------------------------------

@@ -1,0 +1,396 @@
+"""Fused kernels of torch_flatten._C (``torch.ops.torch_flatten_C.*``) against the
+pure-torch references (torch_flatten.symmetric_dirichlet / torch_flatten.step_bound).
+
+Parametrised over dtype x device (CUDA skipped without a GPU and a CUDA build); well-shaped
+and badly shaped tets (near-degenerate, inverted, huge aspect), shared connectivity,
+empty and non-contiguous inputs, ``opcheck`` of the Python custom ops with the extension
+active, and bitwise determinism of the CPU kernels.
+"""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from torch_flatten import _ext, ops
+from torch_flatten.step_bound import flip_free_step_reference
+from torch_flatten.symmetric_dirichlet import (edge_matrices, sd_density_backward_reference,
+                                               sd_density_reference)
+
+pytestmark = pytest.mark.skipif(not _ext.extension_loaded(),
+                                reason="torch_flatten._C not built (or TORCH_FLATTEN_NO_EXT)")
+
+C = torch.ops.torch_flatten_C if _ext.extension_loaded() else None
+_CUDA = (torch.cuda.is_available() and _ext.extension_loaded()
+         and bool(torch.ops.torch_flatten_C.cuda_built()))
+DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
+    not _CUDA, reason="needs a CUDA device and torch_flatten._C built WITH_CUDA"))]
+DTYPES = [torch.float64, torch.float32]
+RTOL = {torch.float64: 1e-12, torch.float32: 1e-5}
+
+
+# ---- meshes ------------------------------------------------------------------------------
+def kuhn_grid(n=(6, 5, 4), jitter=0.15, seed=0, dtype=torch.float64):
+    """Structured grid of n cells, 6 Kuhn tets per cube, jittered, positively oriented."""
+    g = torch.Generator().manual_seed(seed)
+    nx, ny, nz = n
+    idx = torch.arange((nx + 1) * (ny + 1) * (nz + 1)).reshape(nx + 1, ny + 1, nz + 1)
+    corners = []
+    for dx in (0, 1):
+        for dy in (0, 1):
+            for dz in (0, 1):
+                corners.append(idx[dx:nx + dx, dy:ny + dy, dz:nz + dz].reshape(-1))
+    corners = torch.stack(corners, 1)                       # (cells, 8), bit order dx dy dz
+    kuhn = []
+    import itertools
+    for perm in itertools.permutations(range(3)):
+        p = [0, 0, 0]
+        path = [0]
+        for ax in perm:
+            p[ax] = 1
+            path.append(p[0] * 4 + p[1] * 2 + p[2])
+        kuhn.append(path)
+    tets = corners[:, torch.tensor(kuhn)].reshape(-1, 4)
+    gx, gy, gz = torch.meshgrid(torch.arange(nx + 1.0), torch.arange(ny + 1.0),
+                                torch.arange(nz + 1.0), indexing="ij")
+    rest = torch.stack([gx, gy, gz], -1).reshape(-1, 3).double()
+    rest = rest + jitter * (torch.rand(rest.shape, generator=g, dtype=torch.float64) - 0.5)
+    det = torch.linalg.det(edge_matrices(rest, tets))
+    neg = det < 0
+    tets[neg, 2], tets[neg, 3] = tets[neg, 3].clone(), tets[neg, 2].clone()
+    return rest.to(dtype), tets
+
+
+def rest_inverse(rest, tets):
+    return torch.linalg.inv(edge_matrices(rest.double(), tets)).to(rest.dtype)
+
+
+def deformed(rest, seed=1, amount=0.1):
+    """A smooth deformation of the rest pose (a bend and a shear) plus a little noise."""
+    g = torch.Generator().manual_seed(seed)
+    x = rest.double().clone()
+    x[:, 2] += 0.05 * x[:, 0] ** 2
+    x[:, 0] += 0.3 * x[:, 1]
+    x = x + amount * (torch.rand(x.shape, generator=g, dtype=torch.float64) - 0.5)
+    return x.to(rest.dtype)
+
+
+def disjoint_tets(kind, k=400, seed=0, dtype=torch.float64):
+    """k tets with 4 private vertices each: rest (4k, 3), current (4k, 3), tets (k, 4).
+
+    kind: "well" (near-regular), "degenerate" (current tet flattened to relative height
+    1e-6), "inverted" (every other current tet mirrored), "aspect" (rest and current
+    stretched by up to 1e4 along random axes).
+    """
+    g = torch.Generator().manual_seed(seed)
+    reg = torch.tensor([[0.0, 0, 0], [1, 0, 0], [0.5, math.sqrt(3) / 2, 0],
+                        [0.5, math.sqrt(3) / 6, math.sqrt(2.0 / 3.0)]], dtype=torch.float64)
+
+    def rand(*shape):
+        return torch.rand(*shape, generator=g, dtype=torch.float64)
+
+    rest = reg[None] + 0.2 * (rand(k, 4, 3) - 0.5)
+    a = torch.eye(3, dtype=torch.float64) + 0.3 * (rand(k, 3, 3) - 0.5)
+    cur = rest @ a.transpose(1, 2) + rand(k, 1, 3)
+    if kind == "degenerate":
+        cur[:, 3, 2] = cur[:, :3, 2].mean(1) + 1e-6 * (rand(k) + 0.1)
+    elif kind == "inverted":
+        cur[::2, :, 2] *= -1.0
+    elif kind == "aspect":
+        s = torch.diag_embed(10.0 ** (4 * rand(k, 3)))
+        rest = rest @ s
+        cur = cur @ torch.diag_embed(10.0 ** (4 * rand(k, 3)))
+    elif kind != "well":
+        raise ValueError(kind)
+    tets = torch.arange(4 * k).reshape(k, 4)
+    det = torch.linalg.det(edge_matrices(rest.reshape(-1, 3), tets))
+    swap = det < 0
+    tets[swap, 2], tets[swap, 3] = tets[swap, 3].clone(), tets[swap, 2].clone()
+    return rest.reshape(-1, 3).to(dtype), cur.reshape(-1, 3).to(dtype), tets
+
+
+def random_shared(n_verts=300, k=3000, seed=0, dtype=torch.float64):
+    """Random tets over a shared vertex set (many tets per vertex, random order)."""
+    g = torch.Generator().manual_seed(seed)
+    t = torch.randint(0, n_verts, (2 * k, 4), generator=g)
+    s = t.sort(1).values
+    t = t[(s[:, 1:] != s[:, :-1]).all(1)][:k]
+    rest = torch.rand(n_verts, 3, generator=g, dtype=torch.float64)
+    det = torch.linalg.det(edge_matrices(rest, t))
+    t = t[det.abs() > 1e-4]
+    neg = torch.linalg.det(edge_matrices(rest, t)) < 0
+    t[neg, 2], t[neg, 3] = t[neg, 3].clone(), t[neg, 2].clone()
+    cur = rest + 0.01 * torch.rand(rest.shape, generator=g, dtype=torch.float64)
+    return rest.to(dtype), cur.to(dtype), t
+
+
+KINDS = ["grid", "shared", "well", "degenerate", "inverted", "aspect"]
+
+
+def make_case(kind, dtype, device):
+    if kind == "grid":
+        rest, tets = kuhn_grid(dtype=dtype)
+        cur = deformed(rest)
+    elif kind == "shared":
+        rest, cur, tets = random_shared(dtype=dtype)
+    else:
+        rest, cur, tets = disjoint_tets(kind, dtype=dtype)
+    ri = rest_inverse(rest, tets)
+    return cur.to(device), tets.to(device), ri.to(device)
+
+
+def rel_close(actual, expected, rtol, what=""):
+    """Finite entries relatively close (scaled by the largest magnitude for vectors);
+    non-finite entries at the same places with the same values."""
+    actual, expected = actual.cpu(), expected.cpu()
+    fin = torch.isfinite(expected)
+    assert torch.equal(torch.isfinite(actual), fin), f"{what}: finiteness differs"
+    assert torch.equal(actual[~fin].nan_to_num(nan=7.0), expected[~fin].nan_to_num(nan=7.0)), \
+        f"{what}: non-finite values differ"
+    if fin.any():
+        err = (actual[fin] - expected[fin]).abs()
+        scale = expected[fin].abs()
+        assert (err <= rtol * scale + rtol * 1e-3 * scale.max()).all(), (
+            f"{what}: max rel err {(err / scale.clamp_min(1e-300)).max().item():.3e}")
+
+
+def rtol_for(kind, dtype):
+    """One tolerance for every kind: measured errors are ~1e-15 (float64) and ~5e-7
+    (float32) even on the near-degenerate, inverted and 1e4-aspect tets."""
+    return RTOL[dtype]
+
+
+# ---- sd_density ---------------------------------------------------------------------------
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("kind", KINDS)
+def test_sd_density_matches_reference(kind, dtype, device):
+    x, tets, ri = make_case(kind, dtype, device)
+    got = C.sd_density(x, tets, ri)
+    assert got.dtype == dtype and got.shape == (tets.shape[0],) and got.device == x.device
+    rel_close(got, sd_density_reference(x, tets, ri), rtol_for(kind, dtype), "sd_density")
+    if kind == "inverted":
+        assert torch.isinf(got[::2]).all() and torch.isfinite(got[1::2]).all()
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("kind", KINDS)
+def test_sd_density_backward_matches_reference(kind, dtype, device):
+    x, tets, ri = make_case(kind, dtype, device)
+    g = torch.Generator().manual_seed(3)
+    gd = torch.rand(tets.shape[0], generator=g, dtype=torch.float64).to(dtype).to(device)
+    gd[::5] = 0
+    got = C.sd_density_backward(gd, x, tets, ri)
+    assert got.dtype == dtype and got.shape == x.shape
+    exp = sd_density_backward_reference(gd, x, tets, ri)
+    # Vertex sums: compare against the scale of the whole field (sums of mixed signs).
+    err = (got - exp).abs().max().item()
+    scale = exp.abs().max().item()
+    assert err <= rtol_for(kind, dtype) * scale, f"max err {err:.3e} vs scale {scale:.3e}"
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_backward_zero_weight_inverted_tets_contribute_exact_zero(dtype, device):
+    rest, cur, tets = disjoint_tets("inverted", k=50, dtype=dtype)
+    ri = rest_inverse(rest, tets)
+    x, tets, ri = cur.to(device), tets.to(device), ri.to(device)
+    gd = torch.ones(tets.shape[0], dtype=dtype, device=device)
+    gd[::2] = 0                                    # exactly the inverted tets
+    x[tets[0, 3]] = x[tets[0, 0]]                  # and one of them fully collapsed (det 0)
+    got = C.sd_density_backward(gd, x, tets, ri)
+    assert (got[tets[::2].reshape(-1)] == 0).all()
+    assert torch.isfinite(got).all()
+    e, g2 = C.sd_energy_and_grad(x, tets, ri, gd)
+    assert torch.isfinite(e) and torch.equal(g2[tets[::2].reshape(-1)],
+                                             torch.zeros_like(g2[tets[::2].reshape(-1)]))
+
+
+# ---- fused energy --------------------------------------------------------------------------
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("kind", ["grid", "shared", "inverted"])
+def test_sd_energy_fused_matches_reference(kind, dtype, device):
+    x, tets, ri = make_case(kind, dtype, device)
+    w = torch.rand(tets.shape[0], dtype=torch.float64).to(dtype).to(device)
+    d = sd_density_reference(x.double(), tets, ri.double())
+    if kind == "inverted":
+        assert torch.isinf(C.sd_energy(x, tets, ri, w)).item()
+    w = torch.where(torch.isfinite(d), w, torch.zeros_like(w))   # inverted tets: weight 0
+    exp = torch.where(w != 0, w.double() * d, torch.zeros_like(d)).sum()
+    e = C.sd_energy(x, tets, ri, w)
+    assert e.dim() == 0 and e.dtype == dtype
+    rtol = RTOL[dtype] * (1 if dtype == torch.float64 else 10)
+    assert abs(e.item() - exp.item()) <= rtol * abs(exp.item())
+    e2, g2 = C.sd_energy_and_grad(x, tets, ri, w)
+    assert e2.item() == e.item()
+    torch.testing.assert_close(g2, C.sd_density_backward(w, x, tets, ri), rtol=0, atol=0) \
+        if device == "cpu" else torch.testing.assert_close(
+            g2, C.sd_density_backward(w, x, tets, ri))
+
+
+def effective(t, big):
+    return torch.where(t > big, torch.full_like(t, math.inf), t)
+
+
+# ---- flip_free_step ------------------------------------------------------------------------
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("kind", KINDS)
+def test_flip_free_step_matches_reference(kind, dtype, device):
+    x, tets, _ = make_case(kind, dtype, device)
+    g = torch.Generator().manual_seed(5)
+    scale = (x.double().max(0).values - x.double().min(0).values).max().item()
+    p = (scale * torch.randn(x.shape, generator=g, dtype=torch.float64)).to(dtype).to(device)
+    p[: x.shape[0] // 7] = 0                     # some tets with a zero direction (t = inf)
+    got = C.flip_free_step(x, p, tets)
+    assert got.dtype == torch.float64 and got.shape == (tets.shape[0],)
+    exp = flip_free_step_reference(x, p, tets)
+    assert torch.equal(got == 0, exp == 0) and (got >= 0).all()
+    # Where det(A + tB) has a double root at u = 1/t = 0 (e.g. a tet with one moving
+    # vertex: d2 = d3 = 0), the computed u is rounding noise of either sign, so the
+    # reference (Sleef acos/cos) and the kernel (libm) may give +inf or a huge finite t
+    # (> 1e7 here, for directions of the mesh's size): both mean "no bound".
+    big = 1e7
+    rel_close(effective(got, big), effective(exp, big), RTOL[torch.float64],
+              "flip_free_step")
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_flip_free_step_mixed_dtypes_and_bound_is_tight(device):
+    rest, tets = kuhn_grid(dtype=torch.float64)
+    x = deformed(rest).to(device)
+    p = torch.randn(x.shape, dtype=torch.float32, device=device)
+    tets = tets.to(device)
+    t = C.flip_free_step(x, p, tets)
+    torch.testing.assert_close(t, flip_free_step_reference(x, p, tets), rtol=1e-11, atol=0)
+    # det(A + t B) vanishes at the returned finite steps.
+    fin = torch.isfinite(t)
+    a = edge_matrices(x, tets)[fin]
+    b = edge_matrices(p.double(), tets)[fin]
+    det_t = torch.linalg.det(a + t[fin, None, None] * b)
+    assert (det_t.abs() <= 1e-8 * torch.linalg.det(a).abs().max()).all()
+
+
+# ---- empty and non-contiguous -----------------------------------------------------------
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("n_verts", [0, 5])
+def test_empty_inputs(n_verts, dtype, device):
+    x = torch.randn(n_verts, 3, dtype=dtype, device=device)
+    tets = torch.empty(0, 4, dtype=torch.int64, device=device)
+    ri = torch.empty(0, 3, 3, dtype=dtype, device=device)
+    gd = torch.empty(0, dtype=dtype, device=device)
+    assert C.sd_density(x, tets, ri).shape == (0,)
+    g = C.sd_density_backward(gd, x, tets, ri)
+    assert g.shape == (n_verts, 3) and (g == 0).all()
+    s = C.flip_free_step(x, x, tets)
+    assert s.shape == (0,) and s.dtype == torch.float64
+    assert C.sd_energy(x, tets, ri, gd).item() == 0.0
+    e, g = C.sd_energy_and_grad(x, tets, ri, gd)
+    assert e.item() == 0.0 and g.shape == (n_verts, 3) and (g == 0).all()
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_non_contiguous_inputs(dtype, device):
+    x, tets, ri = make_case("grid", dtype, device)
+    xt = x.t().contiguous().t()                          # (N, 3) with strides (1, N)
+    big = torch.zeros(2 * tets.shape[0], 4, dtype=torch.int64, device=device)
+    big[::2] = tets
+    tets_s = big[::2]                                    # strided rows
+    ri_t = ri.transpose(1, 2).contiguous().transpose(1, 2)
+    gd = torch.rand(2 * tets.shape[0], dtype=dtype, device=device)[::2]
+    assert not (xt.is_contiguous() or tets_s.is_contiguous() or ri_t.is_contiguous()
+                or gd.is_contiguous())
+    torch.testing.assert_close(C.sd_density(xt, tets_s, ri_t), C.sd_density(x, tets, ri),
+                               rtol=0, atol=0)
+    torch.testing.assert_close(C.sd_density_backward(gd, xt, tets_s, ri_t),
+                               C.sd_density_backward(gd.contiguous(), x, tets, ri),
+                               rtol=0 if device == "cpu" else None,
+                               atol=0 if device == "cpu" else None)
+    p = torch.randn(x.shape[1], x.shape[0], dtype=dtype, device=device).t()
+    torch.testing.assert_close(C.flip_free_step(xt, p, tets_s),
+                               C.flip_free_step(x, p.contiguous(), tets), rtol=0, atol=0)
+
+
+def test_bad_arguments_raise():
+    x, tets, ri = make_case("grid", torch.float64, "cpu")
+    bad = tets.clone()
+    bad[3, 1] = x.shape[0]
+    with pytest.raises(RuntimeError, match="outside"):
+        C.sd_density(x, bad, ri)
+    with pytest.raises(RuntimeError, match="outside"):
+        C.sd_density_backward(torch.ones(len(tets), dtype=x.dtype), x, bad, ri)
+    with pytest.raises(RuntimeError, match="outside"):
+        C.flip_free_step(x, x, -bad)
+    with pytest.raises(RuntimeError, match="dtype"):
+        C.sd_density(x, tets, ri.float())
+    with pytest.raises(RuntimeError, match=r"\(K, 3, 3\)"):
+        C.sd_density(x, tets, ri[:-1])
+    with pytest.raises(RuntimeError, match="int64"):
+        C.sd_density(x, tets.int(), ri)
+
+
+# ---- the Python custom ops with the extension active -------------------------------------
+@pytest.mark.parametrize("device", DEVICES)
+def test_opcheck_custom_ops_with_extension(device):
+    assert _ext.backend(device) in ("cpp", "cuda")
+    rest, tets = kuhn_grid(n=(2, 2, 1))
+    ri = rest_inverse(rest, tets).to(device)
+    x = deformed(rest).to(device).requires_grad_(True)
+    tets = tets.to(device)
+    gd = torch.rand(tets.shape[0], dtype=torch.float64, device=device)
+    p = torch.randn(x.shape, dtype=torch.float64, device=device)
+    w = torch.rand(tets.shape[0], dtype=torch.float64, device=device)
+    torch.library.opcheck(torch.ops.torch_flatten.sd_density.default, (x, tets, ri))
+    torch.library.opcheck(torch.ops.torch_flatten.sd_density_backward.default,
+                          (gd, x.detach(), tets, ri))
+    torch.library.opcheck(torch.ops.torch_flatten.flip_free_step.default,
+                          (x.detach(), p, tets))
+    torch.library.opcheck(torch.ops.torch_flatten.sd_energy_fused.default,
+                          (x, tets, ri, w.requires_grad_(True)))
+    torch.library.opcheck(torch.ops.torch_flatten.sd_energy_and_grad.default,
+                          (x.detach(), tets, ri, w.detach()))
+
+
+def test_autograd_through_ops_uses_kernel_and_matches_finite_differences():
+    rest, tets = kuhn_grid(n=(2, 2, 2))
+    ri = rest_inverse(rest, tets)
+    x = deformed(rest, amount=0.05).requires_grad_(True)
+    w = torch.rand(tets.shape[0], dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda v: ops.sd_density(v, tets, ri), (x,))
+    assert torch.autograd.gradcheck(lambda v, ww: ops.sd_energy_fused(v, tets, ri, ww), (x, w))
+    e, g = ops.sd_energy_and_grad(x.detach(), tets, ri, w.detach())
+    (gx,) = torch.autograd.grad((w * ops.sd_density(x, tets, ri)).sum(), x)
+    torch.testing.assert_close(g, gx, rtol=1e-12, atol=1e-12)
+
+
+# ---- determinism -------------------------------------------------------------------------
+def test_cpu_kernels_are_bitwise_deterministic_across_runs_and_thread_counts():
+    rest, cur, tets = random_shared(n_verts=2000, k=60000, seed=7)
+    ri = rest_inverse(rest, tets)
+    gd = torch.rand(tets.shape[0], dtype=torch.float64)
+    p = torch.randn(cur.shape, dtype=torch.float64)
+    threads = torch.get_num_threads()
+
+    def run():
+        return (C.sd_density(cur, tets, ri), C.sd_density_backward(gd, cur, tets, ri),
+                C.flip_free_step(cur, p, tets), *C.sd_energy_and_grad(cur, tets, ri, gd),
+                C.sd_energy(cur, tets, ri, gd))
+
+    first = run()
+    try:
+        outs = [run() for _ in range(2)]
+        torch.set_num_threads(1)
+        outs.append(run())
+    finally:
+        torch.set_num_threads(threads)
+    for other in outs:
+        for a, b in zip(first, other):
+            assert torch.equal(a, b)
+    # The gather sums every vertex in tet order: the same as a serial index_add_.
+    e, g = first[3], first[4]
+    assert torch.equal(first[1], g) and e.item() == first[5].item()
