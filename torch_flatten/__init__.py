@@ -9,3 +9,8 @@ from .mesh import MeshError, TetMesh
 
 __all__ = ["ops", "backend", "TetMesh", "MeshError"]
 __version__ = "0.1.0"
+from .flatten import FlattenResult, RelaxResult, flatten_batch, flatten_mesh, relax
+from .optim import FlipFreeGD
+
+__all__ += ["FlattenResult", "RelaxResult", "flatten_batch", "flatten_mesh", "relax",
+            "FlipFreeGD"]

@@ -51,7 +51,7 @@ def boundary_faces(tets: np.ndarray) -> np.ndarray:
     (F, 3) int array.
     """
     # Faces opposite vertex 0..3, wound outward for a positively oriented tet.
-    local = np.array([[1, 3, 2], [0, 2, 3], [0, 3, 1], [0, 1, 2]])
+    local = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
     faces = tets[:, local].reshape(-1, 3)
     key = np.sort(faces, axis=1)
     _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)

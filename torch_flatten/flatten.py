@@ -1,0 +1,311 @@
+"""flatten_mesh / flatten_batch / relax: from a tet mesh to its flip-free flattened map."""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from . import _ext
+from .align import template_frame
+from .energy import FlattenEnergy, per_mesh_sum
+from .mesh import MeshError, TetMesh
+from .metrics import count_flipped, map_metrics
+from .optim import FlipFreeGD, make_direction
+from .sides import label_sides
+from .template import half_height_from_mesh, template_targets
+
+__all__ = ["FlattenResult", "flatten_mesh", "flatten_batch", "relax", "RelaxResult"]
+
+log = logging.getLogger("torch_flatten")
+
+DEFAULT_MAX_ITER = {"gd": 10000}
+
+
+@dataclass
+class FlattenResult:
+    """One flattened mesh.
+
+    Attributes
+    ----------
+    verts : (N, 3) template coordinates (mm); fetal side at z = +h, maternal at z = -h.
+    tets : (K, 4) int64 tets as oriented and used.
+    rest_verts : (N, 3) input positions of the same vertices (mm).
+    vertex_map : (N_input,) index of each input vertex in ``verts`` (-1: unused, dropped).
+    labels : (N,) 0 interior, 1 fetal, 2 maternal, 3 rim.
+    h : half height (mm).
+    iterations, converged, stop_reason, grad_norm : solver outcome.
+    history : per iteration ``energy``, ``grad_norm``, ``step``, ``max_step`` (the
+        flip-free bound).
+    metrics : DESIGN.md metrics dict.
+    per_tet_distortion, log2_detJ : (K,); log2_edge_ratio : (K, 6).
+    center, rotation : the rigid alignment used as the start, ``(rest - center) @ rotation.T``.
+    """
+
+    verts: np.ndarray
+    tets: np.ndarray
+    rest_verts: np.ndarray
+    vertex_map: np.ndarray
+    labels: np.ndarray
+    h: float
+    iterations: int
+    converged: bool
+    stop_reason: str
+    grad_norm: float
+    history: list
+    metrics: dict
+    per_tet_distortion: np.ndarray
+    log2_detJ: np.ndarray
+    log2_edge_ratio: np.ndarray
+    center: np.ndarray
+    rotation: np.ndarray
+    extra: dict = field(default_factory=dict)
+
+
+def _unpack(item):
+    if isinstance(item, dict):
+        return item
+    if isinstance(item, TetMesh):
+        return {"verts": item.verts, "tets": item.tets}
+    verts, tets = item[:2]
+    return {"verts": verts, "tets": tets}
+
+
+def _prepare(item, *, labels, h, lam, voxel_size, dtype, rim_voxels):
+    t0 = time.perf_counter()
+    mesh = TetMesh(item["verts"], item["tets"], dtype=dtype)
+    if labels is not None:
+        labels = np.asarray(labels.cpu() if isinstance(labels, torch.Tensor) else labels)
+        if labels.shape != (len(mesh.vertex_map),):
+            raise MeshError(f"labels must have one entry per input vertex "
+                            f"({len(mesh.vertex_map)}), got shape {labels.shape}")
+        labels = labels[mesh.vertex_map >= 0].astype(np.int64)
+        label_info = {"given": True}
+    else:
+        labels, label_info = label_sides(mesh, rim_width=rim_voxels * voxel_size)
+    t_labels = time.perf_counter() - t0
+    if h is None:
+        h = half_height_from_mesh(mesh.verts, mesh.tets, mesh.boundary_faces)
+    h = float(h)
+    if not (np.isfinite(h) and h > 0):
+        raise MeshError(f"half height h must be positive and finite, got {h}")
+    center, rot = template_frame(mesh, labels)
+    rest = (mesh.verts - center) @ rot.T / voxel_size
+    target, weight = template_targets(labels, mesh.normalized_boundary_areas(), h / voxel_size)
+    return {"mesh": mesh, "labels": labels, "h": h, "center": center, "rotation": rot,
+            "voxel_size": float(voxel_size), "label_info": label_info,
+            "t_labels": t_labels, "rest": rest, "tets": mesh.tets,
+            "tet_weight": lam * mesh.normalized_volumes(), "target": target,
+            "vert_weight": weight}
+
+
+def _run(energy, x0, *, method, tol, rtol, max_iter, target_energy=None, fixed=None,
+         callback=None, progress=False):
+    x = x0.clone().requires_grad_(True)
+    direction = make_direction(method)
+    needs_lap = hasattr(direction, "apply_inverse")
+    opt = FlipFreeGD([x], energy.tets, direction, vert_mesh=energy.vert_mesh,
+                     tet_mesh=energy.tet_mesh, n_meshes=energy.n_meshes,
+                     laplacian=energy.laplacian() if needs_lap else None,
+                     vert_weight=energy.vert_weight if needs_lap else None,
+                     tol=tol, rtol=rtol, target_energy=target_energy, fixed=fixed)
+
+    def closure():
+        e = energy(x)
+        if torch.is_grad_enabled():
+            e.sum().backward()
+        return e
+
+    it = 0
+    for it in range(max_iter):
+        opt.step(closure)
+        if callback is not None:
+            callback(it, x.detach(), opt)
+        if progress and (it % 25 == 0):
+            log.info("iteration %d: energy %s, |grad| %s", it,
+                     opt.history[-1]["energy"].tolist(), opt.history[-1]["grad_norm"].tolist())
+        if not bool(opt.active.any()):
+            break
+    # Final gradient norm at the returned point.
+    with torch.enable_grad():
+        x.grad = None
+        energy(x).sum().backward()
+        g = x.grad.detach()
+        if fixed is not None:
+            g[torch.as_tensor(fixed, device=g.device)] = 0
+        gnorm = torch.sqrt(per_mesh_sum(g.double() ** 2, energy.vert_mesh, energy.n_meshes))
+        final = energy(x.detach()).detach()
+    for b in range(energy.n_meshes):
+        if not opt.stop_reason[b]:
+            if tol > 0 and gnorm[b] < tol:
+                opt.stop_reason[b] = "grad_norm"
+                opt.converged[b] = True
+            else:
+                opt.stop_reason[b] = "max_iter"
+    return x.detach(), opt, gnorm.cpu(), final.cpu()
+
+
+def _split_history(history, b):
+    return [{"energy": float(r["energy"][b]), "grad_norm": float(r["grad_norm"][b]),
+             "step": float(r["step"][b]), "max_step": float(r["max_step"][b])}
+            for r in history]
+
+
+def flatten_batch(meshes, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
+                  method="preconditioned", tol=1e-4, rtol=0.0, max_iter=None, device=None,
+                  dtype=torch.float64, rim_voxels=5.0, callback=None, progress=False):
+    """Flatten several meshes in one solver run (concatenated, per-mesh convergence).
+
+    Parameters
+    ----------
+    meshes : list of ``(verts, tets)`` pairs, :class:`TetMesh` or dicts with ``verts``,
+        ``tets`` and optionally ``labels``, ``h``, ``voxel_size``, ``lam`` overriding the
+        shared keyword arguments for that mesh.
+    Other parameters : as :func:`flatten_mesh`, shared by all meshes.
+
+    Returns
+    -------
+    list of :class:`FlattenResult`, in input order.
+    """
+    if len(meshes) == 0:
+        return []
+    t0 = time.perf_counter()
+    device = torch.device(device) if device is not None else torch.device("cpu")
+    method_name = method if isinstance(method, str) else getattr(method, "name", "custom")
+    if max_iter is None:
+        max_iter = DEFAULT_MAX_ITER.get(method_name, 500)
+    parts = []
+    for item in meshes:
+        item = _unpack(item)
+        parts.append(_prepare(item, labels=item.get("labels", labels), h=item.get("h", h),
+                              lam=item.get("lam", lam), voxel_size=item.get("voxel_size", voxel_size),
+                              dtype=dtype, rim_voxels=rim_voxels))
+    energy = FlattenEnergy.concatenate(parts, device=device, dtype=dtype)
+    t_prep = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    x, opt, gnorm, final = _run(energy, energy.rest, method=method, tol=tol, rtol=rtol,
+                                max_iter=max_iter, callback=callback, progress=progress)
+    t_solve = time.perf_counter() - t1
+    x = x.cpu().double().numpy()
+    vm = energy.vert_mesh.cpu().numpy()
+    results = []
+    for b, part in enumerate(parts):
+        mesh, vs = part["mesh"], part["voxel_size"]
+        flat = x[vm == b] * vs
+        metrics, per_tet = map_metrics(mesh.verts, flat, mesh.tets, part["labels"],
+                                       part["h"], vs)
+        if metrics["flipped_tets"] != 0:      # the line search makes this impossible
+            raise RuntimeError(f"solver returned {metrics['flipped_tets']} inverted tets")
+        metrics.update(iterations=int(opt.iterations[b]), converged=bool(opt.converged[b]),
+                       stop_reason=opt.stop_reason[b], grad_norm=float(gnorm[b]),
+                       energy=float(final[b]), method=method_name, lam=float(lam),
+                       backend=_ext.backend(device),
+                       seconds={"labels": part["t_labels"], "prepare": t_prep,
+                                "solve": t_solve, "total": time.perf_counter() - t0})
+        results.append(FlattenResult(
+            verts=flat, tets=mesh.tets.copy(), rest_verts=mesh.verts.copy(),
+            vertex_map=mesh.vertex_map.copy(), labels=part["labels"], h=part["h"],
+            iterations=int(opt.iterations[b]), converged=bool(opt.converged[b]),
+            stop_reason=opt.stop_reason[b], grad_norm=float(gnorm[b]),
+            history=_split_history(opt.history, b), metrics=metrics,
+            per_tet_distortion=per_tet["distortion"], log2_detJ=per_tet["log2_detJ"],
+            log2_edge_ratio=per_tet["log2_edge_ratio"], center=part["center"],
+            rotation=part["rotation"], extra={"label_info": part["label_info"]}))
+    return results
+
+
+def flatten_mesh(verts, tets, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
+                 method="preconditioned", tol=1e-4, rtol=0.0, max_iter=None, device=None,
+                 dtype=torch.float64, rim_voxels=5.0, callback=None, progress=False):
+    """Flatten one placenta tet mesh onto the two-plane template.
+
+    Parameters
+    ----------
+    verts : (N, 3) numpy array or tensor, positions in mm.
+    tets : (K, 4) int array or tensor.
+    labels : (N,) vertex labels (0 interior, 1 fetal, 2 maternal, 3 rim), used as given;
+        default: spectral clustering of the boundary (Sec. 2.2).
+    h : template half height in mm, used as given; default: from the mesh depth.
+    lam : weight of the distortion term.
+    voxel_size : smallest voxel size (mm): the solver works in voxel units (as the
+        paper's parameters assume) and template distances are reported in voxels.
+    method : ``"preconditioned"`` (rest-Laplacian metric, default), ``"lbfgs"`` (L-BFGS in
+        that metric) or ``"gd"`` (the paper's plain normalised gradient).
+    tol : stop at gradient norm below ``tol`` (the paper's 1e-4); ``tol=0`` with
+        ``max_iter=n`` runs ``n`` iterations.
+    rtol : also stop when an iteration lowers the energy by less than ``rtol`` (relative).
+    max_iter : iteration cap (default 500, 10000 for ``"gd"``).
+    device, dtype : where and in which precision to solve (float64 default).
+    rim_voxels : rim half width in voxels for the labelling.
+    callback : ``callback(iteration, x, optimizer)`` after every iteration.
+
+    Returns
+    -------
+    FlattenResult
+    """
+    return flatten_batch([{"verts": verts, "tets": tets}], labels=labels, h=h, lam=lam,
+                         voxel_size=voxel_size, method=method, tol=tol, rtol=rtol,
+                         max_iter=max_iter, device=device, dtype=dtype, rim_voxels=rim_voxels,
+                         callback=callback, progress=progress)[0]
+
+
+@dataclass
+class RelaxResult:
+    """Outcome of :func:`relax`: ``verts`` (N, 3), ``energy`` (normalised, minimum 6),
+    ``iterations``, ``converged``, ``stop_reason``, ``grad_norm``, ``history``, ``seconds``."""
+
+    verts: np.ndarray
+    energy: float
+    iterations: int
+    converged: bool
+    stop_reason: str
+    grad_norm: float
+    history: list
+    seconds: float
+
+
+def relax(init_verts, tets, rest_verts, *, fixed=None, tol=1e-8, max_iter=1000,
+          target_energy=None, method="lbfgs", device=None, dtype=torch.float64, callback=None):
+    """Minimise the volume-weighted symmetric Dirichlet energy alone from an injective map.
+
+    Parameters
+    ----------
+    init_verts : (N, 3) injective start (every tet positively oriented relative to rest).
+    tets : (K, 4) int.
+    rest_verts : (N, 3) rest shape.
+    fixed : indices of vertices that stay put.
+    tol : stop at gradient norm below ``tol``.
+    target_energy : stop once the energy (normalised so its minimum is 6) is at or below.
+    method : direction (``"lbfgs"`` default, ``"preconditioned"``, ``"gd"``).
+
+    Returns
+    -------
+    RelaxResult
+    """
+    t0 = time.perf_counter()
+    device = torch.device(device) if device is not None else torch.device("cpu")
+    rest = TetMesh(rest_verts, tets, allow_disconnected=True)
+    if rest.n_unused or rest.n_flipped_input:
+        raise MeshError("relax needs a rest mesh with positively oriented tets and no unused "
+                        "vertices")
+    init = np.asarray(init_verts.detach().cpu() if isinstance(init_verts, torch.Tensor) else init_verts,
+                      dtype=np.float64)
+    if init.shape != rest.verts.shape:
+        raise MeshError(f"init_verts must have shape {rest.verts.shape}, got {init.shape}")
+    n_bad = count_flipped(init, rest.tets)
+    if n_bad:
+        raise MeshError(f"the start map is not injective: {n_bad} inverted tets")
+    part = {"rest": rest.verts, "tets": rest.tets, "tet_weight": rest.normalized_volumes(),
+            "target": np.zeros(rest.n_verts), "vert_weight": np.zeros(rest.n_verts)}
+    energy = FlattenEnergy.concatenate([part], device=device, dtype=dtype)
+    x0 = torch.as_tensor(init, dtype=dtype, device=device)
+    x, opt, gnorm, final = _run(energy, x0, method=method, tol=tol, rtol=0.0,
+                                max_iter=max_iter, target_energy=target_energy, fixed=fixed,
+                                callback=callback)
+    return RelaxResult(verts=x.cpu().double().numpy(), energy=float(final[0]),
+                       iterations=int(opt.iterations[0]), converged=bool(opt.converged[0]),
+                       stop_reason=opt.stop_reason[0], grad_norm=float(gnorm[0]),
+                       history=_split_history(opt.history, 0),
+                       seconds=time.perf_counter() - t0)

@@ -1,0 +1,348 @@
+"""FlipFreeGD: gradient descent whose every step is bounded by the flip-free cubic bound.
+
+Each iteration: gradient -> descent direction ``p`` (plain, Laplacian-preconditioned or
+L-BFGS in the Laplacian metric) -> per-tet bound ``t_k`` (the smallest positive root of
+``det(X_k B + t P_k B)``, :func:`torch_flatten.ops.flip_free_step`) -> per-mesh step
+``t = min(t0, fraction * min_k t_k)`` -> Armijo backtracking.  The energy is ``inf`` on
+inverted tets, so a step that flips a tet is never accepted.
+
+Meshes of a batch (see :class:`~torch_flatten.energy.FlattenEnergy`) have their own step,
+line search, direction memory and convergence.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+import torch
+
+from . import ops
+from .energy import per_mesh_sum
+
+__all__ = ["FlipFreeGD", "GradientDirection", "LaplacianDirection", "LBFGSDirection",
+           "make_direction", "DIRECTIONS"]
+
+
+# ---- directions --------------------------------------------------------------------------
+class GradientDirection:
+    """The paper's direction: the negative gradient, scaled to unit norm per mesh.
+
+    The first trial step is ``fraction`` of the flip-free bound, halved until the energy
+    decreases (as in the authors' code).
+    """
+
+    name = "gd"
+    unit_step = False
+
+    def setup(self, ctx):
+        self.ctx = ctx
+
+    def __call__(self, x, g):
+        n = torch.sqrt(per_mesh_sum(g * g, self.ctx["vert_mesh"], self.ctx["n_meshes"]))
+        return -g / torch.clamp(n, min=1e-300)[self.ctx["vert_mesh"], None]
+
+    def update(self, s, y, accepted):
+        pass
+
+    def reset(self, meshes):
+        pass
+
+
+class LaplacianDirection:
+    """Gradient preconditioned by the rest-pose Dirichlet Laplacian (a Sobolev gradient).
+
+    ``P = c L + 2 diag(A)`` on z (the template term's Hessian) and ``c L`` on x, y, with
+    ``L = sum_k lambda V_k G_k G_k^T``; ``c = 8`` is the symmetric Dirichlet Hessian at the
+    identity for stretches, so the natural first trial step is 1.  Factorised once (sparse
+    LU); fixed vertices get identity rows.
+
+    Parameters
+    ----------
+    scale : the factor ``c``.
+    """
+
+    name = "preconditioned"
+    unit_step = True
+
+    def __init__(self, scale: float = 8.0):
+        self.scale = scale
+
+    def setup(self, ctx):
+        self.ctx = ctx
+        lap = ctx["laplacian"] * self.scale
+        n = lap.shape[0]
+        d = lap.diagonal()
+        eps = 1e-9 * float(d.mean())          # x/y translations are free: keep P regular
+        fixed = ctx.get("fixed")
+        mats = []
+        for extra in (np.zeros(n), 2.0 * ctx["vert_weight"]):
+            m = (lap + sp.diags(extra + eps)).tolil() if fixed is not None else lap + sp.diags(extra + eps)
+            if fixed is not None:
+                m = _identity_rows(m.tocsr(), fixed)
+            mats.append(spla.splu(sp.csc_matrix(m)))
+        self.solve_xy, self.solve_z = mats
+
+    def apply_inverse(self, g):
+        """``P^{-1} g`` for (N, 3) ``g`` (solved on the CPU, returned on g's device)."""
+        a = g.detach().cpu().double().numpy()
+        out = np.empty_like(a)
+        out[:, :2] = self.solve_xy.solve(np.ascontiguousarray(a[:, :2]))
+        out[:, 2] = self.solve_z.solve(np.ascontiguousarray(a[:, 2]))
+        return torch.from_numpy(out).to(device=g.device, dtype=g.dtype)
+
+    def __call__(self, x, g):
+        return -self.apply_inverse(g)
+
+    def update(self, s, y, accepted):
+        pass
+
+    def reset(self, meshes):
+        pass
+
+
+class LBFGSDirection(LaplacianDirection):
+    """L-BFGS with the Laplacian metric ``P^{-1}`` as initial inverse Hessian.
+
+    The fixed Laplacian does not see rotations; the curvature pairs ``(s, y)`` learn them.
+    Inner products are taken per mesh, so the meshes of a batch stay independent.
+
+    Parameters
+    ----------
+    memory : number of curvature pairs kept.
+    scale : as in :class:`LaplacianDirection`.
+    """
+
+    name = "lbfgs"
+
+    def __init__(self, memory: int = 8, scale: float = 8.0):
+        super().__init__(scale)
+        self.memory = memory
+
+    def setup(self, ctx):
+        super().setup(ctx)
+        self.pairs = []                       # list of (s, y, rho (B,))
+
+    def _dot(self, a, b):
+        return per_mesh_sum(a * b, self.ctx["vert_mesh"], self.ctx["n_meshes"])
+
+    def __call__(self, x, g):
+        vm = self.ctx["vert_mesh"]
+        q = g.clone()
+        alphas = []
+        for s, y, rho in reversed(self.pairs):
+            a = rho * self._dot(s, q)
+            alphas.append(a)
+            q -= a[vm, None] * y
+        r = self.apply_inverse(q)
+        for (s, y, rho), a in zip(self.pairs, reversed(alphas)):
+            b = rho * self._dot(y, r)
+            r += (a - b)[vm, None] * s
+        return -r
+
+    def update(self, s, y, accepted):
+        sy = self._dot(s, y)
+        ok = accepted & (sy > 1e-12 * torch.sqrt(self._dot(s, s) * self._dot(y, y)))
+        if not bool(ok.any()):
+            return
+        rho = torch.where(ok, 1.0 / torch.where(ok, sy, torch.ones_like(sy)), torch.zeros_like(sy))
+        keep = ok[self.ctx["vert_mesh"], None]
+        self.pairs.append((torch.where(keep, s, 0.0), torch.where(keep, y, 0.0), rho))
+        if len(self.pairs) > self.memory:
+            self.pairs.pop(0)
+
+    def reset(self, meshes):
+        """Forget the curvature pairs of ``meshes`` (B,) bool."""
+        keep = ~meshes
+        kv = keep[self.ctx["vert_mesh"], None]
+        self.pairs = [(torch.where(kv, s, 0.0), torch.where(kv, y, 0.0), rho * keep)
+                      for s, y, rho in self.pairs]
+
+
+DIRECTIONS = {"gd": GradientDirection, "preconditioned": LaplacianDirection,
+              "lbfgs": LBFGSDirection}
+
+
+def make_direction(method):
+    """A direction object from a name in :data:`DIRECTIONS` (or pass one through)."""
+    if not isinstance(method, str):
+        return method
+    try:
+        return DIRECTIONS[method]()
+    except KeyError:
+        raise ValueError(f"unknown method {method!r}; choose one of {sorted(DIRECTIONS)}") from None
+
+
+def _identity_rows(m: sp.csr_matrix, fixed: np.ndarray) -> sp.csr_matrix:
+    """Replace rows and columns of ``fixed`` vertices by the identity."""
+    keep = np.ones(m.shape[0])
+    keep[fixed] = 0.0
+    d = sp.diags(keep)
+    return (d @ m @ d + sp.diags(1.0 - keep)).tocsr()
+
+
+# ---- the optimizer -----------------------------------------------------------------------
+class FlipFreeGD(torch.optim.Optimizer):
+    """Flip-free gradient descent over one (N, 3) tensor of vertex positions.
+
+    Parameters
+    ----------
+    params : iterable holding exactly one (N, 3) tensor (``requires_grad=True``).
+    tets : (K, 4) int64, positively oriented at the start.
+    direction : a name (``"gd"``, ``"preconditioned"``, ``"lbfgs"``) or a direction object.
+    vert_mesh, tet_mesh : (N,), (K,) mesh index per vertex / tet (default: one mesh).
+    n_meshes : number of meshes in the batch.
+    laplacian, vert_weight : rest Laplacian (scipy, N x N) and template weights (N,),
+        needed by the preconditioned directions.
+    fraction : share of the flip-free bound used as the largest trial step (0.9).
+    armijo : sufficient-decrease constant.
+    backtrack : step shrink factor per failed trial.
+    max_backtracks : trials per iteration before a mesh counts as stalled.
+    tol : stop a mesh when its gradient norm falls below ``tol`` (0: never).
+    rtol : stop when the relative energy decrease of an iteration is below ``rtol``.
+    target_energy : stop when the energy is at or below it (scalar or (B,)).
+    fixed : (F,) indices of vertices that do not move.
+
+    ``step(closure)``: ``closure()`` returns the (B,) energies (or a scalar for B = 1) of the
+    current positions and, when ``torch.is_grad_enabled()``, calls ``backward`` on their
+    sum.  Returns the (B,) energies after the step.  ``self.active``, ``self.converged``,
+    ``self.stalled`` and ``self.stop_reason`` track each mesh; ``self.history`` holds one
+    record per iteration.
+    """
+
+    def __init__(self, params, tets, direction="preconditioned", *, vert_mesh=None,
+                 tet_mesh=None, n_meshes=1, laplacian=None, vert_weight=None, fraction=0.9,
+                 armijo=1e-4, backtrack=0.5, max_backtracks=60, tol=0.0, rtol=0.0,
+                 target_energy=None, fixed=None):
+        super().__init__(params, dict(fraction=fraction))
+        ps = [p for g in self.param_groups for p in g["params"]]
+        if len(ps) != 1 or ps[0].dim() != 2 or ps[0].shape[1] != 3:
+            raise ValueError("FlipFreeGD optimises exactly one (N, 3) tensor of positions")
+        self.x = ps[0]
+        dev = self.x.device
+        self.tets = tets.to(dev)
+        n = self.x.shape[0]
+        self.vert_mesh = (torch.zeros(n, dtype=torch.int64, device=dev) if vert_mesh is None
+                          else vert_mesh.to(dev))
+        self.tet_mesh = (torch.zeros(len(tets), dtype=torch.int64, device=dev) if tet_mesh is None
+                         else tet_mesh.to(dev))
+        self.n_meshes = int(n_meshes)
+        self.fraction, self.armijo, self.backtrack = fraction, armijo, backtrack
+        self.max_backtracks, self.tol, self.rtol = max_backtracks, tol, rtol
+        self.target_energy = target_energy
+        self.fixed = None if fixed is None else torch.as_tensor(fixed, dtype=torch.int64, device=dev)
+        self.direction = make_direction(direction)
+        ctx = {"vert_mesh": self.vert_mesh, "n_meshes": self.n_meshes,
+               "fixed": None if fixed is None else np.asarray(fixed)}
+        if getattr(self.direction, "unit_step", False) or hasattr(self.direction, "apply_inverse"):
+            if laplacian is None:
+                raise ValueError(f"direction {self.direction.name!r} needs the rest laplacian")
+            ctx["laplacian"] = laplacian
+            ctx["vert_weight"] = (np.zeros(n) if vert_weight is None
+                                  else np.asarray(torch.as_tensor(vert_weight).cpu().double()))
+        self.direction.setup(ctx)
+        b = self.n_meshes
+        self.converged = torch.zeros(b, dtype=torch.bool, device=dev)
+        self.stalled = torch.zeros(b, dtype=torch.bool, device=dev)
+        self.iterations = torch.zeros(b, dtype=torch.int64, device=dev)
+        self.stop_reason = [""] * b
+        self.history = []
+        self.grad_norm = torch.full((b,), math.inf, dtype=torch.float64, device=dev)
+        self._prev = None                     # (x, g) of the last accepted step
+
+    @property
+    def active(self) -> torch.Tensor:
+        return ~(self.converged | self.stalled)
+
+    def _evaluate(self, closure, grad: bool):
+        with torch.set_grad_enabled(grad):
+            if grad and self.x.grad is not None:
+                self.x.grad = None
+            e = closure()
+        e = e.detach().reshape(-1).to(torch.float64)
+        if e.numel() != self.n_meshes:
+            raise ValueError(f"closure returned {e.numel()} energies for {self.n_meshes} meshes")
+        return e
+
+    def _stop(self, mask, reason):
+        for i in torch.nonzero(mask & self.active).flatten().tolist():
+            self.stop_reason[i] = reason
+        return mask
+
+    @torch.no_grad()
+    def step(self, closure):
+        x, vm, b = self.x, self.vert_mesh, self.n_meshes
+        energy = self._evaluate(closure, grad=True)
+        if x.grad is None:
+            raise RuntimeError("closure did not call backward() on the energy")
+        g = x.grad.detach().clone()
+        if self.fixed is not None:
+            g[self.fixed] = 0
+        gnorm = torch.sqrt(per_mesh_sum(g.double() ** 2, vm, b))
+        self.grad_norm = gnorm
+        if self._prev is not None:
+            x_prev, g_prev, acc = self._prev
+            self.direction.update(x.detach() - x_prev, g - g_prev, acc)
+        # Stopping rules at the current point.
+        if self.tol > 0:
+            self.converged |= self._stop(gnorm < self.tol, "grad_norm")
+        if self.target_energy is not None:
+            tgt = torch.as_tensor(self.target_energy, dtype=torch.float64, device=x.device)
+            self.converged |= self._stop(energy <= tgt, "target_energy")
+        active = self.active
+        record = {"energy": energy.cpu(), "grad_norm": gnorm.cpu(),
+                  "step": torch.zeros(b, dtype=torch.float64), "max_step": torch.zeros(b, dtype=torch.float64),
+                  "trials": 0}
+        if not bool(active.any()):
+            self.history.append(record)
+            return energy
+        p = self.direction(x, g)
+        if self.fixed is not None:
+            p[self.fixed] = 0
+        slope = per_mesh_sum((g * p).double(), vm, b)
+        bad = active & ~(slope < 0)
+        if bool(bad.any()):                   # not a descent direction: fall back to -g
+            self.direction.reset(bad)
+            p = torch.where(bad[vm, None], -g, p)
+            slope = torch.where(bad, -gnorm ** 2, slope)
+        p = torch.where(active[vm, None], p, torch.zeros_like(p))
+        bound_k = ops.flip_free_step(x.detach(), p, self.tets)
+        bound = torch.full((b,), math.inf, dtype=torch.float64, device=x.device)
+        bound = bound.scatter_reduce(0, self.tet_mesh, bound_k, reduce="amin")
+        first = torch.ones(b, dtype=torch.float64, device=x.device)
+        if not getattr(self.direction, "unit_step", False):
+            first = torch.full_like(first, math.inf)
+        t = torch.minimum(first, self.fraction * bound)
+        t = torch.where(torch.isfinite(t), t, torch.ones_like(t))
+        x0 = x.detach().clone()
+        done = ~active
+        accepted = torch.zeros(b, dtype=torch.bool, device=x.device)
+        new_energy = energy.clone()
+        trials = 0
+        for trials in range(1, self.max_backtracks + 1):
+            tt = torch.where(accepted | ~done, t, torch.zeros_like(t))
+            x.copy_(x0 + tt.to(x.dtype)[vm, None] * p)
+            e = self._evaluate(closure, grad=False)
+            ok = ~done & torch.isfinite(e) & (e <= energy + self.armijo * t * slope)
+            accepted |= ok
+            done |= ok
+            new_energy = torch.where(ok, e, new_energy)
+            if bool(done.all()):
+                break
+            t = torch.where(done, t, t * self.backtrack)
+        failed = active & ~accepted
+        t = torch.where(accepted, t, torch.zeros_like(t))
+        x.copy_(x0 + t.to(x.dtype)[vm, None] * p)
+        if bool(failed.any()):
+            self.direction.reset(failed)
+            if self.tol > 0 or self.rtol > 0 or self.target_energy is not None:
+                self.stalled |= self._stop(failed, "stalled")
+        if self.rtol > 0:
+            rel = (energy - new_energy) / torch.clamp(energy.abs(), min=1e-300)
+            self.converged |= self._stop(accepted & (rel < self.rtol), "rtol")
+        self.iterations += active.to(torch.int64)
+        self._prev = (x0, g, accepted)
+        record.update(step=t.cpu(), max_step=bound.cpu(), trials=trials)
+        self.history.append(record)
+        return new_energy

@@ -1,0 +1,133 @@
+"""Fetal / maternal / rim labelling of the boundary by spectral clustering (Sec. 2.2).
+
+Affinity ``w_ij = exp(gamma * n_i . n_j)`` between boundary vertices at most ``ring``
+edges apart, the normalised Laplacian ``L = I - D^-1/2 W D^-1/2``, and the sign of its
+second eigenvector.  The cluster with more convex-hull vertices is maternal (the uterine
+side is the convex one).  The rim starts as the vertices with a neighbour in the other
+cluster and is dilated to a geodesic width along the boundary; it is widened until
+neither side falls apart into pieces.
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.csgraph as csgraph
+import scipy.sparse.linalg as spla
+from scipy.spatial import ConvexHull
+
+from .mesh import TetMesh
+from .template import FETAL, INTERIOR, MATERNAL, RIM
+
+__all__ = ["boundary_adjacency", "spectral_bipartition", "label_sides"]
+
+
+def boundary_adjacency(faces: np.ndarray, n: int, weighted_verts=None) -> sp.csr_matrix:
+    """(n, n) symmetric adjacency of the boundary edge graph (edge length as value if
+    ``weighted_verts`` (n, 3) is given, else 1)."""
+    i = faces[:, [0, 1, 2]].ravel()
+    j = faces[:, [1, 2, 0]].ravel()
+    if weighted_verts is None:
+        w = np.ones(len(i))
+    else:
+        w = np.linalg.norm(weighted_verts[i] - weighted_verts[j], axis=1)
+    a = sp.coo_matrix((w, (i, j)), shape=(n, n)).tocsr()
+    a = a.maximum(a.T)
+    return a
+
+
+def spectral_bipartition(normals: np.ndarray, adjacency: sp.csr_matrix, gamma: float = 20.0,
+                         ring: int = 3) -> np.ndarray:
+    """Split vertices in two by the 2nd eigenvector of the normalised Laplacian.
+
+    Parameters
+    ----------
+    normals : (M, 3) unit normals.
+    adjacency : (M, M) boundary edge graph.
+    gamma : affinity sharpness.
+    ring : neighbourhood size in edges.
+
+    Returns
+    -------
+    (M,) bool, one cluster ``True``.
+    """
+    m = len(normals)
+    step = (adjacency != 0).astype(np.float64) + sp.identity(m, format="csr")
+    reach = step.copy()
+    for _ in range(ring - 1):
+        reach = (reach @ step).astype(bool).astype(np.float64)
+    reach = sp.triu(reach, k=1).tocoo()
+    # exp(gamma (n.n - 1)): the constant factor exp(-gamma) cancels in the normalisation.
+    w = np.exp(gamma * (np.einsum("ij,ij->i", normals[reach.row], normals[reach.col]) - 1.0))
+    wmat = sp.coo_matrix((w, (reach.row, reach.col)), shape=(m, m)).tocsr()
+    wmat = wmat + wmat.T
+    d = np.asarray(wmat.sum(axis=1)).ravel()
+    dinv = 1.0 / np.sqrt(np.maximum(d, 1e-300))
+    s = sp.diags(dinv) @ wmat @ sp.diags(dinv)
+    # The two largest eigenvalues of S are the two smallest of L = I - S.
+    v0 = np.cos(np.arange(m) * 0.7) + 1.5         # deterministic start vector
+    vals, vecs = spla.eigsh(s, k=2, which="LA", v0=v0, tol=1e-10, maxiter=20 * m)
+    second = vecs[:, np.argsort(vals)[0]] * dinv
+    return second > 0
+
+
+def label_sides(mesh: TetMesh, rim_width: float, gamma: float = 20.0, ring: int = 3,
+                max_widen: int = 6):
+    """Vertex labels 0 interior, 1 fetal, 2 maternal, 3 rim.
+
+    Parameters
+    ----------
+    mesh : the rest mesh.
+    rim_width : geodesic half width of the rim along the boundary (mm), e.g. 5 voxels.
+    gamma, ring : spectral clustering parameters.
+    max_widen : how many times the rim may grow by ``rim_width / 2`` to keep each side in
+        one piece.
+
+    Returns
+    -------
+    labels : (N,) int64.
+    info : dict with ``rim_width`` used and cluster sizes.
+    """
+    faces = mesh.boundary_faces
+    bv = np.unique(faces)
+    local = np.full(mesh.n_verts, -1)
+    local[bv] = np.arange(len(bv))
+    lf = local[faces]
+    normals = mesh.boundary_vertex_normals()[bv]
+    adj = boundary_adjacency(lf, len(bv))
+    cluster = spectral_bipartition(normals, adj, gamma, ring)
+    hull = np.zeros(len(bv), bool)
+    hull[ConvexHull(mesh.verts[bv]).vertices] = True
+    maternal = cluster if hull[cluster].sum() > hull[~cluster].sum() else ~cluster
+    # Rim seeds: vertices with a neighbour in the other cluster.
+    coo = adj.tocoo()
+    cross = maternal[coo.row] != maternal[coo.col]
+    seeds = np.unique(coo.row[cross])
+    lengths = boundary_adjacency(lf, len(bv), mesh.verts[bv])
+    dist = (csgraph.dijkstra(lengths, directed=False, indices=seeds, min_only=True)
+            if len(seeds) else np.full(len(bv), np.inf))
+    width = rim_width
+    for _ in range(max_widen + 1):
+        rim = dist <= width
+        if _sides_connected(adj, rim, maternal) or rim.all():
+            break
+        width += 0.5 * rim_width
+    labels = np.full(mesh.n_verts, INTERIOR, np.int64)
+    labels[bv] = np.where(rim, RIM, np.where(maternal, MATERNAL, FETAL))
+    info = {"rim_width": float(width), "n_fetal": int((labels == FETAL).sum()),
+            "n_maternal": int((labels == MATERNAL).sum()), "n_rim": int((labels == RIM).sum())}
+    if info["n_fetal"] == 0 or info["n_maternal"] == 0:
+        raise ValueError("side labelling found no fetal or no maternal vertices outside "
+                         f"the rim (rim width {width:.3g} mm is too wide for this mesh)")
+    return labels, info
+
+
+def _sides_connected(adj, rim, maternal) -> bool:
+    """True if each side, rim removed, is one connected piece."""
+    for side in (maternal, ~maternal):
+        keep = np.flatnonzero(side & ~rim)
+        if len(keep) == 0:
+            return False
+        n, _ = csgraph.connected_components(adj[keep][:, keep], directed=False)
+        if n > 1:
+            return False
+    return True
