@@ -199,10 +199,13 @@ def _gather_frames(flat, lin, valid):
     return out * valid[:, None].to(out.dtype)
 
 
-def sample_linear(volume, points_vox, *, chunk=1 << 20):
+def sample_linear(volume, points_vox, *, mask=None, chunk=1 << 20):
     """Trilinear samples of ``volume`` (X, Y, Z[, T]) at (P, 3) voxel index coordinates.
 
-    Voxels outside the grid count as 0 (like ``grid_sample`` with zero padding).
+    Voxels outside the grid count as 0 (like ``grid_sample`` with zero padding).  With
+    ``mask`` (X, Y, Z bool), only voxels inside it contribute and the weights are
+    renormalised over them (normalised convolution: no blending with what lies outside,
+    e.g. the zeros around a flattened placenta); points with no masked neighbour get 0.
     Returns (P,) or (P, T) tensors in the volume's dtype (float).
     """
     vol = volume if isinstance(volume, torch.Tensor) else torch.as_tensor(np.asarray(volume))
@@ -214,6 +217,9 @@ def sample_linear(volume, points_vox, *, chunk=1 << 20):
     flat = vol.reshape(shape[0] * shape[1] * shape[2], -1)
     dims = torch.tensor(shape, device=vol.device)
     strides = torch.tensor([shape[1] * shape[2], shape[2], 1], device=vol.device)
+    mflat = None
+    if mask is not None:
+        mflat = _t(mask, vol.device, torch.bool).reshape(-1)
     outs = []
     for s in range(0, len(pts), chunk):
         p = pts[s:s + chunk]
@@ -221,12 +227,21 @@ def sample_linear(volume, points_vox, *, chunk=1 << 20):
         frac = (p - base).to(flat.dtype)
         base = base.long()
         acc = torch.zeros((len(p), flat.shape[1]), dtype=flat.dtype, device=vol.device)
+        wsum = torch.zeros(len(p), dtype=flat.dtype, device=vol.device)
         for corner in range(8):
             off = torch.tensor([(corner >> 2) & 1, (corner >> 1) & 1, corner & 1], device=vol.device)
             idx = base + off
             valid = ((idx >= 0) & (idx < dims)).all(1)
+            lin = (idx * strides).sum(1)
+            if mflat is not None:
+                valid = valid & mflat[lin.clamp(0, len(mflat) - 1)]
             w = torch.where(off.bool(), frac, 1.0 - frac).prod(1)
-            acc += _gather_frames(flat, (idx * strides).sum(1), valid) * w[:, None]
+            acc += _gather_frames(flat, lin, valid) * w[:, None]
+            wsum += w * valid.to(w.dtype)
+        if mflat is not None:
+            ok = wsum > 1e-6
+            acc = torch.where(ok[:, None], acc / torch.where(ok, wsum, 1.0)[:, None],
+                              torch.zeros((), dtype=acc.dtype, device=acc.device))
         outs.append(acc)
     out = torch.cat(outs) if outs else torch.zeros((0, flat.shape[1]), dtype=flat.dtype, device=vol.device)
     return out.reshape((len(pts),) + tuple(frames))
@@ -447,15 +462,20 @@ class FlatMap:
                 "max_extrapolation_bary": extrap}
         return out.reshape(tuple(self.input_shape) + (3,)).cpu().numpy(), info
 
-    def to_original(self, template_volume, coords, order=0, fill=0):
+    def to_original(self, template_volume, coords, order=0, fill=0, masked=True):
         """Map a volume on this map's template grid onto the input grid, given the
-        ``coords`` from :meth:`coords`.  ``order`` 0 nearest (labels), 1 trilinear."""
-        return _coords_to_original(coords, template_volume, self.template_affine, order, fill)
+        ``coords`` from :meth:`coords`.  ``order`` 0 nearest (labels), 1 trilinear (over
+        the flat mask only when ``masked``, see :func:`map_to_original`)."""
+        tmask = self.flat_mask() > 0 if masked and order == 1 else None
+        return _coords_to_original(coords, template_volume, self.template_affine, order, fill,
+                                   template_mask=tmask)
 
 
-def _coords_to_original(coords, template_volume, template_affine, order=0, fill=0):
+def _coords_to_original(coords, template_volume, template_affine, order=0, fill=0,
+                        template_mask=None):
     """Sample a template volume at the template coordinates ``coords`` (X, Y, Z, 3; NaN
-    outside) of the input grid: nearest (``order=0``) or trilinear (``order=1``)."""
+    outside) of the input grid: nearest (``order=0``) or trilinear (``order=1``, only
+    over ``template_mask`` voxels when given, see :func:`sample_linear`)."""
     coords = np.asarray(coords)
     vol = np.asarray(template_volume)
     shape = coords.shape[:3]
@@ -467,13 +487,16 @@ def _coords_to_original(coords, template_volume, template_affine, order=0, fill=
     if ok.any():
         vox = world_to_voxel(torch.as_tensor(flat[ok].astype(np.float64)), template_affine)
         vt = torch.as_tensor(np.ascontiguousarray(vol if order == 0 else vol.astype(np.float32)))
-        vals = sample_nearest(vt, vox, fill=fill) if order == 0 else sample_linear(vt, vox)
+        if order == 0:
+            vals = sample_nearest(vt, vox, fill=fill)
+        else:
+            vals = sample_linear(vt, vox, mask=template_mask)
         out[ok] = vals.numpy().astype(dtype)
     return out.reshape(shape + frames)
 
 
 def map_to_original(source, template_volume, order=0, *, template_affine=None, fill=0,
-                    out_path=None, coords=None):
+                    out_path=None, coords=None, masked=True):
     """Map a template-space volume back onto the original (input) grid.
 
     Parameters
@@ -488,6 +511,10 @@ def map_to_original(source, template_volume, order=0, *, template_affine=None, f
         (default: the result's template grid).
     fill : value outside the segmentation (0).
     out_path : when given, also write the result as NIfTI with the input header/affine.
+    coords : with a :class:`FlatMap` source, its :meth:`FlatMap.coords` output.
+    masked : for ``order=1`` on the result's own template grid, interpolate only over
+        voxels inside ``flat_mask`` (renormalised weights), so values near the placenta's
+        surface are not pulled towards the zeros outside it.
 
     Returns
     -------
@@ -501,12 +528,16 @@ def map_to_original(source, template_volume, order=0, *, template_affine=None, f
             raise ValueError("map_to_original(FlatMap, ...) needs coords= (from FlatMap.coords)")
         tmpl_aff = source.template_affine
         in_aff = source.input_affine
+        tmask = source.flat_mask() if masked and order == 1 else None
     else:
         d = os.fspath(source)
         cimg = nib.load(os.path.join(d, "coords.nii.gz"))
         coords = np.asarray(cimg.dataobj, np.float32)
         in_aff, header = cimg.affine, cimg.header
-        tmpl_aff = nib.load(os.path.join(d, "flat_mask.nii.gz")).affine
+        mimg = nib.load(os.path.join(d, "flat_mask.nii.gz"))
+        tmpl_aff = mimg.affine
+        tmask = np.asarray(mimg.dataobj) > 0 if masked and order == 1 else None
+    grid_aff, grid_shape = tmpl_aff, (tmask.shape if tmask is not None else None)
     if isinstance(template_volume, (str, os.PathLike)):
         timg = nib.load(os.fspath(template_volume))
         vol = np.asarray(timg.dataobj)
@@ -515,7 +546,11 @@ def map_to_original(source, template_volume, order=0, *, template_affine=None, f
         vol = np.asarray(template_volume)
         if template_affine is not None:
             tmpl_aff = np.asarray(template_affine, np.float64)
-    out = _coords_to_original(coords, vol, tmpl_aff, order=order, fill=fill)
+    if tmask is not None and (vol.shape[:3] != grid_shape
+                              or not np.allclose(tmpl_aff, grid_aff, atol=1e-6)):
+        tmask = None                     # another grid: plain trilinear
+    out = _coords_to_original(coords, vol, tmpl_aff, order=order, fill=fill,
+                              template_mask=tmask)
     if out_path is not None:
         from .outputs import write_nifti
 

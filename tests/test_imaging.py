@@ -1,0 +1,149 @@
+"""torch_flatten.imaging: loading/validation, mask preprocessing, surface, meshing, h."""
+import os
+
+import numpy as np
+import pytest
+
+from conftest import make_phantom, reorient, rotation, save_nifti
+from torch_flatten import imaging as im
+
+
+def _slab_mask(shape=(30, 32, 20), z=(7, 13)):
+    m = np.zeros(shape, bool)
+    m[5:-5, 5:-5, z[0]:z[1]] = True
+    return m
+
+
+def test_load_errors(tmp_path):
+    with pytest.raises(im.InputError, match="does not exist") as e:
+        im.load_segmentation(tmp_path / "nope.nii.gz")
+    assert e.value.path.endswith("nope.nii.gz")
+    txt = tmp_path / "seg.nii.gz"
+    txt.write_text("not an image")
+    with pytest.raises(im.InputError, match="not a readable NIfTI"):
+        im.load_segmentation(txt)
+    two_d = save_nifti(tmp_path / "flat.nii.gz", np.ones((10, 12), np.uint8), np.eye(4))
+    with pytest.raises(im.InputError, match="2D"):
+        im.load_segmentation(two_d)
+    slab = save_nifti(tmp_path / "slab.nii.gz", np.ones((10, 12, 1), np.uint8), np.eye(4))
+    with pytest.raises(im.InputError, match="2D"):
+        im.load_segmentation(slab)
+    with pytest.raises(im.InputError, match="folder"):
+        im.load_segmentation(tmp_path)
+
+
+def test_image_grid_checks(tmp_path):
+    aff = np.diag([2.0, 2.0, 3.0, 1.0])
+    seg = im.load_segmentation(save_nifti(tmp_path / "s.nii.gz", _slab_mask().astype(np.uint8), aff))
+    ok = save_nifti(tmp_path / "i.nii.gz", np.random.rand(30, 32, 20, 3).astype(np.float32), aff)
+    assert im.load_image(ok, seg).n_frames == 3
+    bad = save_nifti(tmp_path / "b.nii.gz", np.zeros((30, 32, 21), np.float32), aff)
+    with pytest.raises(im.InputError, match="grid"):
+        im.load_image(bad, seg)
+    aff2 = aff.copy()
+    aff2[0, 3] += 1.0
+    moved = save_nifti(tmp_path / "m.nii.gz", np.zeros((30, 32, 20), np.float32), aff2)
+    with pytest.raises(im.InputError, match="affine") as e:
+        im.load_image(moved, seg)
+    assert e.value.path.endswith("m.nii.gz")
+    data = np.zeros((30, 32, 20), np.float32)
+    data[3, 4, 5] = np.nan
+    nan = save_nifti(tmp_path / "n.nii.gz", data, aff)
+    with pytest.raises(im.InputError, match="NaN"):
+        im.load_image(nan, seg)
+
+
+def test_select_label():
+    data = np.zeros((8, 8, 8), np.int16)
+    data[2:4, 2:4, 2:4] = 3
+    data[5:7, 5:7, 5:7] = 1
+    vol = im.Volume(data, np.eye(4), None, "seg.nii")
+    assert im.select_label(vol).sum() == 16
+    assert im.select_label(vol, 3).sum() == 8
+    with pytest.raises(im.InputError, match="label 2.*present: \\[1, 3\\]"):
+        im.select_label(vol, 2)
+    with pytest.raises(im.InputError, match="empty mask"):
+        im.select_label(im.Volume(np.zeros((4, 4, 4)), np.eye(4), None, "e.nii"))
+
+
+def test_preprocess_components_holes_border():
+    m = _slab_mask()
+    m[15, 16, 10] = False                          # a hole
+    small = np.zeros_like(m)
+    small[1:3, 1:3, 1:3] = True                    # a small separate piece (< 50 %)
+    prep = im.preprocess_mask(m | small, (1.0, 1.0, 1.0), "s.nii")
+    assert prep.n_components == 2 and prep.dropped_voxels == 8
+    assert prep.mask[15, 16, 10] and not prep.mask[1, 1, 1]
+    assert "kept the largest" in prep.warnings[0]
+    # Two pieces of similar size: refused, the message says so.
+    twin = np.zeros((40, 20, 20), bool)
+    twin[3:17, 3:17, 5:12] = True
+    twin[22:35, 3:17, 5:12] = True
+    with pytest.raises(im.InputError, match="similar size"):
+        im.preprocess_mask(twin, (1.0, 1.0, 1.0), "t.nii")
+    edge = _slab_mask()
+    edge[0, 10, 10] = True
+    edge[1:6, 10, 10] = True
+    with pytest.raises(im.InputError, match="border"):
+        im.preprocess_mask(edge, (1.0, 1.0, 1.0), "b.nii")
+    tiny = np.zeros((10, 10, 10), bool)
+    tiny[4:6, 4:6, 4:6] = True
+    with pytest.raises(im.InputError, match="too small"):
+        im.preprocess_mask(tiny, (1.0, 1.0, 1.0), "tiny.nii")
+
+
+def test_half_height_from_edt_uses_voxel_sizes():
+    m = _slab_mask(shape=(60, 60, 24), z=(4, 20))   # 16 voxels thick
+    h1 = im.half_height_from_mask(m, (1.0, 1.0, 1.0))
+    h2 = im.half_height_from_mask(m, (1.0, 1.0, 0.5))
+    assert 7.0 <= h1 <= 9.0
+    assert h2 == pytest.approx(h1 / 2, rel=0.1)
+
+
+@pytest.mark.parametrize("flip", [False, True])
+def test_surface_world_coordinates_and_outward_winding(flip):
+    ph = make_phantom(semi_axes=(30.0, 22.0), half_thickness=7.0)
+    seg, aff = ph["seg"], ph["affine"]
+    if flip:                                    # mirrored voxel axes: det(affine) < 0
+        seg, _, _, aff = reorient(seg, ph["image"], ph["w"], aff, perm=[2, 0, 1], flip=[1])
+        assert np.linalg.det(aff[:3, :3]) < 0
+    zooms = im.voxel_sizes(aff)
+    prep = im.preprocess_mask(seg > 0, zooms)
+    v, f = im.extract_surface(prep.field, aff)
+    v, f = im.clean_surface(v, f)
+    import trimesh
+    mesh = trimesh.Trimesh(v, f, process=False)
+    assert mesh.is_watertight
+    assert mesh.volume > 0                                       # outward normals
+    mask_vol = seg.sum() * np.prod(zooms)
+    assert mesh.volume == pytest.approx(mask_vol, rel=0.12)     # surface at the mask boundary
+    # In world coordinates: the surface hugs the phantom's true faces |w| = h.
+    from conftest import bowl_coords
+    _, _, w = bowl_coords(v, ph["radius"])
+    assert np.percentile(np.abs(w), 99) < ph["h"] + 0.6 * zooms.max()
+
+
+def test_tetrahedralize_in_private_cwd(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    ph = make_phantom(semi_axes=(30.0, 22.0), half_thickness=7.0)
+    zooms = im.voxel_sizes(ph["affine"])
+    prep = im.preprocess_mask(ph["seg"] > 0, zooms)
+    v, f = im.clean_surface(*im.extract_surface(prep.field, ph["affine"]))
+    verts, tets, info = im.tetrahedralize(v, f, 800)
+    assert os.getcwd() == str(tmp_path)
+    assert os.listdir(tmp_path) == []             # no __tracked_surface.stl left here
+    assert 300 < len(tets) < 2500 and info["tries"] >= 1
+    from torch_flatten.mesh import TetMesh
+    m = TetMesh(verts, tets)
+    assert m.volumes().sum() == pytest.approx(abs(im._signed_volume(v, f)), rel=0.05)
+    path = tmp_path / "sub" / "mesh.npz"
+    path.parent.mkdir()
+    im.save_mesh(path, m.verts, m.tets)
+    v2, t2 = im.load_mesh(path)
+    np.testing.assert_array_equal(v2, m.verts)
+    np.testing.assert_array_equal(t2, m.tets)
+    with pytest.raises(im.InputError, match="does not exist"):
+        im.load_mesh(tmp_path / "none.npz")
+    np.savez(tmp_path / "bad.npz", points=v2)
+    with pytest.raises(im.InputError, match="verts"):
+        im.load_mesh(tmp_path / "bad.npz")
