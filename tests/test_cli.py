@@ -33,7 +33,7 @@ def small_run(tmp_path_factory):
 
 def test_cli_success_progress_and_summary(small_run, capsys):
     out = small_run["tmp"] / "out"
-    rc = main([small_run["seg"], "--image", small_run["img"], "--out", str(out), "--tets", "800",
+    rc = main([small_run["seg"], "--image", small_run["img"], "--out", str(out), "--tets", "1500",
                "--max-iter", "20", "--no-preview"])
     cap = capsys.readouterr()
     assert rc == 0, cap.err

@@ -152,7 +152,7 @@ def test_coords_and_inverse_map_of_known_affine():
     tq = tijk @ taff[:3, :3].T + taff[:3, 3]
     g = np.array([0.5, 1.5, -1.0])
     tvol = (tq @ g).astype(np.float32)
-    back = fm.to_original(tvol, coords, order=1)
+    back = fm.to_original(tvol, coords, order=1, masked=False)   # exact for linear
     np.testing.assert_allclose(back[mask2], (world @ A.T + t) @ g, atol=2e-3)
     # Labels (nearest): a label volume comes back with the labels of the nearest voxel.
     lab = (tq[..., 2] > np.median(tq[..., 2])).astype(np.uint8) + 1

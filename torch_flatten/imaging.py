@@ -340,7 +340,7 @@ _TETS_PER_EDGE3 = 7.5
 
 
 def tetrahedralize(verts, faces, target_tets: int = 6500, *, path="segmentation",
-                   epsilon: float = 3e-3, max_tries: int = 2, tolerance: float = 0.35,
+                   epsilon: float = 3e-3, max_tries: int = 2, tolerance: float = 0.5,
                    num_threads: int = 0):
     """Tetrahedralise a closed surface with fTetWild (pytetwild), near ``target_tets``.
 
