@@ -215,19 +215,12 @@ def preprocess_mask(mask: np.ndarray, zooms, path="segmentation", *, sigma_mm=No
     thresholded at 0.5 keeps the surface where the mask boundary is (halfway between
     inside and outside voxel centres) on flat parts and only rounds edges and corners.
 
-    Raises :class:`InputError` for a mask touching the volume border (the placenta is cut
-    off), similar-sized pieces, or a mask too small / thin to mesh.
+    Raises :class:`InputError` for similar-sized pieces, a kept piece touching the volume
+    border (the placenta is cut off), or a mask too small / thin to mesh.
     """
     zooms = np.asarray(zooms, dtype=np.float64)
     mask = np.asarray(mask, bool)
     notes = []
-    border = np.zeros_like(mask)
-    border[[0, -1]] = border[:, [0, -1]] = border[:, :, [0, -1]] = True
-    n_border = int((mask & border).sum())
-    if n_border:
-        raise InputError(path, f"mask touches the volume border ({n_border} voxels on the "
-                               "outermost slices): the placenta is cut off; pad the volume "
-                               "or fix the segmentation")
     lab, n = ndi.label(mask, structure=np.ones((3, 3, 3), bool))
     sizes = np.bincount(lab.ravel())[1:]
     order = np.argsort(-sizes, kind="stable")
@@ -243,6 +236,13 @@ def preprocess_mask(mask: np.ndarray, zooms, path="segmentation", *, sigma_mm=No
                                    "select one with --label or fix the segmentation")
         notes.append(msg + f"; kept the largest ({sizes[order[0]]} voxels), dropped {dropped}")
     mask = lab == keep
+    border = np.zeros_like(mask)
+    border[[0, -1]] = border[:, [0, -1]] = border[:, :, [0, -1]] = True
+    n_border = int((mask & border).sum())
+    if n_border:
+        raise InputError(path, f"mask touches the volume border ({n_border} voxels on the "
+                               "outermost slices): the placenta is cut off; pad the volume "
+                               "or fix the segmentation")
     mask = ndi.binary_fill_holes(mask)
     nvox = int(mask.sum())
     depth = ndi.distance_transform_edt(np.pad(mask, 1)).max()

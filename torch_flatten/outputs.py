@@ -16,17 +16,14 @@ import tempfile
 
 import numpy as np
 
+from .imaging import InputError
+
 __all__ = ["atomic_path", "write_nifti", "write_json", "write_vtu", "write_preview",
            "staged_output_dir", "check_output_dir", "OutputDirError"]
 
 
-class OutputDirError(ValueError):
+class OutputDirError(InputError):
     """The output folder cannot be used (not empty without force, a file, ...)."""
-
-    def __init__(self, path, problem):
-        self.path = str(path)
-        self.problem = problem
-        super().__init__(f"{self.path}: {problem}")
 
 
 @contextlib.contextmanager
@@ -64,8 +61,11 @@ def write_nifti(path, data, affine, header=None, dtype=np.float32, tr=None, inte
     img = nib.Nifti1Image(data, np.asarray(affine, np.float64), header=hdr)
     img.set_data_dtype(dtype)
     img.header.set_xyzt_units("mm", "sec")
-    img.set_sform(np.asarray(affine, np.float64), code=1)
-    img.set_qform(np.asarray(affine, np.float64), code=1)
+    # Keep the input's sform/qform codes (scanner, aligned, ...) when its header is given.
+    scode = int(hdr["sform_code"]) if hdr is not None and int(hdr["sform_code"]) > 0 else 1
+    qcode = int(hdr["qform_code"]) if hdr is not None and int(hdr["qform_code"]) > 0 else 1
+    img.set_sform(np.asarray(affine, np.float64), code=scode)
+    img.set_qform(np.asarray(affine, np.float64), code=qcode)
     # Never inherit a rescale slope/intercept from the input header.
     img.header.set_slope_inter(1.0, 0.0)
     if data.ndim == 4:
@@ -149,18 +149,18 @@ def write_preview(path, flat_image, flat_mask, flat_labels, template_affine, h,
         vmax = vmin + 1.0
     extent_xy = [aff[1, 3] - s / 2, aff[1, 3] + s * (img.shape[1] - 0.5),
                  aff[0, 3] - s / 2, aff[0, 3] + s * (img.shape[0] - 0.5)]
-    fig, axes = plt.subplots(2, 3, figsize=(13, 8.5))
+    fig, axes = plt.subplots(2, 3, figsize=(14, 8.5))
     for ax, (name, z) in zip(axes[0], [("near fetal side", 0.6 * h), ("mid-height", 0.0),
                                        ("near maternal side", -0.6 * h)]):
         k = zslice(z)
         sl = np.where(mask[:, :, k], img[:, :, k], np.nan)
         im = ax.imshow(sl, origin="lower", cmap="gray", vmin=vmin, vmax=vmax, extent=extent_xy,
                        interpolation="nearest")
-        ax.set_title(f"{name}: z = {z0 + k * s:+.1f} mm")
+        ax.set_title(f"{name}: z = {z0 + k * s:+.1f} mm", fontsize=10)
         ax.set_xlabel("template y (mm)")
         ax.set_ylabel("template x (mm)")
         ax.set_aspect("equal")
-    fig.colorbar(im, ax=axes[0].tolist(), shrink=0.8, label="intensity")
+    fig.colorbar(im, ax=axes[0, 2], fraction=0.046, pad=0.04, label="intensity")
     # Labels: cross-section through the template centre (x-z plane), and en-face at mid-height.
     cmap = ListedColormap(["#ffffff", "#d62728", "#1f77b4", "#2ca02c", "#dddddd"])
     j = lab.shape[1] // 2
@@ -168,24 +168,26 @@ def write_preview(path, flat_image, flat_mask, flat_labels, template_affine, h,
               z0 - s / 2, z0 + s * (lab.shape[2] - 0.5)]
     axes[1, 0].imshow(lab[:, j, :].T, origin="lower", cmap=cmap, vmin=-0.5, vmax=4.5,
                       extent=ext_xz, interpolation="nearest")
-    axes[1, 0].set_aspect("equal")
-    axes[1, 0].set_title("labels, x-z section (red fetal, blue maternal,\ngreen rim, grey interior)")
+    axes[1, 0].set_aspect("auto")
+    axes[1, 0].set_title("labels, x-z section, z stretched\n(red fetal, blue maternal, green rim, grey inside)",
+                         fontsize=10)
     axes[1, 0].set_xlabel("template x (mm)")
     axes[1, 0].set_ylabel("template z (mm)")
     if distortion is not None:
         d = np.asarray(distortion, np.float64) / 6.0
         axes[1, 1].hist(d[np.isfinite(d)], bins=50, color="#555555")
         axes[1, 1].set_yscale("log")
-        axes[1, 1].set_title("per-tet symmetric Dirichlet / 6 (1 = isometric)")
+        axes[1, 1].set_title("per-tet distortion D_k / 6 (1 = isometric)", fontsize=10)
         axes[1, 1].set_xlabel("D_k / 6")
     if log2_detj is not None:
         l2 = np.asarray(log2_detj, np.float64)
         axes[1, 2].hist(l2[np.isfinite(l2)], bins=50, color="#555555")
         axes[1, 2].set_yscale("log")
-        axes[1, 2].set_title("per-tet log2 det J (0 = volume kept)")
+        axes[1, 2].set_title("per-tet log2 det J (0 = volume kept)", fontsize=10)
         axes[1, 2].set_xlabel("log2 det J")
     if title:
         fig.suptitle(title)
+    fig.subplots_adjust(wspace=0.35, hspace=0.35)
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=80, format="png")
     plt.close(fig)

@@ -82,7 +82,7 @@ def _mask_world_box(mask, affine):
 
 def flatten_subject(seg, image=None, out_dir=None, *, label=None, device="cpu", lam=1.0,
                     target_tets=6500, voxel_size=None, force=False, mesh=None, h=None,
-                    progress=None, solver_options=None, preview=True):
+                    progress=None, solver_options=None, mesh_options=None, preview=True):
     """Flatten one subject: segmentation (+ image) NIfTI in, DESIGN.md outputs in ``out_dir``.
 
     Parameters
@@ -104,6 +104,8 @@ def flatten_subject(seg, image=None, out_dir=None, *, label=None, device="cpu", 
     progress : ``progress(stage, seconds, message)`` called after each stage.
     solver_options : extra keyword arguments for :func:`torch_flatten.flatten_mesh`
         (``max_iter``, ``tol``, ``method``, ...).
+    mesh_options : extra keyword arguments for :func:`torch_flatten.imaging.tetrahedralize`
+        (``num_threads`` for process pools, ``epsilon``, ``max_tries``).
     preview : write ``preview.png``.
 
     Returns
@@ -159,7 +161,8 @@ def flatten_subject(seg, image=None, out_dir=None, *, label=None, device="cpu", 
         sv, sf = imaging.clean_surface(sv, sf, segv.path)
         report("surface", t0, f"{len(sv)} vertices, {len(sf)} triangles")
         t0 = time.perf_counter()
-        verts, tets, tinfo = imaging.tetrahedralize(sv, sf, target_tets, path=segv.path)
+        verts, tets, tinfo = imaging.tetrahedralize(sv, sf, target_tets, path=segv.path,
+                                                    **dict(mesh_options or {}))
         mesh_info = {"source": "fTetWild", "surface_vertices": int(len(sv)),
                      "surface_faces": int(len(sf)), **tinfo, "target_tets": int(target_tets)}
         report("tets", t0, f"{len(tets)} tets, {len(verts)} vertices (edge "

@@ -199,7 +199,7 @@ def _gather_frames(flat, lin, valid):
     return out * valid[:, None].to(out.dtype)
 
 
-def sample_linear(volume, points_vox, *, mask=None, chunk=1 << 20):
+def sample_linear(volume, points_vox, *, mask=None, chunk=None):
     """Trilinear samples of ``volume`` (X, Y, Z[, T]) at (P, 3) voxel index coordinates.
 
     Voxels outside the grid count as 0 (like ``grid_sample`` with zero padding).  With
@@ -217,6 +217,8 @@ def sample_linear(volume, points_vox, *, mask=None, chunk=1 << 20):
     flat = vol.reshape(shape[0] * shape[1] * shape[2], -1)
     dims = torch.tensor(shape, device=vol.device)
     strides = torch.tensor([shape[1] * shape[2], shape[2], 1], device=vol.device)
+    if chunk is None:                 # bound the (chunk, frames) gathers to ~2^24 values
+        chunk = max(4096, (1 << 24) // max(flat.shape[1], 1))
     mflat = None
     if mask is not None:
         mflat = _t(mask, vol.device, torch.bool).reshape(-1)
