@@ -35,11 +35,24 @@ def det_cubic_coefficients(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return torch.stack([d0, d1, d2, d3], dim=-1)
 
 
+def _polish(u, c1, c2, c3, steps=2):
+    """Guarded Newton steps on ``u^3 + c1 u^2 + c2 u + c3`` (kept only if |f| drops)."""
+    for _ in range(steps):
+        f = ((u + c1) * u + c2) * u + c3
+        df = (3.0 * u + 2.0 * c1) * u + c2
+        un = u - f / torch.where(df != 0, df, torch.ones_like(df))
+        fn = ((un + c1) * un + c2) * un + c3
+        u = torch.where((df != 0) & torch.isfinite(un) & (fn.abs() < f.abs()), un, u)
+    return u
+
+
 def largest_real_root_monic_cubic(c1, c2, c3):
     """Largest real root of ``u^3 + c1 u^2 + c2 u + c3`` (elementwise, closed form).
 
-    Cardano for one real root, the trigonometric form for three, then two guarded Newton
-    steps to polish cancellation.
+    Cardano for one real root, the trigonometric form for three, then guarded Newton
+    steps to polish cancellation.  Near a double root (discriminant ~ 0) rounding can
+    make the pair complex; the double-root candidate ``-w/2`` is then kept if it is a
+    root to rounding, so a tangent (touching) root is never missed.
     """
     p = c2 - c1 * c1 / 3.0
     q = 2.0 * c1 ** 3 / 27.0 - c1 * c2 / 3.0 + c3
@@ -58,14 +71,18 @@ def largest_real_root_monic_cubic(c1, c2, c3):
                       torch.zeros_like(q))
     theta = torch.acos(torch.clamp(arg, -1.0, 1.0))
     w_three = m * torch.cos(theta / 3.0)
-    u = torch.where(disc >= 0, w_one, w_three) - c1 / 3.0
-    for _ in range(2):
-        f = ((u + c1) * u + c2) * u + c3
-        df = (3.0 * u + 2.0 * c1) * u + c2
-        un = u - f / torch.where(df != 0, df, torch.ones_like(df))
-        fn = ((un + c1) * un + c2) * un + c3
-        u = torch.where((df != 0) & torch.isfinite(un) & (fn.abs() < f.abs()), un, u)
-    return u
+    u = _polish(torch.where(disc >= 0, w_one, w_three) - c1 / 3.0, c1, c2, c3)
+    # Double-root candidate when the discriminant is zero to rounding.
+    near = (disc >= 0) & (disc <= DOUBLE_ROOT_EPS * ((q / 2.0) ** 2 + (p / 3.0).abs() ** 3))
+    u2 = _polish(-0.5 * w_one - c1 / 3.0, c1, c2, c3, steps=4)
+    f2 = ((u2 + c1) * u2 + c2) * u2 + c3
+    size = u2.abs() ** 3 + (c1 * u2 * u2).abs() + (c2 * u2).abs() + c3.abs()
+    take = near & (f2.abs() <= 1e-8 * size) & (u2 > u)
+    return torch.where(take, u2, u)
+
+
+# Relative discriminant below which a double root is looked for.
+DOUBLE_ROOT_EPS = 1e-8
 
 
 def smallest_positive_root(coeffs: torch.Tensor) -> torch.Tensor:
@@ -81,11 +98,19 @@ def smallest_positive_root(coeffs: torch.Tensor) -> torch.Tensor:
     """
     d0 = coeffs[:, 0]
     safe = torch.where(d0 > 0, d0, torch.ones_like(d0))
-    u = largest_real_root_monic_cubic(coeffs[:, 1] / safe, coeffs[:, 2] / safe,
-                                      coeffs[:, 3] / safe)
-    t = torch.where(u > 0, 1.0 / torch.where(u > 0, u, torch.ones_like(u)),
+    c1, c2, c3 = coeffs[:, 1] / safe, coeffs[:, 2] / safe, coeffs[:, 3] / safe
+    u = largest_real_root_monic_cubic(c1, c2, c3)
+    # A root within rounding of u = 0 is t = inf: a linear or quadratic det whose roots
+    # are all negative leaves u = 0 as a double root, found only to ~sqrt(eps).  Roots
+    # beyond 1e7 natural scales thus count as none; no step comes near them.
+    positive = u > ROOT_EPS * (c1.abs() + c2.abs().sqrt() + c3.abs().pow(1.0 / 3.0))
+    t = torch.where(positive, 1.0 / torch.where(u > 0, u, torch.ones_like(u)),
                     torch.full_like(u, math.inf))
     return torch.where(d0 > 0, t, torch.zeros_like(t))
+
+
+# Relative size below which a root u = 1/t counts as zero (t beyond 1e7 natural scales).
+ROOT_EPS = 1e-7
 
 
 def flip_free_step_reference(verts, direction, tets):

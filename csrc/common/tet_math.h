@@ -153,20 +153,33 @@ TF_HD scalar_t sd_corner_grads(const scalar_t e[3][3], const scalar_t r[3][3], s
 
 // ---- flip-free step (always double) -------------------------------------------------
 
+// Guarded Newton steps on u^3 + c1 u^2 + c2 u + c3 (kept only if |f| drops): _polish.
+TF_HD double polish_monic_cubic_root(double u, double c1, double c2, double c3, int steps) {
+  for (int it = 0; it < steps; ++it) {
+    const double f = ((u + c1) * u + c2) * u + c3;
+    const double df = (3.0 * u + 2.0 * c1) * u + c2;
+    const double un = u - f / (df != 0.0 ? df : 1.0);
+    const double fn = ((un + c1) * un + c2) * un + c3;
+    if (df != 0.0 && TF_ISFINITE(un) && std::fabs(fn) < std::fabs(f)) u = un;
+  }
+  return u;
+}
+
 // Largest real root of u^3 + c1 u^2 + c2 u + c3 (Cardano for one real root, the
-// trigonometric form for three, two guarded Newton steps): largest_real_root_monic_cubic.
+// trigonometric form for three, guarded Newton polish, and the double-root candidate
+// -w/2 when the discriminant is zero to rounding): largest_real_root_monic_cubic.
 TF_HD double largest_real_root_monic_cubic(double c1, double c2, double c3) {
   const double p = c2 - c1 * c1 / 3.0;
   const double q = 2.0 * (c1 * c1 * c1) / 27.0 - c1 * c2 / 3.0 + c3;
   const double hq = q / 2.0, tp = p / 3.0;
   const double disc = hq * hq + tp * tp * tp;
-  double w;
+  double w, w_one = 0.0;
   if (disc >= 0.0) {
     const double sq = std::sqrt(disc > 0.0 ? disc : 0.0);
     const double s = q >= 0.0 ? -1.0 : 1.0;
     const double a = s * std::pow(std::fabs(q) / 2.0 + sq, 1.0 / 3.0);
     const double b = a != 0.0 ? -p / (3.0 * a) : 0.0;
-    w = a + b;
+    w = w_one = a + b;
   } else {
     const double pn = p < 0.0 ? p : 0.0;
     const double m = 2.0 * std::sqrt(-pn / 3.0);
@@ -174,14 +187,13 @@ TF_HD double largest_real_root_monic_cubic(double c1, double c2, double c3) {
     arg = arg < -1.0 ? -1.0 : (arg > 1.0 ? 1.0 : arg);  // NaN stays NaN, as torch.clamp
     w = m * std::cos(std::acos(arg) / 3.0);
   }
-  double u = w - c1 / 3.0;
-#pragma unroll
-  for (int it = 0; it < 2; ++it) {
-    const double f = ((u + c1) * u + c2) * u + c3;
-    const double df = (3.0 * u + 2.0 * c1) * u + c2;
-    const double un = u - f / (df != 0.0 ? df : 1.0);
-    const double fn = ((un + c1) * un + c2) * un + c3;
-    if (df != 0.0 && TF_ISFINITE(un) && std::fabs(fn) < std::fabs(f)) u = un;
+  double u = polish_monic_cubic_root(w - c1 / 3.0, c1, c2, c3, 2);
+  if (disc >= 0.0 && disc <= 1e-8 * (hq * hq + std::fabs(tp * tp * tp))) {
+    const double u2 = polish_monic_cubic_root(-0.5 * w_one - c1 / 3.0, c1, c2, c3, 4);
+    const double f2 = ((u2 + c1) * u2 + c2) * u2 + c3;
+    const double size = std::fabs(u2 * u2 * u2) + std::fabs(c1 * u2 * u2) +
+                        std::fabs(c2 * u2) + std::fabs(c3);
+    if (std::fabs(f2) <= 1e-8 * size && u2 > u) u = u2;
   }
   return u;
 }
@@ -203,9 +215,11 @@ TF_HD double flip_free_step_of(const double a[3][3], const double b[3][3]) {
       d2 += adj_b[j][i] * a[i][j];
     }
   const double safe = d0 > 0.0 ? d0 : 1.0;
-  const double u = largest_real_root_monic_cubic(d1 / safe, d2 / safe, d3 / safe);
-  const double t = u > 0.0 ? 1.0 / (u > 0.0 ? u : 1.0)
-                           : std::numeric_limits<double>::infinity();
+  const double c1 = d1 / safe, c2 = d2 / safe, c3 = d3 / safe;
+  const double u = largest_real_root_monic_cubic(c1, c2, c3);
+  // A root within rounding of u = 0 means t = inf (same rule as step_bound.py ROOT_EPS).
+  const bool positive = u > 1e-7 * (fabs(c1) + sqrt(fabs(c2)) + cbrt(fabs(c3)));
+  const double t = positive ? 1.0 / u : std::numeric_limits<double>::infinity();
   return d0 > 0.0 ? t : 0.0;
 }
 

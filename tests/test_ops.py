@@ -1,0 +1,200 @@
+"""The custom ops against independent expectations (hand-computed values, finite
+differences, brute-force roots), on whichever backend is active."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import torch_flatten
+from torch_flatten import ops
+from torch_flatten.mesh import TetMesh
+from torch_flatten.step_bound import smallest_positive_root
+
+DTYPES = [torch.float64, torch.float32]
+UNIT = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1.0]])
+
+
+def random_mesh(k=50, seed=0, dtype=torch.float64):
+    g = torch.Generator().manual_seed(seed)
+    rest = torch.randn(k, 4, 3, generator=g, dtype=torch.float64)
+    e = rest[:, 1:] - rest[:, :1]
+    neg = torch.linalg.det(e) < 0
+    rest[neg, 1], rest[neg, 2] = rest[neg, 2].clone(), rest[neg, 1].clone()
+    verts = rest.reshape(-1, 3)
+    tets = torch.arange(4 * k).reshape(k, 4)
+    rinv = torch.linalg.inv((rest[:, 1:] - rest[:, :1]).transpose(1, 2))
+    # A mild deformation that keeps every tet positive.
+    x = verts + 0.05 * torch.randn(verts.shape, generator=g, dtype=torch.float64)
+    bad = torch.linalg.det((x.reshape(k, 4, 3)[:, 1:] - x.reshape(k, 4, 3)[:, :1])) <= 0
+    x.reshape(k, 4, 3)[bad] = rest[bad]           # keep the start injective
+    return x.to(dtype), tets, rinv.to(dtype), verts.to(dtype)
+
+
+def test_backend_reports():
+    assert torch_flatten.backend() in ("cpp", "torch")
+    assert torch_flatten.backend("cpu") == torch_flatten.backend()
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_identity_is_six_and_rotation_invariant(dtype):
+    x, tets, rinv, rest = random_mesh(dtype=dtype)
+    d = ops.sd_density(rest, tets, rinv)
+    tol = 1e-10 if dtype == torch.float64 else 1e-3
+    assert torch.allclose(d, torch.full_like(d, 6.0), atol=tol)
+    q, _ = torch.linalg.qr(torch.randn(3, 3, dtype=torch.float64))
+    q = q * torch.sign(torch.linalg.det(q))
+    rot = (x.double() @ q.T + torch.tensor([1.0, -2.0, 3.0], dtype=torch.float64)).to(dtype)
+    assert torch.allclose(ops.sd_density(rot, tets, rinv), ops.sd_density(x, tets, rinv),
+                          rtol=1e-9 if dtype == torch.float64 else 1e-4)
+
+
+def test_hand_computed_single_tet():
+    m = TetMesh(UNIT, np.array([[0, 1, 2, 3]]))
+    tets, rinv = torch.from_numpy(m.tets), m.rest_inverse()
+    stretch = torch.tensor(UNIT * np.array([2.0, 1.0, 1.0]))
+    # sigma = (2, 1, 1): 4 + 1 + 1 + 1/4 + 1 + 1
+    assert ops.sd_density(stretch, tets, rinv).item() == pytest.approx(8.25, rel=1e-14)
+    a = 0.7
+    shear = torch.tensor(UNIT @ np.array([[1, 0, 0], [a, 1, 0], [0, 0, 1.0]]))
+    # J = [[1, a, 0], [0, 1, 0], [0, 0, 1]], J^-1 = [[1, -a, 0], ...]: 2 (3 + a^2)
+    assert ops.sd_density(shear, tets, rinv).item() == pytest.approx(6 + 2 * a * a, rel=1e-14)
+    # Gradient of the stretch case by hand: dD/dJ = 2J - 2 J^-T J^-1 J^-T = diag(4 - 1/4, 0, 0)
+    x = stretch.clone().requires_grad_()
+    ops.sd_density(x, tets, rinv).sum().backward()
+    expect = np.zeros((4, 3))
+    expect[1, 0], expect[0, 0] = 3.75, -3.75
+    assert np.allclose(x.grad.numpy(), expect, atol=1e-13)
+
+
+def test_inverted_tet_is_infinite():
+    m = TetMesh(UNIT, np.array([[0, 1, 2, 3]]))
+    flipped = torch.tensor(UNIT * np.array([1.0, 1.0, -1.0]))
+    assert math.isinf(ops.sd_density(flipped, torch.from_numpy(m.tets), m.rest_inverse()).item())
+
+
+def test_gradcheck_sd_density():
+    x, tets, rinv, _ = random_mesh(k=12)
+    torch.autograd.gradcheck(lambda v: ops.sd_density(v, tets, rinv),
+                             (x.clone().requires_grad_(),))
+
+
+def test_gradcheck_template_density():
+    g = torch.Generator().manual_seed(1)
+    x = torch.randn(20, 3, generator=g, dtype=torch.float64, requires_grad=True)
+    target = torch.randn(20, generator=g, dtype=torch.float64, requires_grad=True)
+    weight = torch.rand(20, generator=g, dtype=torch.float64)
+    torch.autograd.gradcheck(lambda v, t: ops.template_density(v, t, weight), (x, target))
+    expect = weight * (x[:, 2] - target) ** 2
+    assert torch.allclose(ops.template_density(x, target, weight), expect)
+
+
+def test_sd_energy_matches_sum():
+    x, tets, rinv, _ = random_mesh(k=30)
+    w = torch.rand(30, dtype=torch.float64)
+    assert torch.allclose(ops.sd_energy(x, tets, rinv, w), (w * ops.sd_density(x, tets, rinv)).sum())
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_opcheck(dtype):
+    x, tets, rinv, _ = random_mesh(k=10, dtype=dtype)
+    p = torch.randn_like(x)
+    torch.library.opcheck(ops.sd_density, (x.clone().requires_grad_(), tets, rinv))
+    torch.library.opcheck(ops.sd_density_backward, (torch.rand(10, dtype=dtype), x, tets, rinv))
+    torch.library.opcheck(ops.flip_free_step, (x, p, tets))
+    torch.library.opcheck(ops.template_density,
+                          (x.clone().requires_grad_(), torch.zeros(len(x), dtype=dtype),
+                           torch.ones(len(x), dtype=dtype)))
+
+
+def test_empty_and_noncontiguous():
+    x, tets, rinv, _ = random_mesh(k=8)
+    empty_t = tets[:0]
+    assert ops.sd_density(x, empty_t, rinv[:0]).shape == (0,)
+    assert ops.flip_free_step(x, x, empty_t).shape == (0,)
+    assert torch.equal(ops.sd_density_backward(torch.zeros(0, dtype=x.dtype), x, empty_t, rinv[:0]),
+                       torch.zeros_like(x))
+    xt = x.T.contiguous().T                        # same values, column-major strides
+    assert not xt.is_contiguous()
+    assert torch.allclose(ops.sd_density(xt, tets, rinv), ops.sd_density(x, tets, rinv))
+    pt = (2 * x).T.contiguous().T
+    assert torch.allclose(ops.flip_free_step(xt, pt, tets), ops.flip_free_step(x, 2 * x, tets))
+
+
+# ---- the flip-free bound -----------------------------------------------------------------
+def _det(verts, tets):
+    e = verts[tets[:, 1:]] - verts[tets[:, :1]]
+    return torch.linalg.det(e.double())
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_bound_det_positive_below_and_zero_at(dtype):
+    x, tets, rinv, _ = random_mesh(k=400, seed=3, dtype=dtype)
+    g = torch.Generator().manual_seed(4)
+    p = torch.randn(x.shape, generator=g, dtype=torch.float64).to(dtype)
+    t = ops.flip_free_step(x, p, tets)
+    assert t.dtype == torch.float64
+    fin = torch.isfinite(t)
+    assert fin.sum() > 100 and (~fin).sum() > 0       # both cases occur
+    xd, pd = x.double(), p.double()
+    d0 = _det(xd, tets)
+    for frac in (0.0, 0.25, 0.5, 0.9, 0.999):
+        tt = torch.where(fin, t * frac, torch.full_like(t, 1e3))
+        dets = torch.stack([_det(xd + s * pd, tets[k:k + 1])[0] for k, s in enumerate(tt)])
+        assert bool((dets > 0).all()), frac
+    at = torch.stack([_det(xd + t[k] * pd, tets[k:k + 1])[0] for k in torch.nonzero(fin).flatten()])
+    scale = d0[fin].abs() + 1e-12
+    assert float((at.abs() / scale).max()) < 1e-6
+
+
+def _brute_force_root(c):
+    r = np.roots(c[::-1]) if c[3] != 0 else np.roots(np.trim_zeros(c[::-1], "f"))
+    r = r[(np.abs(r.imag) <= 1e-9 * np.maximum(1, np.abs(r))) & (r.real > 0)].real
+    return r.min() if len(r) else np.inf
+
+
+def test_bound_matches_brute_force_with_degenerate_cubics():
+    rng = np.random.default_rng(0)
+    c = rng.normal(size=(3000, 4))
+    c[:, 0] = np.abs(c[:, 0]) + 0.05
+    c[0:300, 3] = 0.0                              # quadratic
+    c[300:500, 2:] = 0.0                           # linear
+    c[500:600, 1:] = 0.0                           # constant: no root
+    c[600:800, 3] *= 1e-9                          # nearly quadratic: one root far away
+    c[800:900] = np.array([1.0, -3.0, 3.0, -1.0])  # triple root at t = 1
+    c[900:1000] = np.array([4.0, -4.0, 1.0, 0.0])  # double root at t = 2
+    t = smallest_positive_root(torch.from_numpy(c)).numpy()
+    ref = np.array([_brute_force_root(ci) for ci in c])
+    # Roots beyond 1e7 natural scales count as none (step_bound.ROOT_EPS).
+    both_inf = (np.isinf(ref) | (ref > 1e6)) & np.isinf(t)
+    rel = np.abs(t - ref) / np.maximum(1.0, np.abs(ref))
+    ok = both_inf | (rel < 1e-7)
+    ok[800:1000] = np.abs(t[800:1000] - ref[800:1000]) < 1e-4   # multiple roots: cond. ~ eps^(1/m)
+    assert ok.all(), np.flatnonzero(~ok)[:10]
+    assert np.isinf(t[500:600]).all()
+    # A multiple root is never overshot by more than its conditioning allows.
+    assert (t[800:900] <= 1.0 + 1e-4).all() and (t[900:1000] <= 2.0 + 1e-4).all()
+
+
+def test_bound_infinite_without_positive_root():
+    m = TetMesh(UNIT, np.array([[0, 1, 2, 3]]))
+    tets = torch.from_numpy(m.tets)
+    x = torch.tensor(UNIT)
+    # Growing the tet never flips it.
+    assert math.isinf(ops.flip_free_step(x, x, tets).item())
+    # Shrinking it to a point flips at t = 1 (triple root of (1 - t)^3).
+    assert ops.flip_free_step(x, -x, tets).item() == pytest.approx(1.0, abs=1e-6)
+    # Moving the apex down through the base: det = 1 - t.
+    p = torch.zeros(4, 3, dtype=torch.float64)
+    p[3, 2] = -1.0
+    assert ops.flip_free_step(x, p, tets).item() == pytest.approx(1.0, rel=1e-12)
+
+
+def test_bound_float32_positions_computed_in_float64():
+    x, tets, _, _ = random_mesh(k=200, seed=5)
+    p = torch.randn_like(x)
+    t64 = ops.flip_free_step(x, p, tets)
+    t32 = ops.flip_free_step(x.float(), p.float(), tets)
+    fin = torch.isfinite(t64)
+    assert t32.dtype == torch.float64
+    assert torch.allclose(t32[fin], t64[fin], rtol=1e-4)
