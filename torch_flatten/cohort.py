@@ -1,0 +1,1309 @@
+"""Flatten a whole cohort: discovery, sharding, scheduling, resume, summary, report.
+
+Command line (``scripts/flatten_cohort.py``, see :func:`build_parser` and docs/cohort.md)::
+
+    python scripts/flatten_cohort.py [INPUT] [--out DIR] [--device cpu|cuda] [--workers N]
+        [--batch-size B] [--no-resume] [--lam L] [--tets N] [--label N] [--voxel-size MM]
+        [--h MM] [--max-iter N] [--tol T] [--method M] [--no-preview] [--demo-dir DIR]
+        [--quiet]
+
+INPUT is a folder or a CSV manifest (:func:`discover`); without INPUT a small demo cohort
+of phantoms is generated and flattened.  Under ``torchrun`` the sorted subject list is
+sharded by rank (subject ``i`` goes to rank ``i % WORLD_SIZE``) and rank 0 writes the
+merged summary after a barrier.
+
+How the work is laid out (one rank)
+-----------------------------------
+* CPU-bound stages (load, mask, surface, fTetWild) run in a process pool of ``--workers``
+  spawned processes (:func:`torch_flatten.pipeline.prepare_subject`), each with one torch
+  / BLAS thread.  Meshes are cached in ``<out>/.mesh_cache/`` keyed by the segmentation's
+  content hash, label and target tet count: fTetWild is not reproducible, the cache makes
+  reruns and resumed runs use the same mesh.
+* The rank's sorted subjects are cut into fixed batches of ``--batch-size``; each batch is
+  solved by one :func:`torch_flatten.flatten_batch` run on the device while the pool meshes
+  the next ones, then every subject is resampled (on the device) and written
+  (:func:`torch_flatten.pipeline.finish_subject`, staged folder renamed into place).
+  Batches are fixed by position so that a resumed run solves exactly the same batches as
+  an uninterrupted one (a batched solve differs from a single one at rounding level).
+* Resume: a subject folder counts as done when every DESIGN.md output is present, its
+  metrics.json parses and its ``cohort`` record matches the inputs' content hash and the
+  result-affecting options; anything else is redone.
+
+Exit status: 0 all subjects ok, 1 some failed, 2 bad usage or input listing, 130
+interrupted (SIGINT; what was done is written and kept).
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import csv
+import gzip
+import hashlib
+import io
+import json
+import math
+import os
+import re
+import signal
+import sys
+import tempfile
+import time
+import traceback
+from dataclasses import dataclass, field
+
+__all__ = ["Subject", "ListingError", "discover", "discover_folder", "read_manifest",
+           "sanitize_id", "shard", "content_sha256", "subject_hashes", "CohortOptions",
+           "subject_status", "run_cohort", "write_summary", "write_report", "build_parser",
+           "main", "EXIT_OK", "EXIT_FAILED", "EXIT_USAGE", "EXIT_INTERRUPTED",
+           "SUMMARY_COLUMNS"]
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+PROG = "flatten_cohort"
+ID_RE = re.compile(r"^[A-Za-z0-9._-]+$")
+MAX_ID_LEN = 128
+# Names in the output folder that a subject folder must never take.
+RESERVED = {"summary.csv", "summary.json", "report.png", "report.md"}
+STATE_DIR = ".cohort"
+MESH_CACHE = ".mesh_cache"
+NIFTI_SUFFIXES = (".nii.gz", ".nii")
+SUMMARY_COLUMNS = ("id", "status", "error", "template_distance_median_vox",
+                   "template_distance_p95_vox", "distortion_above_min", "flipped_tets",
+                   "iterations", "converged", "n_tets", "h_mm", "reused", "rank", "batch",
+                   "seconds_load", "seconds_mask", "seconds_surface", "seconds_tets",
+                   "seconds_labels", "seconds_solve", "seconds_resample", "seconds_write",
+                   "seconds_total", "out_dir")
+STAGE_COLUMNS = ("load", "mask", "surface", "tets", "labels", "solve", "resample", "write")
+
+
+class ListingError(ValueError):
+    """The input listing (folder or manifest) cannot be used: exit status 2."""
+
+
+@dataclass
+class Subject:
+    """One subject of a cohort: a sanitised ``id``, its segmentation and optional image."""
+
+    id: str
+    seg: str
+    image: str | None = None
+
+
+# ---------------------------------------------------------------------------------------
+# Discovery
+# ---------------------------------------------------------------------------------------
+def sanitize_id(raw, where="manifest") -> str:
+    """Check a subject id: only ``[A-Za-z0-9._-]``, not empty, no ``..``, not starting
+    with ``.`` (hidden / state folders), at most 128 characters, not a reserved output
+    name.  Raises :class:`ListingError` naming ``where``; ids are never rewritten (a
+    silently changed id could collide or surprise), only accepted or refused."""
+    sid = "" if raw is None else str(raw).strip()
+    if not sid:
+        raise ListingError(f"{where}: empty subject id")
+    if not ID_RE.match(sid):
+        raise ListingError(f"{where}: subject id {sid!r} has characters outside "
+                           "[A-Za-z0-9._-] (ids name output folders)")
+    if ".." in sid or sid.startswith("."):
+        raise ListingError(f"{where}: subject id {sid!r} must not contain '..' or start "
+                           "with '.'")
+    if len(sid) > MAX_ID_LEN:
+        raise ListingError(f"{where}: subject id {sid[:20]!r}... is longer than "
+                           f"{MAX_ID_LEN} characters")
+    if sid.lower() in RESERVED:
+        raise ListingError(f"{where}: subject id {sid!r} is a reserved output name")
+    return sid
+
+
+def _check_unique(subjects, where):
+    seen = {}
+    for s in subjects:
+        key = s.id.lower()          # case-insensitive file systems (macOS, Windows)
+        if key in seen:
+            raise ListingError(f"{where}: subject id {s.id!r} appears twice (also as "
+                               f"{seen[key]!r}; ids must be unique, ignoring case)")
+        seen[key] = s.id
+    return subjects
+
+
+def _strip_nifti(name):
+    for suf in NIFTI_SUFFIXES:
+        if name.endswith(suf):
+            return name[: -len(suf)]
+    return None
+
+
+def _find_nifti(folder, stem):
+    for suf in NIFTI_SUFFIXES:
+        p = os.path.join(folder, stem + suf)
+        if os.path.isfile(p):
+            return p
+    return None
+
+
+def discover_folder(folder) -> list:
+    """Subjects of a folder, by the naming rule:
+
+    * ``<id>_seg.nii.gz`` (or ``.nii``) with an optional ``<id>_image.nii.gz`` (or
+      ``.nii``) beside it, and/or
+    * one sub-folder per subject, named ``<id>``, holding ``seg.nii.gz`` (or ``seg.nii``)
+      and optionally ``image.nii.gz`` (or ``image.nii``).
+
+    Other files (``manifest.csv``, ``*_truth.npz``, ...) and sub-folders without a
+    ``seg`` file are ignored.  Sorted by id.
+    """
+    folder = os.path.abspath(os.fspath(folder))
+    subjects = []
+    for name in sorted(os.listdir(folder)):
+        path = os.path.join(folder, name)
+        if name.startswith("."):
+            continue
+        if os.path.isdir(path):
+            seg = _find_nifti(path, "seg")
+            if seg is not None:
+                sid = sanitize_id(name, f"{folder}: sub-folder")
+                subjects.append(Subject(sid, seg, _find_nifti(path, "image")))
+            continue
+        stem = _strip_nifti(name)
+        if stem is None or not stem.endswith("_seg"):
+            continue
+        sid = sanitize_id(stem[: -len("_seg")], f"{path}")
+        if any(s.id == sid and os.path.dirname(s.seg) == folder for s in subjects):
+            raise ListingError(f"{folder}: subject {sid!r} has both a .nii and a .nii.gz "
+                               "segmentation")
+        subjects.append(Subject(sid, path, _find_nifti(folder, sid + "_image")))
+    if not subjects:
+        raise ListingError(f"{folder}: no subjects found (expected <id>_seg.nii.gz files "
+                           "or sub-folders holding seg.nii.gz)")
+    return sorted(_check_unique(subjects, folder), key=lambda s: s.id)
+
+
+def read_manifest(path) -> list:
+    """Subjects of a CSV manifest with columns ``id,seg[,image]`` (others ignored).
+
+    Relative paths are relative to the CSV's folder; an empty ``image`` means none.
+    Missing files are *not* refused here: such a subject fails on its own and the rest
+    of the cohort runs.
+    """
+    path = os.path.abspath(os.fspath(path))
+    base = os.path.dirname(path)
+    try:
+        with open(path, newline="", encoding="utf-8-sig") as fh:
+            rows = list(csv.DictReader(fh))
+            fields = [f.strip().lower() for f in (rows and list(rows[0]) or [])]
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise ListingError(f"{path}: cannot read the manifest ({exc})") from None
+    if not rows:
+        raise ListingError(f"{path}: manifest has no rows (need a header 'id,seg,image' "
+                           "and one row per subject)")
+    if "id" not in fields or "seg" not in fields:
+        raise ListingError(f"{path}: manifest needs columns 'id' and 'seg' (has "
+                           f"{fields})")
+    subjects = []
+    for i, row in enumerate(rows, start=2):
+        row = {(k or "").strip().lower(): (v or "").strip() if isinstance(v, str) else v
+               for k, v in row.items()}
+        where = f"{path}, line {i}"
+        sid = sanitize_id(row.get("id"), where)
+        seg = row.get("seg") or ""
+        if not seg:
+            raise ListingError(f"{where}: empty 'seg' for subject {sid!r}")
+        image = row.get("image") or None
+        res = lambda p: os.path.normpath(p if os.path.isabs(p) else os.path.join(base, p))  # noqa: E731
+        subjects.append(Subject(sid, res(seg), res(image) if image else None))
+    return sorted(_check_unique(subjects, path), key=lambda s: s.id)
+
+
+def discover(input_path) -> list:
+    """Subjects of a folder (:func:`discover_folder`) or CSV manifest
+    (:func:`read_manifest`), sorted by id.  Raises :class:`ListingError`."""
+    p = os.fspath(input_path)
+    if os.path.isdir(p):
+        return discover_folder(p)
+    if os.path.isfile(p):
+        if not p.lower().endswith((".csv", ".tsv", ".txt")):
+            raise ListingError(f"{p}: INPUT must be a folder or a .csv manifest")
+        return read_manifest(p)
+    raise ListingError(f"{p}: no such folder or manifest")
+
+
+def shard(subjects, rank=0, world_size=1) -> list:
+    """This rank's subjects: sort by id, subject ``i`` goes to rank ``i % world_size``.
+    Every subject lands on exactly one rank."""
+    if not 0 <= rank < world_size:
+        raise ValueError(f"rank {rank} outside world of {world_size}")
+    ordered = sorted(subjects, key=lambda s: s.id)
+    return ordered[rank::world_size]
+
+
+def check_layout(subjects, out):
+    """Refuse an output folder that holds or would overwrite inputs: no input may lie
+    inside ``<out>/<id>`` (of any subject) or the cohort's state folders."""
+    out = os.path.realpath(out)
+    guarded = {os.path.join(out, s.id) for s in subjects} | {
+        os.path.join(out, STATE_DIR), os.path.join(out, MESH_CACHE)}
+    for s in subjects:
+        for p in (s.seg, s.image):
+            if p is None:
+                continue
+            rp = os.path.realpath(p)
+            for g in guarded:
+                if rp == g or rp.startswith(g + os.sep):
+                    raise ListingError(f"{p}: input lies inside the output folder's subject "
+                                       f"folder {g}; choose another --out (inputs are never "
+                                       "overwritten)")
+            if rp in {os.path.join(out, n) for n in RESERVED}:
+                raise ListingError(f"{p}: input would be overwritten by the cohort summary")
+
+
+# ---------------------------------------------------------------------------------------
+# Content hashes and options
+# ---------------------------------------------------------------------------------------
+def content_sha256(path, chunk=1 << 20) -> str:
+    """sha256 of a file's *content*: gzip files are hashed decompressed, so the same
+    volume written twice (gzip headers carry a time stamp) has the same hash."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        magic = fh.read(2)
+        fh.seek(0)
+        src = gzip.GzipFile(fileobj=fh, mode="rb") if magic == b"\x1f\x8b" else fh
+        try:
+            while True:
+                b = src.read(chunk)
+                if not b:
+                    break
+                h.update(b)
+        except (OSError, EOFError, gzip.BadGzipFile) as exc:
+            raise OSError(f"{path}: cannot read ({type(exc).__name__}: {exc})") from None
+    return h.hexdigest()
+
+
+def subject_hashes(subject) -> dict:
+    """``{"seg", "image", "input"}`` content hashes (``input`` covers both)."""
+    for p, what in ((subject.seg, "segmentation"), (subject.image, "image")):
+        if p is not None and not os.path.isfile(p):
+            raise FileNotFoundError(f"{p}: {what} file does not exist")
+    seg = content_sha256(subject.seg)
+    img = content_sha256(subject.image) if subject.image else None
+    key = hashlib.sha256(f"seg:{seg};image:{img}".encode()).hexdigest()
+    return {"seg": seg, "image": img, "input": key}
+
+
+@dataclass
+class CohortOptions:
+    """Per-subject flattening options shared by a cohort (as :func:`flatten_subject`)."""
+
+    lam: float = 1.0
+    target_tets: int = 6500
+    label: int | None = None
+    voxel_size: float | None = None
+    h: float | None = None
+    solver_options: dict = field(default_factory=dict)
+    preview: bool = True
+
+    def result_key(self) -> dict:
+        """Options that change a subject's outputs (not device / workers / batch size,
+        which change results only at rounding level)."""
+        from . import __version__
+        return {"lam": float(self.lam), "target_tets": int(self.target_tets),
+                "label": self.label, "voxel_size": self.voxel_size, "h": self.h,
+                "solver_options": {k: self.solver_options[k]
+                                   for k in sorted(self.solver_options)},
+                "preview": bool(self.preview), "torch_flatten": __version__}
+
+    def result_hash(self) -> str:
+        return hashlib.sha256(json.dumps(self.result_key(), sort_keys=True,
+                                         default=str).encode()).hexdigest()
+
+
+def mesh_cache_path(out, hashes, options) -> str:
+    """``<out>/.mesh_cache/<seg sha256>-l<label>-t<tets>.npz``: the mesh depends on the
+    segmentation's content, the label and the tet target only."""
+    lab = "any" if options.label is None else str(int(options.label))
+    return os.path.join(out, MESH_CACHE,
+                        f"{hashes['seg']}-l{lab}-t{int(options.target_tets)}.npz")
+
+
+def subject_status(subject_dir, hashes, options):
+    """``(done, reason, metrics)``: is ``subject_dir`` a complete result for these inputs
+    and options?  Complete: every DESIGN.md output file present and non-empty,
+    metrics.json parses, its ``cohort`` record has the same input hash and options
+    hash."""
+    from .pipeline import OUTPUT_FILES
+
+    if os.path.islink(subject_dir):
+        return False, "subject folder is a symbolic link", None
+    if not os.path.isdir(subject_dir):
+        return False, "no output yet", None
+    want = [f for f in OUTPUT_FILES if options.preview or f != "preview.png"]
+    missing = [f for f in want if not os.path.isfile(os.path.join(subject_dir, f))
+               or os.path.getsize(os.path.join(subject_dir, f)) == 0]
+    if missing:
+        return False, f"incomplete (missing {', '.join(missing)})", None
+    try:
+        with open(os.path.join(subject_dir, "metrics.json")) as fh:
+            metrics = json.load(fh)
+    except (OSError, ValueError) as exc:
+        return False, f"metrics.json unreadable ({exc})", None
+    rec = metrics.get("cohort") if isinstance(metrics, dict) else None
+    if not isinstance(rec, dict):
+        return False, "not written by a cohort run", None
+    if rec.get("input_sha256") != hashes["input"]:
+        return False, "inputs changed", None
+    if rec.get("options_sha256") != options.result_hash():
+        return False, "options changed", None
+    return True, "done", metrics
+
+
+# ---------------------------------------------------------------------------------------
+# Worker side (spawned pool processes)
+# ---------------------------------------------------------------------------------------
+def _worker_init():
+    """Pool worker: one thread for torch / BLAS (the pool is the parallelism), ignore
+    SIGINT (the parent decides how to stop)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        import torch
+        torch.set_num_threads(1)
+    except Exception:  # pragma: no cover
+        pass
+
+
+def _load_cached_mesh(path):
+    import numpy as np
+    with np.load(path, allow_pickle=False) as z:
+        verts, tets = np.asarray(z["verts"], np.float64), np.asarray(z["tets"], np.int64)
+        info = json.loads(str(z["info"])) if "info" in z.files else {}
+    return verts, tets, info
+
+
+def prepare_task(task):
+    """Prepare one subject (load .. tets), with the mesh cache.  Never raises: returns
+    ``{"id", "ok", "prepared" | "error", "mesh_cache", "seconds"}``."""
+    from . import imaging
+    from .pipeline import prepare_subject
+
+    sid, seg, image, opts, cache, fallback_mesh, mesh_options = task
+    t0 = time.perf_counter()
+    try:
+        mesh = None
+        info = None
+        src = None
+        if cache and os.path.isfile(cache):
+            try:
+                verts, tets, info = _load_cached_mesh(cache)
+                mesh, src = (verts, tets), "cache"
+            except Exception:
+                mesh = None                 # unreadable cache entry: mesh again
+        if mesh is None and fallback_mesh and os.path.isfile(fallback_mesh):
+            verts, tets = imaging.load_mesh(fallback_mesh)
+            mesh, info, src = (verts, tets), {"source": "subject mesh.npz"}, "subject"
+        with warnings_caught() as notes:
+            prep = prepare_subject(seg, image, label=opts.label, target_tets=opts.target_tets,
+                                   mesh=mesh, h=opts.h, mesh_options=mesh_options,
+                                   keep_image=False)
+        if mesh is None:
+            info = dict(prep.mesh_info)
+            if cache:
+                os.makedirs(os.path.dirname(cache), exist_ok=True)
+                import numpy as np
+                imaging.save_mesh(cache, prep.verts, prep.tets,
+                                  info=np.array(json.dumps(info)))
+            src = "new"
+        prep.mesh_info = {**(info or {}), "cache": src,
+                          "cache_file": os.path.basename(cache) if cache else None}
+        del notes
+        return {"id": sid, "ok": True, "prepared": prep, "seconds": time.perf_counter() - t0}
+    except Exception as exc:  # one bad subject never stops the cohort
+        return {"id": sid, "ok": False, "error": _describe(exc),
+                "traceback": traceback.format_exc(limit=6),
+                "seconds": time.perf_counter() - t0}
+
+
+@contextlib.contextmanager
+def warnings_caught():
+    import warnings
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        yield w
+
+
+def _describe(exc):
+    msg = str(exc).strip().replace("\n", " ")
+    name = type(exc).__name__
+    return msg if name in ("InputError", "OutputDirError") else f"{name}: {msg}"
+
+
+# ---------------------------------------------------------------------------------------
+# Progress
+# ---------------------------------------------------------------------------------------
+def _fmt_s(s):
+    if s is None or not math.isfinite(s):
+        return "--:--"
+    s = int(round(s))
+    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}" if s >= 3600 else f"{s // 60}:{s % 60:02d}"
+
+
+class Progress:
+    """One line per finished subject on stderr with a bar, counts, elapsed and ETA."""
+
+    def __init__(self, total, *, rank=0, world=1, quiet=False, stream=None):
+        self.total, self.done, self.ok, self.failed, self.reused = total, 0, 0, 0, 0
+        self.t0 = time.perf_counter()
+        self.quiet = quiet
+        self.stream = stream or sys.stderr
+        self.prefix = f"[rank {rank}/{world}] " if world > 1 else ""
+        self.processed = 0
+
+    def note(self, msg):
+        if not self.quiet:
+            print(f"{self.prefix}{msg}", file=self.stream, flush=True)
+
+    def update(self, rec):
+        self.done += 1
+        if rec["status"] == "ok":
+            self.ok += 1
+        else:
+            self.failed += 1
+        if rec.get("reused"):
+            self.reused += 1
+        else:
+            self.processed += 1
+        if self.quiet:
+            return
+        el = time.perf_counter() - self.t0
+        todo = self.total - self.done
+        rate = el / self.processed if self.processed else None
+        eta = rate * todo if rate is not None else (0.0 if todo == 0 else None)
+        width = 20
+        fill = int(width * self.done / max(self.total, 1))
+        bar = "#" * fill + "-" * (width - fill)
+        s = rec.get("seconds") or {}
+        what = ("reused" if rec.get("reused") else
+                f"{rec['status']} {s.get('total', 0.0):.1f}s" if rec["status"] == "ok"
+                else "FAILED")
+        err = f": {rec['error'][:80]}" if rec["status"] != "ok" else ""
+        print(f"{self.prefix}[{bar}] {self.done:>{len(str(self.total))}}/{self.total} "
+              f"{rec['id']} {what}{err} | {self.ok} ok, {self.failed} failed | elapsed "
+              f"{_fmt_s(el)}, ETA {_fmt_s(eta)}", file=self.stream, flush=True)
+
+
+# ---------------------------------------------------------------------------------------
+# Scheduling
+# ---------------------------------------------------------------------------------------
+def _headline(metrics):
+    td = metrics.get("template_distance_vox") or {}
+    return {"template_distance_median_vox": td.get("median"),
+            "template_distance_p95_vox": td.get("p95"),
+            "distortion_above_min": metrics.get("distortion_above_min"),
+            "flipped_tets": metrics.get("flipped_tets"),
+            "iterations": metrics.get("iterations"), "converged": metrics.get("converged"),
+            "n_tets": metrics.get("n_tets"), "h_mm": metrics.get("h_mm")}
+
+
+def _record(subject, status, *, error=None, metrics=None, seconds=None, reused=False,
+            rank=0, batch=None, out=None):
+    rec = {"id": subject.id, "status": status, "error": error or "",
+           "seg": subject.seg, "image": subject.image, "reused": bool(reused),
+           "rank": rank, "batch": batch,
+           "out_dir": os.path.join(out, subject.id) if (out and status == "ok") else ""}
+    rec.update(_headline(metrics or {}))
+    rec["seconds"] = {k: float(v) for k, v in (seconds or {}).items()
+                      if isinstance(v, (int, float))}
+    return rec
+
+
+class _Stop:
+    """SIGINT: the first one asks for a clean stop after the subject being written, a
+    second one interrupts at once."""
+
+    def __init__(self):
+        self.requested = False
+        self._old = None
+
+    def __enter__(self):
+        import threading
+        if threading.current_thread() is threading.main_thread():
+            self._old = signal.signal(signal.SIGINT, self._handler)
+        return self
+
+    def _handler(self, signum, frame):
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        print(f"{PROG}: interrupted: stopping after the subject being written (Ctrl-C "
+              "again to stop at once)", file=sys.stderr, flush=True)
+
+    def __exit__(self, *exc):
+        if self._old is not None:
+            signal.signal(signal.SIGINT, self._old)
+        return False
+
+
+@contextlib.contextmanager
+def _single_thread_env():
+    """Spawned pool workers inherit these: one BLAS / OpenMP thread each."""
+    keys = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
+    old = {k: os.environ.get(k) for k in keys}
+    os.environ.update({k: "1" for k in keys})
+    try:
+        yield
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+class _Preparer:
+    """Runs :func:`prepare_task` in order, inline (``workers=0``) or in a spawned process
+    pool that keeps at most ``window`` subjects ahead of the consumer.  A worker that
+    dies (a crash in fTetWild) breaks the pool: a fresh pool is made and unfinished
+    subjects are retried once; a subject that breaks the pool twice fails."""
+
+    def __init__(self, tasks, workers, window):
+        self.tasks = list(tasks)
+        self.workers = int(workers)
+        self.window = max(int(window), 1)
+        self.next = 0
+        self.futures = {}
+        self.crashes = {}
+        self.pool = None
+        self._env = None
+
+    def __enter__(self):
+        if self.workers > 0 and self.tasks:
+            self._env = _single_thread_env()
+            self._env.__enter__()
+            self._new_pool()
+        return self
+
+    def _new_pool(self):
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+        self.pool = ProcessPoolExecutor(max_workers=min(self.workers, len(self.tasks)),
+                                        mp_context=mp.get_context("spawn"),
+                                        initializer=_worker_init)
+
+    def _fill(self, upto):
+        while self.pool is not None and self.next < len(self.tasks) and (
+                self.next <= upto or len(self.futures) < self.window):
+            i = self.next
+            self.futures[i] = self.pool.submit(prepare_task, self.tasks[i])
+            self.next += 1
+
+    def get(self, i):
+        """The result of task ``i`` (tasks are consumed in increasing order)."""
+        if self.pool is None:
+            return prepare_task(self.tasks[i])
+        from concurrent.futures.process import BrokenProcessPool
+        while True:
+            self._fill(i)
+            fut = self.futures[i]
+            try:
+                out = fut.result()
+                del self.futures[i]
+                self._fill(i)
+                return out
+            except BrokenProcessPool:
+                pending = sorted(self.futures)
+                for j in pending:
+                    f = self.futures[j]
+                    if not f.done() or f.exception() is not None:
+                        self.crashes[j] = self.crashes.get(j, 0) + 1
+                with contextlib.suppress(Exception):
+                    self.pool.shutdown(wait=False, cancel_futures=True)
+                keep = {j: f for j, f in self.futures.items()
+                        if f.done() and f.exception() is None}
+                self.futures = keep
+                self._new_pool()
+                for j in pending:
+                    if j in keep:
+                        continue
+                    if self.crashes.get(j, 0) >= 2:
+                        from concurrent.futures import Future
+                        f = Future()
+                        f.set_result({"id": self.tasks[j][0], "ok": False, "seconds": 0.0,
+                                      "error": "the worker process died while preparing this "
+                                               "subject (crash in meshing?)"})
+                        self.futures[j] = f
+                    else:
+                        self.futures[j] = self.pool.submit(prepare_task, self.tasks[j])
+
+    def cancel(self):
+        if self.pool is not None:
+            for f in self.futures.values():
+                f.cancel()
+            self.pool.shutdown(wait=False, cancel_futures=True)
+            self.pool = None
+
+    def __exit__(self, *exc):
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=True)
+            self.pool = None
+        if self._env is not None:
+            self._env.__exit__(None, None, None)
+        return False
+
+
+def run_cohort(subjects, out, options=None, *, device="cpu", workers=0, batch_size=4,
+               resume=True, rank=0, world_size=1, quiet=False, progress=None):
+    """Flatten this rank's share of ``subjects`` into ``out`` (one folder per subject).
+
+    Parameters
+    ----------
+    subjects : all subjects of the cohort (:func:`discover`); this call handles
+        ``shard(subjects, rank, world_size)``.
+    out : output folder.
+    options : :class:`CohortOptions`.
+    device : solver / resampling device.
+    workers : process-pool size for the CPU-bound stages (0: in this process).
+    batch_size : subjects per :func:`flatten_batch` solve (fixed batches by position).
+    resume : skip subjects whose outputs are complete and match (:func:`subject_status`).
+
+    Returns
+    -------
+    dict with ``records`` (one per subject of the shard, sorted by id), ``wall_seconds``,
+    ``processed`` (subjects run now, not reused), ``interrupted``.
+    """
+    import torch
+
+    from . import flatten_batch
+    from .pipeline import finish_subject
+
+    options = options or CohortOptions()
+    out = os.path.abspath(out)
+    batch_size = max(int(batch_size), 1)
+    mine = shard(subjects, rank, world_size)
+    prog = progress or Progress(len(mine), rank=rank, world=world_size, quiet=quiet)
+    t_start = time.perf_counter()
+    records = {}
+    solver_opts = dict(options.solver_options)
+
+    # ---- hashes (threads: hashlib and zlib release the GIL) and resume state ---------
+    from concurrent.futures import ThreadPoolExecutor
+
+    def _hash(s):
+        try:
+            return s.id, subject_hashes(s), None
+        except Exception as exc:
+            return s.id, None, _describe(exc)
+
+    with ThreadPoolExecutor(max(1, min(4, workers or 1))) as tp:
+        hashed = {sid: (h, e) for sid, h, e in tp.map(_hash, mine)}
+    state = {}
+    for s in mine:
+        h, err = hashed[s.id]
+        if err is not None:
+            records[s.id] = _record(s, "failed", error=err, rank=rank)
+            state[s.id] = "failed"
+            continue
+        sdir = os.path.join(out, s.id)
+        _clean_partials(out, s.id)
+        done, why, metrics = subject_status(sdir, h, options) if resume else (False, "", None)
+        if done:
+            records[s.id] = _record(s, "ok", metrics=metrics, seconds=metrics.get("seconds"),
+                                    reused=True, rank=rank,
+                                    batch=(metrics.get("cohort") or {}).get("batch", {}).get("index"),
+                                    out=out)
+            state[s.id] = "done"
+        else:
+            state[s.id] = "todo"
+    batches = [mine[i:i + batch_size] for i in range(0, len(mine), batch_size)]
+    # Which subjects must be prepared: every valid member of a batch with work left (done
+    # members too: the batch must be solved exactly as an uninterrupted run solves it).
+    tasks, task_of = [], {}
+    for b in batches:
+        if not any(state[s.id] == "todo" for s in b):
+            continue
+        for s in b:
+            if state[s.id] == "failed":
+                continue
+            h = hashed[s.id][0]
+            cache = mesh_cache_path(out, h, options)
+            fallback = os.path.join(out, s.id, "mesh.npz") if state[s.id] == "done" else None
+            if state[s.id] == "done" and not os.path.isfile(cache) and not (
+                    fallback and os.path.isfile(fallback)):
+                continue                     # cannot reproduce its mesh: leave it out
+            task_of[s.id] = len(tasks)
+            tasks.append((s.id, s.seg, s.image, options, cache, fallback,
+                          {"num_threads": 1} if workers > 0 else {}))
+    for s in mine:                           # reused / failed-early show up at once
+        if state[s.id] != "todo" and s.id in records:
+            prog.update(records[s.id])
+    n_todo = sum(v == "todo" for v in state.values())
+    prog.note(f"{len(mine)} subjects on this rank: {n_todo} to do, "
+              f"{sum(v == 'done' for v in state.values())} already done, "
+              f"{len(batches)} batch(es) of <= {batch_size}; {workers} worker process(es); "
+              f"device {device}")
+    interrupted = False
+    window = max(workers, 1) + batch_size
+    with _Stop() as stop, _Preparer(tasks, workers, window) as prep:
+        for bi, b in enumerate(batches):
+            if stop.requested:
+                interrupted = True
+                break
+            members = [s for s in b if s.id in task_of]
+            if not any(state[s.id] == "todo" for s in members):
+                continue
+            got = []
+            for s in members:
+                r = prep.get(task_of[s.id])
+                if r["ok"]:
+                    got.append((s, r["prepared"]))
+                elif state[s.id] == "todo":
+                    rec = _record(s, "failed", error=r["error"], rank=rank, batch=bi,
+                                  seconds={"prepare": r["seconds"]})
+                    records[s.id] = rec
+                    state[s.id] = "failed"
+                    prog.update(rec)
+            if not got:
+                continue
+            results, solve_err, t_solve = _solve(got, options, solver_opts, device,
+                                                 flatten_batch)
+            tets_total = sum(len(p.tets) for _, p in got) or 1
+            for (s, p), res in zip(got, results):
+                if state[s.id] != "todo":
+                    continue
+                if stop.requested:
+                    interrupted = True
+                    break
+                if isinstance(res, BaseException) or res is None:
+                    err = solve_err.get(s.id, "solver failed")
+                    rec = _record(s, "failed", error=err, rank=rank, batch=bi,
+                                  seconds=p.seconds)
+                else:
+                    rec = _finish(s, p, res, out, options, device, hashed[s.id][0], bi,
+                                  [m.id for m, _ in got], t_solve * len(p.tets) / tets_total,
+                                  t_solve, rank, finish_subject)
+                records[s.id] = rec
+                state[s.id] = rec["status"]
+                prog.update(rec)
+            if interrupted:
+                break
+        if interrupted or stop.requested:
+            interrupted = True
+            prep.cancel()
+    for s in mine:
+        if s.id not in records:
+            records[s.id] = _record(s, "failed", error="not run (interrupted)", rank=rank)
+    del torch
+    return {"records": [records[s.id] for s in mine],
+            "wall_seconds": time.perf_counter() - t_start,
+            "processed": sum(1 for r in records.values() if not r["reused"]
+                             and r["error"] != "not run (interrupted)"),
+            "interrupted": interrupted}
+
+
+def _solve(got, options, solver_opts, device, flatten_batch):
+    """One flatten_batch over the prepared subjects; if it fails, each alone (so one bad
+    mesh fails alone).  Returns (results list, errors by id, seconds)."""
+    t0 = time.perf_counter()
+    errors = {}
+    inputs = [p.solver_input() for _, p in got]
+    try:
+        results = flatten_batch(inputs, lam=options.lam, device=device, **solver_opts)
+    except Exception:
+        if len(got) == 1:
+            results = [None]
+            errors[got[0][0].id] = _describe(sys.exc_info()[1])
+        else:
+            results = []
+            for (s, _), inp in zip(got, inputs):
+                try:
+                    results.append(flatten_batch([inp], lam=options.lam, device=device,
+                                                 **solver_opts)[0])
+                except Exception as exc:
+                    results.append(None)
+                    errors[s.id] = _describe(exc)
+    return results, errors, time.perf_counter() - t0
+
+
+def _finish(s, p, res, out, options, device, hashes, bi, member_ids, share, t_batch, rank,
+            finish_subject):
+    sdir = os.path.join(out, s.id)
+    extra = {"cohort": {"id": s.id, "input_sha256": hashes["input"],
+                        "seg_sha256": hashes["seg"], "image_sha256": hashes["image"],
+                        "options": options.result_key(),
+                        "options_sha256": options.result_hash(),
+                        "batch": {"index": bi, "members": member_ids,
+                                  "solve_seconds": t_batch}}}
+    try:
+        if os.path.islink(sdir):
+            raise ValueError(f"{sdir}: subject folder is a symbolic link; refusing to write")
+        force = os.path.isdir(sdir)
+        out_ = finish_subject(p, res, sdir, device=device, voxel_size=options.voxel_size,
+                              force=force, preview=options.preview, solve_seconds=share,
+                              extra_metrics=extra)
+        return _record(s, "ok", metrics=out_["metrics"], seconds=out_["seconds"], rank=rank,
+                       batch=bi, out=out)
+    except Exception as exc:
+        return _record(s, "failed", error=_describe(exc), rank=rank, batch=bi,
+                       seconds=p.seconds)
+
+
+def _clean_partials(out, sid):
+    """Remove staged folders a killed run left behind for this subject."""
+    import shutil
+    if not os.path.isdir(out):
+        return
+    for name in os.listdir(out):
+        if name.startswith(f".{sid}.partial-") or name.startswith(f".{sid}.old-"):
+            shutil.rmtree(os.path.join(out, name), ignore_errors=True)
+
+
+# ---------------------------------------------------------------------------------------
+# Summary and report
+# ---------------------------------------------------------------------------------------
+def _csv_value(v):
+    if v is None:
+        return ""
+    if isinstance(v, bool):
+        return "1" if v else "0"
+    if isinstance(v, float):
+        return f"{v:.6g}" if math.isfinite(v) else ""
+    return str(v)
+
+
+def _row(rec):
+    s = rec.get("seconds") or {}
+    row = {k: rec.get(k) for k in SUMMARY_COLUMNS}
+    for st in STAGE_COLUMNS + ("total",):
+        row[f"seconds_{st}"] = s.get(st)
+    return row
+
+
+def cohort_stats(records, wall_seconds, processed):
+    """Counts, subjects per minute and the share of time per stage."""
+    ok = [r for r in records if r["status"] == "ok"]
+    fresh = [r for r in ok if not r["reused"]]
+    stage = {st: sum((r["seconds"] or {}).get(st, 0.0) for r in fresh) for st in STAGE_COLUMNS}
+    tot = sum(stage.values()) or 1.0
+    return {"n_subjects": len(records), "ok": len(ok),
+            "failed": sum(r["status"] != "ok" for r in records),
+            "reused": sum(bool(r["reused"]) for r in records),
+            "processed": processed, "wall_seconds": wall_seconds,
+            "subjects_per_minute": (60.0 * processed / wall_seconds) if wall_seconds > 0 else None,
+            "stage_seconds": stage,
+            "stage_share": {k: v / tot for k, v in stage.items()}}
+
+
+def write_summary(out, records, meta):
+    """Write ``summary.csv`` (columns :data:`SUMMARY_COLUMNS`, one row per subject sorted
+    by id) and ``summary.json`` (``cohort``: run statistics and options; ``subjects``: per
+    id status, error, headline metrics, seconds per stage) atomically."""
+    from .outputs import atomic_path, write_json
+
+    records = sorted(records, key=lambda r: r["id"])
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(SUMMARY_COLUMNS), lineterminator="\n")
+    w.writeheader()
+    for r in records:
+        w.writerow({k: _csv_value(v) for k, v in _row(r).items()})
+    with atomic_path(os.path.join(out, "summary.csv")) as tmp:
+        with open(tmp, "w", newline="") as fh:
+            fh.write(buf.getvalue())
+    subjects = {}
+    for r in records:
+        subjects[r["id"]] = {k: r[k] for k in ("status", "error", "seg", "image", "reused",
+                                               "rank", "batch", "out_dir")}
+        subjects[r["id"]]["metrics"] = {k: r.get(k) for k in _headline({})}
+        subjects[r["id"]]["seconds"] = r.get("seconds") or {}
+    write_json(os.path.join(out, "summary.json"), {"cohort": meta, "subjects": subjects})
+
+
+def _md_num(v, fmt):
+    return "" if v is None else format(v, fmt)
+
+
+def write_report(out, records, meta):
+    """``report.md`` (Markdown table + run statistics) and ``report.png`` (template
+    distance, distortion, iterations and seconds per stage for every subject)."""
+    from .outputs import atomic_path
+
+    records = sorted(records, key=lambda r: r["id"])
+    st = meta
+    lines = [f"# Cohort report: {meta.get('input') or 'demo'}", "",
+             f"{st['ok']} ok, {st['failed']} failed ({st['reused']} reused from an earlier "
+             f"run) of {st['n_subjects']} subjects; {st['processed']} processed in "
+             f"{st['wall_seconds']:.1f} s"
+             + (f" = {st['subjects_per_minute']:.2f} subjects/minute" if st.get(
+                 "subjects_per_minute") else "")
+             + f"; {meta.get('world_size', 1)} rank(s), {meta.get('workers')} worker "
+               f"process(es) per rank, batch size {meta.get('batch_size')}, device "
+               f"{meta.get('device')}.", ""]
+    if st.get("processed"):
+        share = ", ".join(f"{k} {100 * v:.0f}%" for k, v in st["stage_share"].items()
+                          if v >= 0.005)
+        lines += [f"Time per stage (summed over processed subjects): {share}.", ""]
+    lines += ["| id | status | template distance median (vox) | p95 (vox) | distortion above "
+              "min | flipped | iterations | tets | seconds | error |",
+              "|---|---|---:|---:|---:|---:|---:|---:|---:|---|"]
+    for r in records:
+        err = (r["error"] or "").replace("|", "\\|")[:120]
+        lines.append(
+            f"| {r['id']} | {r['status']}{' (reused)' if r['reused'] else ''} | "
+            f"{_md_num(r['template_distance_median_vox'], '.3f')} | "
+            f"{_md_num(r['template_distance_p95_vox'], '.3f')} | "
+            f"{_md_num(r['distortion_above_min'], '.4f')} | "
+            f"{'' if r['flipped_tets'] is None else r['flipped_tets']} | "
+            f"{'' if r['iterations'] is None else r['iterations']} | "
+            f"{'' if r['n_tets'] is None else r['n_tets']} | "
+            f"{_md_num((r['seconds'] or {}).get('total'), '.1f')} | {err} |")
+    with atomic_path(os.path.join(out, "report.md")) as tmp:
+        with open(tmp, "w") as fh:
+            fh.write("\n".join(lines) + "\n")
+    _report_png(os.path.join(out, "report.png"), records, meta)
+
+
+def _report_png(path, records, meta):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from .outputs import atomic_path
+
+    ids = [r["id"] for r in records]
+    x = np.arange(len(ids))
+    ok = np.array([r["status"] == "ok" for r in records], bool)
+    val = lambda k: np.array([np.nan if r.get(k) is None else float(r[k]) for r in records])  # noqa: E731
+    fig, axes = plt.subplots(2, 2, figsize=(max(8, 0.45 * len(ids) + 4), 7.5))
+    panels = [("template_distance_median_vox", "template distance, median (voxels)"),
+              ("distortion_above_min", "distortion above minimum"),
+              ("iterations", "solver iterations")]
+    for ax, (key, title) in zip(axes.flat[:3], panels):
+        v = val(key)
+        ax.bar(x[ok], np.nan_to_num(v[ok]), color="tab:blue")
+        if key == "template_distance_median_vox":
+            p95 = val("template_distance_p95_vox")
+            ax.plot(x[ok], p95[ok], "k_", markersize=12, label="p95")
+            ax.legend(loc="upper right", fontsize=7)
+        for xi in x[~ok]:
+            ax.axvline(xi, color="tab:red", alpha=0.3, lw=6)
+        ax.set_title(title, fontsize=9)
+    ax = axes.flat[3]
+    bottom = np.zeros(len(ids))
+    for st, col in zip(STAGE_COLUMNS, plt.cm.tab10.colors):
+        v = np.array([(r["seconds"] or {}).get(st, 0.0) if r["status"] == "ok" else 0.0
+                      for r in records])
+        ax.bar(x, v, bottom=bottom, color=col, label=st)
+        bottom += v
+    ax.set_title("seconds per stage (reused: from the earlier run)", fontsize=9)
+    ax.legend(fontsize=6, ncol=4, loc="upper right")
+    for a in axes.flat:
+        a.set_xticks(x)
+        a.set_xticklabels(ids, rotation=60, ha="right", fontsize=6)
+    spm = meta.get("subjects_per_minute")
+    fig.suptitle(f"{meta['ok']} ok, {meta['failed']} failed (red) of {meta['n_subjects']}"
+                 + (f"; {spm:.2f} subjects/min" if spm else ""), fontsize=10)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=80, format="png")
+    plt.close(fig)
+
+
+def format_table(records, meta, max_rows=30):
+    """The final one-screen table (stdout)."""
+    records = sorted(records, key=lambda r: r["id"])
+    w = max([len(r["id"]) for r in records] + [2])
+    head = (f"{'id':<{w}}  {'status':<7} {'dist med':>8} {'distort':>8} {'iters':>5} "
+            f"{'tets':>6} {'sec':>6}  error")
+    lines = [head, "-" * len(head)]
+    shown = records
+    failed_first = sorted(records, key=lambda r: r["status"] == "ok")
+    if len(records) > max_rows:
+        shown = sorted(failed_first[:max_rows], key=lambda r: r["id"])
+    for r in shown:
+        f = lambda v, fmt: "" if v is None else format(v, fmt)  # noqa: E731
+        lines.append(f"{r['id']:<{w}}  {r['status'] + ('*' if r['reused'] else ''):<7} "
+                     f"{f(r['template_distance_median_vox'], '8.3f'):>8} "
+                     f"{f(r['distortion_above_min'], '8.4f'):>8} "
+                     f"{f(r['iterations'], 'd'):>5} {f(r['n_tets'], 'd'):>6} "
+                     f"{f((r['seconds'] or {}).get('total'), '6.1f'):>6}  "
+                     f"{(r['error'] or '')[:60]}")
+    if len(records) > max_rows:
+        lines.append(f"... {len(records) - max_rows} more rows in summary.csv")
+    spm = meta.get("subjects_per_minute")
+    lines.append(f"{meta['ok']} ok, {meta['failed']} failed, {meta['reused']} reused (*) of "
+                 f"{meta['n_subjects']}; {meta['processed']} processed in "
+                 f"{meta['wall_seconds']:.1f} s"
+                 + (f" = {spm:.2f} subjects/minute" if spm else ""))
+    if meta.get("processed"):
+        lines.append("time per stage: " + ", ".join(
+            f"{k} {100 * v:.0f}%" for k, v in meta["stage_share"].items() if v >= 0.005))
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------
+# Distributed helpers
+# ---------------------------------------------------------------------------------------
+def _dist_env():
+    world = int(os.environ.get("WORLD_SIZE", "1") or 1)
+    rank = int(os.environ.get("RANK", "0") or 0)
+    local = int(os.environ.get("LOCAL_RANK", "0") or 0)
+    local_world = int(os.environ.get("LOCAL_WORLD_SIZE", "1") or 1)
+    return world, rank, local, local_world
+
+
+class _Dist:
+    """torch.distributed with gloo when WORLD_SIZE > 1 (only barriers are needed, and
+    gloo's CPU barrier works the same on GPU nodes without tying up NCCL), else no-op."""
+
+    def __init__(self, timeout_s):
+        self.world, self.rank, self.local_rank, self.local_world = _dist_env()
+        self.timeout_s = timeout_s
+        self.on = False
+
+    def __enter__(self):
+        if self.world > 1:
+            import datetime
+
+            import torch.distributed as dist
+            if not dist.is_initialized():
+                dist.init_process_group("gloo", timeout=datetime.timedelta(seconds=self.timeout_s))
+            self.on = True
+        return self
+
+    def barrier(self):
+        if self.on:
+            import torch.distributed as dist
+            dist.barrier()
+
+    def __exit__(self, *exc):
+        if self.on:
+            import torch.distributed as dist
+            with contextlib.suppress(Exception):
+                dist.destroy_process_group()
+        return False
+
+
+def _rank_file(out, rank, world):
+    return os.path.join(out, STATE_DIR, f"rank{rank:04d}-of-{world:04d}.json")
+
+
+@contextlib.contextmanager
+def _lock(out, rank, world):
+    """Refuse a second run on the same output folder (and rank) at the same time."""
+    import fcntl
+    d = os.path.join(out, STATE_DIR)
+    os.makedirs(d, exist_ok=True)
+    fh = open(os.path.join(d, f"lock-rank{rank:04d}-of-{world:04d}"), "w")
+    try:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            raise ListingError(f"{out}: another cohort run is using this output folder") from None
+        yield
+    finally:
+        fh.close()
+
+
+# ---------------------------------------------------------------------------------------
+# Command line
+# ---------------------------------------------------------------------------------------
+def _default_workers(local_world=1):
+    n = os.cpu_count() or 1
+    return max(1, min(4, n // max(local_world, 1)))
+
+
+def build_parser():
+    p = argparse.ArgumentParser(
+        prog="flatten_cohort.py",
+        description="Flatten a cohort of placenta segmentations (folder or CSV manifest); "
+                    "without INPUT, a small demo cohort of phantoms is generated and "
+                    "flattened. Writes one DESIGN.md folder per subject plus summary.csv, "
+                    "summary.json, report.md and report.png. Exit status: 0 all ok, 1 some "
+                    "failed, 2 bad usage or input listing, 130 interrupted.",
+        epilog="Folder naming rule: <id>_seg.nii.gz (+ optional <id>_image.nii.gz; .nii "
+               "also), or one sub-folder <id>/ holding seg.nii.gz (+ image.nii.gz). Manifest: "
+               "CSV with columns id,seg,image (paths relative to the CSV). Ids: "
+               "[A-Za-z0-9._-], unique. Under torchrun subjects are sharded by rank.")
+    p.add_argument("input", metavar="INPUT", nargs="?", default=None,
+                   help="folder or CSV manifest (default: generate the demo cohort)")
+    p.add_argument("--out", metavar="DIR", default="cohort_out",
+                   help="output folder (default ./cohort_out)")
+    p.add_argument("--device", default="cpu",
+                   help="cpu or cuda[:n] (default cpu); 'cuda' under torchrun means "
+                        "cuda:LOCAL_RANK")
+    p.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="processes for the CPU-bound stages (mask, surface, fTetWild); 0 = "
+                        "in the main process (default min(4, CPUs per rank))")
+    p.add_argument("--batch-size", type=int, default=None, metavar="B",
+                   help="subjects per batched solve (default 1 on cpu, where batching does "
+                        "not speed the solve up and a batch delays its first subject, 8 on "
+                        "cuda)")
+    p.add_argument("--resume", dest="resume", action="store_true", default=True,
+                   help="skip subjects whose outputs are complete and match (default)")
+    p.add_argument("--no-resume", dest="resume", action="store_false",
+                   help="redo every subject (the mesh cache is still used)")
+    p.add_argument("--lam", type=float, default=1.0, help="distortion weight (default 1)")
+    p.add_argument("--tets", type=int, default=6500, metavar="N",
+                   help="target tets per subject for fTetWild (default 6500)")
+    p.add_argument("--label", type=int, default=None, metavar="N",
+                   help="placenta label value (default: any non-zero voxel)")
+    p.add_argument("--voxel-size", type=float, default=None, metavar="MM",
+                   help="template voxel size (default: smallest input voxel size)")
+    p.add_argument("--h", type=float, default=None, metavar="MM",
+                   help="template half height for every subject (default: per subject)")
+    p.add_argument("--max-iter", type=int, default=None, metavar="N",
+                   help="solver iteration cap (default: the solver's)")
+    p.add_argument("--tol", type=float, default=None, help="solver gradient tolerance")
+    p.add_argument("--method", default=None, help="solver direction (preconditioned, lbfgs, gd)")
+    p.add_argument("--no-preview", action="store_true", help="no preview.png per subject")
+    p.add_argument("--demo-dir", metavar="DIR", default=None,
+                   help="where the demo cohort is generated (default: a temporary folder)")
+    p.add_argument("--demo-size", default="demo", help=argparse.SUPPRESS)
+    p.add_argument("--demo-n", type=int, default=None, help=argparse.SUPPRESS)
+    p.add_argument("--dist-timeout", type=float, default=24 * 3600.0, metavar="S",
+                   help="seconds a rank waits for the others at the final barrier")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    return p
+
+
+def _err(msg):
+    print(f"{PROG}: error: {msg}", file=sys.stderr, flush=True)
+
+
+def _options(args):
+    solver = {}
+    if args.max_iter is not None:
+        solver["max_iter"] = int(args.max_iter)
+    if args.tol is not None:
+        solver["tol"] = float(args.tol)
+    if args.method is not None:
+        solver["method"] = args.method
+    return CohortOptions(lam=args.lam, target_tets=args.tets, label=args.label,
+                         voxel_size=args.voxel_size, h=args.h, solver_options=solver,
+                         preview=not args.no_preview)
+
+
+def _resolve_device(device, local_rank, world):
+    import torch
+    dev = str(device)
+    if dev == "cuda" and world > 1:
+        dev = f"cuda:{local_rank}"
+    d = torch.device(dev)
+    if d.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ListingError(f"--device {device}: CUDA is not available here")
+        if d.index is not None and d.index >= torch.cuda.device_count():
+            raise ListingError(f"--device {dev}: only {torch.cuda.device_count()} GPU(s)")
+        if d.index is not None:
+            torch.cuda.set_device(d)
+    elif d.type != "cpu":
+        raise ListingError(f"--device {device}: use cpu or cuda[:n]")
+    return dev
+
+
+def make_demo(demo_dir, size="demo", n=None):
+    """Generate the bundled demo cohort (phantoms) into ``demo_dir``; return the folder."""
+    from .phantoms import make_cohort
+    os.makedirs(demo_dir, exist_ok=True)
+    make_cohort(demo_dir, n=n, size=size)
+    return demo_dir
+
+
+def main(argv=None) -> int:
+    """Entry point of ``scripts/flatten_cohort.py``; returns the exit status."""
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:          # argparse: 2 on bad usage, 0 on --help
+        return int(exc.code or 0)
+    world, rank, local_rank, local_world = _dist_env()
+    workers = args.workers if args.workers is not None else _default_workers(local_world)
+    if args.batch_size is None:
+        args.batch_size = 8 if str(args.device).startswith("cuda") else 1
+    if workers < 0 or args.batch_size < 1:
+        _err("--workers must be >= 0 and --batch-size >= 1")
+        return EXIT_USAGE
+    out = os.path.abspath(args.out)
+    if os.path.exists(out) and not os.path.isdir(out):
+        _err(f"{out}: output path exists and is not a folder")
+        return EXIT_USAGE
+    try:
+        with _Dist(args.dist_timeout) as dist:
+            return _main(args, dist, workers, out)
+    except ListingError as exc:
+        _err(str(exc))
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        _err("interrupted")
+        return EXIT_INTERRUPTED
+
+
+def _main(args, dist, workers, out):
+    import torch
+    world, rank = dist.world, dist.rank
+    t0 = time.perf_counter()
+    os.makedirs(out, exist_ok=True)
+    device = _resolve_device(args.device, dist.local_rank, world)
+    # ---- inputs -----------------------------------------------------------------------
+    input_desc = args.input
+    if args.input is None:
+        demo_dir = args.demo_dir
+        if demo_dir is None:
+            demo_dir = (os.path.join(out, ".demo_input") if world > 1 else
+                        tempfile.mkdtemp(prefix="torch_flatten_demo_"))
+        demo_dir = os.path.abspath(demo_dir)
+        if rank == 0:
+            if not args.quiet:
+                print(f"{PROG}: no INPUT given: generating the demo cohort (phantoms) in "
+                      f"{demo_dir}", file=sys.stderr, flush=True)
+            make_demo(demo_dir, args.demo_size, args.demo_n)
+        dist.barrier()
+        input_desc = f"demo cohort in {demo_dir}"
+        subjects = discover_folder(demo_dir)
+    else:
+        subjects = discover(args.input)
+    check_layout(subjects, out)
+    options = _options(args)
+    torch.set_num_threads(max(1, min(torch.get_num_threads(), (os.cpu_count() or 1))))
+    rank_file = _rank_file(out, rank, world)
+    with _lock(out, rank, world):
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(rank_file)
+        dist.barrier()                   # no rank reads a stale file of another
+        res = run_cohort(subjects, out, options, device=device, workers=workers,
+                         batch_size=args.batch_size, resume=args.resume, rank=rank,
+                         world_size=world, quiet=args.quiet)
+        from .outputs import write_json
+        write_json(rank_file, {"records": res["records"], "wall_seconds": res["wall_seconds"],
+                               "processed": res["processed"],
+                               "interrupted": res["interrupted"]})
+    mine_failed = any(r["status"] != "ok" for r in res["records"])
+    dist.barrier()
+    if rank != 0:
+        return (EXIT_INTERRUPTED if res["interrupted"] else
+                EXIT_FAILED if mine_failed else EXIT_OK)
+    # ---- rank 0: merge ------------------------------------------------------------------
+    records, processed, interrupted = [], 0, False
+    for r in range(world):
+        with open(_rank_file(out, r, world)) as fh:
+            part = json.load(fh)
+        records += part["records"]
+        processed += part["processed"]
+        interrupted |= bool(part["interrupted"])
+    ids = [r["id"] for r in records]
+    if sorted(ids) != sorted(s.id for s in subjects) or len(set(ids)) != len(ids):
+        raise RuntimeError("internal error: the ranks' subjects do not cover the cohort "
+                           "exactly once")
+    wall = time.perf_counter() - t0
+    meta = cohort_stats(records, wall, processed)
+    meta.update({"input": input_desc, "out": out, "world_size": world, "workers": workers,
+                 "batch_size": args.batch_size, "device": args.device,
+                 "resume": args.resume, "interrupted": interrupted,
+                 "options": options.result_key(),
+                 "torch_threads": torch.get_num_threads()})
+    write_summary(out, records, meta)
+    try:
+        write_report(out, records, meta)
+    except Exception as exc:          # a report problem must not hide the results
+        _err(f"could not write the report ({type(exc).__name__}: {exc})")
+    if not args.quiet or True:
+        print(format_table(records, meta))
+        print(f"summary: {os.path.join(out, 'summary.csv')}  report: "
+              f"{os.path.join(out, 'report.md')}")
+    if interrupted:
+        return EXIT_INTERRUPTED
+    return EXIT_FAILED if meta["failed"] else EXIT_OK
