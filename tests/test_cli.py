@@ -71,6 +71,10 @@ def _bad_cases(tmp):
     raw = tmp / "raw.nii"
     raw.write_bytes(os.urandom(400))
     cases.append(("garbage", [str(raw)], "raw.nii", "NIfTI"))
+    blob = open(good, "rb").read()
+    (tmp / "trunc.nii.gz").write_bytes(blob[: len(blob) // 2])     # unreadable data
+    cases.append(("truncated", [str(tmp / "trunc.nii.gz")], "trunc.nii.gz",
+                  "could not read the voxel data"))
     two = save_nifti(tmp / "twod.nii.gz", np.ones((20, 20), np.uint8), AFF)
     cases.append(("2D", [two], "twod.nii.gz", "2D"))
     img_grid = save_nifti(tmp / "img_grid.nii.gz", np.ones((30, 30, 17), np.float32), AFF)

@@ -136,8 +136,14 @@ def load_segmentation(path) -> Volume:
     return vol
 
 
-def check_same_grid(vol: Volume, ref: Volume, atol_mm: float = 1e-3):
-    """Raise :class:`InputError` (naming ``vol.path``) if ``vol`` is not on ``ref``'s grid."""
+def check_same_grid(vol: Volume, ref: Volume, atol_mm: float | None = None):
+    """Raise :class:`InputError` (naming ``vol.path``) if ``vol`` is not on ``ref``'s grid.
+
+    The grids match when their shapes agree and their corner voxels land within
+    ``atol_mm`` in world space (default: 1 % of the smallest voxel size, at least 1e-3 mm,
+    which absorbs float32 sform/qform rounding)."""
+    if atol_mm is None:
+        atol_mm = max(1e-3, 0.01 * float(ref.zooms.min()))
     if vol.shape3 != ref.shape3:
         raise InputError(vol.path, f"image grid {vol.shape3} does not match the segmentation "
                                    f"grid {ref.shape3} ({ref.path})")
