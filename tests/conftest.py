@@ -10,7 +10,6 @@ from __future__ import annotations
 import os
 
 import numpy as np
-import pytest
 
 
 def rotation(ax, ay, az):
@@ -120,17 +119,6 @@ def save_nifti(path, data, affine):
     import nibabel as nib
     nib.save(nib.Nifti1Image(np.asarray(data), affine), str(path))
     return str(path)
-
-
-@pytest.fixture(scope="session")
-def phantom_files(tmp_path_factory):
-    """The phantom (3D image) written to NIfTI: dict with paths and arrays."""
-    d = tmp_path_factory.mktemp("phantom")
-    ph = make_phantom()
-    ph["seg_path"] = save_nifti(d / "seg.nii.gz", ph["seg"], ph["affine"])
-    ph["image_path"] = save_nifti(d / "image.nii.gz", ph["image"], ph["affine"])
-    ph["dir"] = str(d)
-    return ph
 
 
 # Small meshes keep the tests fast (fTetWild and the solver dominate).

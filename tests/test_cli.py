@@ -42,11 +42,17 @@ def test_cli_success_progress_and_summary(small_run, capsys):
     assert "wrote" in cap.out and "template distance" in cap.out and "seconds" in cap.out
     assert len(cap.out.splitlines()) <= 24
     assert os.path.isfile(out / "metrics.json") and not os.path.exists(out / "preview.png")
-    # Rerun on the saved mesh with --force; the unflatten subcommand maps labels back.
-    rc = main([small_run["seg"], "--out", str(out), "--mesh", str(out / "mesh.npz"),
+    # Rerun on the saved mesh with --force, on a segmentation with a stray extra piece:
+    # warned about (even with --quiet), the largest kept; no progress lines.
+    seg2 = small_run["ph"]["seg"].copy()
+    seg2[1:3, 1:3, 1:3] = 1
+    seg2_path = save_nifti(small_run["tmp"] / "seg2.nii.gz", seg2, small_run["ph"]["affine"])
+    rc = main([seg2_path, "--out", str(out), "--mesh", str(out / "mesh.npz"),
                "--max-iter", "5", "--force", "--quiet"])
     cap = capsys.readouterr()
-    assert rc == 0 and cap.err == ""
+    assert rc == 0
+    assert "torch-flatten: warning:" in cap.err and "kept the largest" in cap.err
+    assert "torch-flatten: solve" not in cap.err and "warning" in cap.out
     back = small_run["tmp"] / "labels_back.nii.gz"
     rc = main(["unflatten", str(out), str(out / "flat_labels.nii.gz"), "--out", str(back)])
     assert rc == 0 and back.exists()

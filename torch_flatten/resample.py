@@ -303,7 +303,7 @@ def label_template_voxels(points, flat_verts, tets, labels, spacing):
 
     A point within one voxel (``spacing``) of a fetal / maternal / rim boundary face gets
     that face's label (1, 2, 3), the rest 4 (interior).  Distances to the faces are
-    measured to a dense sampling of the faces (at most a third of a voxel apart).
+    measured to a dense sampling of the faces (about a third of a voxel apart).
 
     Returns (P,) uint8.
     """
@@ -316,8 +316,10 @@ def label_template_voxels(points, flat_verts, tets, labels, spacing):
     v = np.asarray(flat_verts, np.float64)
     faces, flab = boundary_face_labels(tets, labels)
     tri = v[faces]
-    longest = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max()
-    nsub = int(min(max(np.ceil(longest / (spacing / 3.0)), 1), 24))
+    # Sample spacing <= a third of a voxel on 95 % of the faces (a few long outliers
+    # must not blow up the sample count).
+    longest = np.percentile(np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max(1), 95)
+    nsub = int(min(max(np.ceil(longest / (spacing / 3.0)), 1), 16))
     ii, jj = np.meshgrid(np.arange(nsub + 1), np.arange(nsub + 1), indexing="ij")
     keep = ii + jj <= nsub
     b1, b2 = ii[keep] / nsub, jj[keep] / nsub
