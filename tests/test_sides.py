@@ -1,0 +1,29 @@
+"""Side labelling and the half height against the phantoms' geometric truth."""
+import numpy as np
+import pytest
+
+from torch_flatten.mesh import TetMesh
+from torch_flatten.phantoms import curved_slab_mesh
+from torch_flatten.sides import label_sides
+from torch_flatten.template import FETAL, MATERNAL, RIM, half_height_from_mesh
+
+
+@pytest.mark.parametrize("shape,radius", [("bowl", 60.0), ("bowl", 150.0), ("wrap", 60.0)])
+def test_sides_match_truth(shape, radius):
+    v, t, truth = curved_slab_mesh(shape=shape, radius=radius)
+    mesh = TetMesh(v, t)
+    labels, info = label_sides(mesh, rim_width=9.0)
+    side = (labels == FETAL) | (labels == MATERNAL)
+    assert side.sum() > 0.4 * (labels > 0).sum()
+    acc = (labels[side] == truth["labels"][side]).mean()
+    assert acc >= 0.95
+    # The rim covers the side wall.
+    wall = truth["labels"] == 3
+    assert (labels[wall] == RIM).mean() > 0.9
+
+
+def test_half_height_close_to_truth():
+    v, t, truth = curved_slab_mesh(shape="bowl", radius=100.0, spacing=4.0, layers=4)
+    mesh = TetMesh(v, t)
+    h = half_height_from_mesh(mesh.verts, mesh.tets, mesh.boundary_faces)
+    assert abs(h - truth["h"]) < 0.15 * truth["h"]

@@ -1,0 +1,150 @@
+"""FlipFreeGD, flatten_mesh / flatten_batch and relax on phantoms with known geometry."""
+import numpy as np
+import pytest
+import torch
+
+import torch_flatten as tf
+from torch_flatten import ops
+from torch_flatten.phantoms import curved_slab_mesh
+from torch_flatten.template import FETAL, MATERNAL
+
+SMALL = dict(semi_axes=(30.0, 20.0), half_thickness=6.0, spacing=5.0, layers=2, radius=60.0)
+
+
+def min_det(x, tets):
+    x = torch.as_tensor(x, dtype=torch.float64)
+    e = x[torch.as_tensor(tets)][:, 1:] - x[torch.as_tensor(tets)][:, :1]
+    return float(torch.linalg.det(e).min())
+
+
+@pytest.fixture(scope="module")
+def bowl():
+    return curved_slab_mesh(shape="bowl", **SMALL)
+
+
+@pytest.mark.parametrize("method", ["preconditioned", "lbfgs"])
+def test_converges_flip_free_and_monotone(bowl, method):
+    v, t, truth = bowl
+    dets = []
+    r = tf.flatten_mesh(v, t, voxel_size=2.0, method=method, tol=1e-4,
+                        callback=lambda it, x, opt: dets.append(min_det(x, t)))
+    assert r.converged and r.stop_reason == "grad_norm" and r.grad_norm < 1e-4
+    assert min(dets) > 0                                  # no inverted tet at any iterate
+    e = np.array([h["energy"] for h in r.history])
+    assert np.all(np.diff(e) <= 1e-12 * e[:-1])          # monotone
+    assert all(h["step"] <= 0.9 * h["max_step"] + 1e-15 for h in r.history)
+    assert r.metrics["flipped_tets"] == 0
+    # The template is met: fetal side up at +h, maternal at -h, well under a voxel.
+    assert r.metrics["template_distance_vox"]["median"] < 0.5   # sub-voxel at lambda = 1
+    assert r.verts[r.labels == FETAL, 2].mean() > 0 > r.verts[r.labels == MATERNAL, 2].mean()
+
+
+def test_preconditioned_and_plain_descent_agree(bowl):
+    v, t, truth = bowl
+    pre = tf.flatten_mesh(v, t, voxel_size=2.0, method="preconditioned", tol=1e-7)
+    gd = tf.flatten_mesh(v, t, voxel_size=2.0, method="gd", tol=1e-5, max_iter=5000)
+    assert gd.converged and pre.converged
+    e_pre, e_gd = pre.metrics["energy"], gd.metrics["energy"]
+    assert abs(e_pre - e_gd) / e_pre < 1e-6
+    assert pre.iterations * 5 < gd.iterations
+    assert np.abs(pre.verts - gd.verts).max() < 0.05 * SMALL["spacing"]
+
+
+def test_tol_zero_runs_exactly_max_iter(bowl):
+    v, t, _ = bowl
+    r = tf.flatten_mesh(v, t, voxel_size=2.0, method="gd", tol=0, max_iter=7)
+    assert r.iterations == 7 and len(r.history) == 7 and not r.converged
+
+
+def test_given_labels_and_h_used_as_is(bowl):
+    v, t, truth = bowl
+    lab = truth["labels"]
+    r6 = tf.flatten_mesh(v, t, labels=lab, h=6.0, voxel_size=2.0)
+    r5 = tf.flatten_mesh(v, t, labels=lab, h=5.0, voxel_size=2.0)
+    assert np.array_equal(r6.labels, lab) and r6.h == 6.0 and r5.h == 5.0
+    # With the true h the sides land on the planes; a smaller h squeezes them (the
+    # distortion term resists, so they settle between).
+    assert abs(np.median(r6.verts[lab == FETAL, 2]) - 6.0) < 0.25
+    assert abs(np.median(r6.verts[lab == MATERNAL, 2]) + 6.0) < 0.25
+    assert 5.0 < np.median(r5.verts[lab == FETAL, 2]) < np.median(r6.verts[lab == FETAL, 2])
+
+
+def test_deterministic(bowl):
+    v, t, _ = bowl
+    a = tf.flatten_mesh(v, t, voxel_size=2.0, max_iter=30)
+    b = tf.flatten_mesh(v, t, voxel_size=2.0, max_iter=30)
+    assert np.array_equal(a.verts, b.verts)
+
+
+def test_batch_equals_single_solves(bowl):
+    v, t, _ = bowl
+    v2, t2, _ = curved_slab_mesh(shape="wrap", **SMALL)
+    singles = [tf.flatten_mesh(vv, tt, voxel_size=2.0, method="lbfgs") for vv, tt in [(v, t), (v2, t2)]]
+    batch = tf.flatten_batch([(v, t), (v2, t2)], voxel_size=2.0, method="lbfgs")
+    for s, b in zip(singles, batch):
+        assert b.converged and b.iterations == s.iterations
+        assert np.allclose(b.verts, s.verts, atol=1e-9)
+
+
+def test_float32_solve(bowl):
+    v, t, _ = bowl
+    r = tf.flatten_mesh(v, t, voxel_size=2.0, dtype=torch.float32, tol=1e-3)
+    assert r.metrics["flipped_tets"] == 0
+    assert r.metrics["template_distance_vox"]["median"] < 0.5
+
+
+def test_flipfreegd_generic_closure_never_inverts():
+    # A plain torch.optim usage: squash a tet mesh towards a plane with a barrier energy.
+    v, t, _ = curved_slab_mesh(shape="flat", **SMALL)
+    tets = torch.from_numpy(t)
+    rest = torch.from_numpy(v)
+    rinv = torch.linalg.inv((rest[tets][:, 1:] - rest[tets][:, :1]).transpose(1, 2))
+    x = rest.clone().requires_grad_(True)
+    opt = tf.FlipFreeGD([x], tets, "gd")
+
+    def closure():
+        e = ops.sd_energy(x, tets, rinv, torch.full((len(t),), 1e-3, dtype=torch.float64)) \
+            + (x[:, 2] ** 2).sum()
+        if torch.is_grad_enabled():
+            e.backward()
+        return e
+
+    e0 = closure().item()
+    for _ in range(30):
+        opt.step(closure)
+        assert min_det(x.detach(), t) > 0
+    assert opt.history[-1]["energy"].item() < e0
+
+
+def test_relax_recovers_rigid_map_from_twist():
+    v, t, _ = curved_slab_mesh(semi_axes=(30.0, 15.0), half_thickness=5.0, spacing=5.0,
+                               layers=2, shape="flat")
+    # Twist 90 degrees about the long (x) axis and compress: injective but distorted.
+    ang = (v[:, 0] - v[:, 0].min()) / np.ptp(v[:, 0]) * (np.pi / 2)
+    y, z = v[:, 1], v[:, 2]
+    twisted = np.stack([0.8 * v[:, 0], np.cos(ang) * y - np.sin(ang) * z,
+                        np.sin(ang) * y + np.cos(ang) * z], 1)
+    r = tf.relax(twisted, t, v, tol=1e-9, max_iter=500)
+    assert r.converged
+    assert abs(r.energy - 6.0) < 1e-6
+    # Rigid: all Jacobians are rotations.
+    from torch_flatten.metrics import tet_jacobians
+    j = tet_jacobians(v, r.verts, t)
+    assert np.allclose(np.linalg.det(j), 1.0, atol=1e-4)
+
+
+def test_relax_target_energy_and_fixed():
+    v, t, _ = curved_slab_mesh(semi_axes=(20.0, 15.0), half_thickness=5.0, spacing=5.0,
+                               layers=2, shape="flat")
+    start = v * np.array([1.3, 1.0, 0.8])
+    fixed = np.flatnonzero(v[:, 0] == v[:, 0].min())
+    r = tf.relax(start, t, v, fixed=fixed, target_energy=6.05, method="preconditioned")
+    assert r.stop_reason == "target_energy" and r.energy <= 6.05
+    assert np.array_equal(r.verts[fixed], start[fixed])
+
+
+def test_relax_rejects_inverted_start():
+    v, t, _ = curved_slab_mesh(semi_axes=(20.0, 15.0), half_thickness=5.0, spacing=5.0,
+                               layers=2, shape="flat")
+    with pytest.raises(ValueError, match="not injective"):
+        tf.relax(v * np.array([1.0, 1.0, -1.0]), t, v)
