@@ -4,7 +4,7 @@ import os
 import numpy as np
 import pytest
 
-from conftest import make_phantom, reorient, rotation, save_nifti
+from conftest import make_phantom, reorient, save_nifti
 from torch_flatten import imaging as im
 
 

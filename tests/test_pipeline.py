@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import TEST_TETS, bowl_coords, make_phantom, save_nifti
+from conftest import TEST_TETS, make_phantom, save_nifti
 from torch_flatten import pipeline, resample
 from torch_flatten.pipeline import flatten_subject
 

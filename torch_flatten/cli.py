@@ -80,7 +80,6 @@ def build_unflatten_parser():
 
 
 def _unflatten(argv):
-    import nibabel as nib
     import numpy as np
 
     from .imaging import InputError, load_nifti

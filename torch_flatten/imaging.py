@@ -14,7 +14,6 @@ from __future__ import annotations
 import contextlib
 import os
 import tempfile
-import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
