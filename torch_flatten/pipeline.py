@@ -119,7 +119,7 @@ def flatten_subject(seg, image=None, out_dir=None, *, label=None, device="cpu", 
         output folder (``OutputDirError``, also a ``ValueError``).
     MeshError / RuntimeError : meshing or solving failed.
     """
-    from . import flatten_mesh
+    from .flatten import flatten_mesh
 
     if out_dir is None:
         raise ValueError("out_dir is required")
