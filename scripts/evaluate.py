@@ -156,6 +156,7 @@ def evaluate_mesh_subject(sid, ph, *, spacing=6.0, layers=2, oracle=False, lam=1
     row["seconds"] = secs
     row["h_true_mm"] = truth["h"]
     row["offcentre"] = bool(np.hypot(*ph.thick_offset) > 0)
+    row["thickness_ratio"] = ph.t_center / ph.t_rim
     sa = side_label_accuracy(res.labels, tlab)
     row["side_accuracy"] = sa["accuracy"]
     row["true_side_in_rim"] = sa["true_side_in_rim"]
@@ -206,6 +207,7 @@ def evaluate_pipeline_subject(sid, seg, image, truth_path, out_dir, *, lam=1.0,
     if truth is not None:
         row["h_true_mm"] = truth["h"]
         row["offcentre"] = bool(np.hypot(*ph.thick_offset) > 0)
+        row["thickness_ratio"] = ph.t_center / ph.t_rim
         # Side labels of the mesh's boundary vertices by the nearest true surface.
         sa = side_label_accuracy(labels, ph.side_labels(rest))
         row["side_accuracy"] = sa["accuracy"]
@@ -217,7 +219,14 @@ def evaluate_pipeline_subject(sid, seg, image, truth_path, out_dir, *, lam=1.0,
         ip = inplane_error(rec[both][:, :2], tc[both][:, :2], voxel)
         row.update({"inplane_error_median": ip["median"], "inplane_error_p95": ip["p95"],
                     "inplane_scale": ip["scale"]})
-        row["texture_corr"] = texture_correlation(out_dir, ph, rec[both], tc[both])
+        row["texture_corr"], row["texture_corr_inner"] = texture_correlation(
+            out_dir, ph, rec[both], tc[both])
+        # The ceiling: the input image against the same noise-free texture.
+        if image:
+            im = np.asarray(nib.load(image).dataobj, float)
+            im = im.mean(-1) if im.ndim == 4 else im
+            m_in = np.isfinite(tc).all(-1)
+            row["texture_corr_input"] = float(np.corrcoef(im[m_in], ph.texture(tc[m_in]))[0, 1])
     if baseline:
         b = compare_2d_baseline(flat, rest, tets, voxel)
         row.update({k: b[k] for k in ("baseline_areal", "baseline_metric", "volumetric_areal",
@@ -253,8 +262,13 @@ def texture_correlation(out_dir, ph, rec_coords, true_coords):
     tex = ph.texture(np.column_stack([uv, w]))
     vals = img[mask]
     if vals.std() == 0 or tex.std() == 0:
-        return float("nan")
-    return float(np.corrcoef(vals, tex)[0, 1])
+        return float("nan"), float("nan")
+    # Also away from the flat mask's surface (partial volume with the background there).
+    from scipy import ndimage
+    inner = ndimage.binary_erosion(mask)[mask]
+    c_in = (float(np.corrcoef(vals[inner], tex[inner])[0, 1]) if inner.sum() > 10
+            else float("nan"))
+    return float(np.corrcoef(vals, tex)[0, 1]), c_in
 
 
 # --------------------------------------------------------------------------------------
@@ -301,8 +315,9 @@ def summarize(rows):
                   "template_distance_median": float(np.median(tdf)) if len(tdf) else math.nan,
                   "distortion_above_min_median": float(np.median(df)) if len(df) else math.nan}
     out["families"] = fam
-    tc = g("texture_corr")
-    out["texture_corr_median"] = float(np.median(tc)) if len(tc) else math.nan
+    for k in ("texture_corr", "texture_corr_inner", "texture_corr_input"):
+        tc = g(k)
+        out[f"{k}_median"] = float(np.median(tc)) if len(tc) else math.nan
     # 2D baseline vs volumetric, paired over subjects.
     pair = [r for r in rows if r.get("baseline_areal") is not None
             and np.isfinite(r.get("baseline_areal", np.nan))]
@@ -400,7 +415,10 @@ def write_table(out, s, mode):
             csv_rows.append({"quantity": f"{f}:{k}", "median": v, "max": "", "paper": ""})
     if np.isfinite(s.get("texture_corr_median", math.nan)):
         lines += ["", f"Correlation of flat_image with the true flat texture (median over "
-                  f"subjects): {_fmt(s['texture_corr_median'])}."]
+                  f"subjects): {_fmt(s['texture_corr_median'])} (all of flat_mask), "
+                  f"{_fmt(s['texture_corr_inner_median'])} (flat_mask eroded by one voxel); "
+                  f"the input image against the same texture (noise ceiling): "
+                  f"{_fmt(s['texture_corr_input_median'])}."]
     if "baseline_subjects" in s:
         lines += ["", "## 2D baseline (Miao et al., emulated) vs volumetric, same surfaces", "",
                   "Mean |log2| distortion, both normalised to zero mean log-distortion; "
