@@ -133,17 +133,24 @@ def test_small_run_meets_solver_independent_targets(small_run):
     assert t["volumetric beats 2D baseline (metric, every subject)"]["met"]
 
 
-@pytest.mark.xfail(reason="solver accuracy targets (issue 5): see docs/evaluation.md; "
-                   "flips to XPASS when the solver meets them", strict=False)
 def test_small_run_meets_accuracy_targets(small_run):
     _, _, s = small_run
     t = s["targets"]
-    failed = [k for k in ("template distance median <= 0.09 vox",
-                          "every subject's template distance median <= 0.30 vox",
-                          "distortion above minimum median <= 3.9 %",
-                          "in-plane error median <= 1 vox (bowl)",
-                          "in-plane error median <= 1 vox (wrap)") if not t[k]["met"]]
-    assert not failed, {k: t[k]["measured"] for k in failed}
+    for k in ("every subject's template distance median <= 0.30 vox",
+              "distortion above minimum median <= 3.9 %",
+              "in-plane error median <= 1 vox (bowl)",
+              "in-plane error median <= 1 vox (wrap)"):
+        assert t[k]["met"], (k, t[k]["measured"])
+    assert s["converged"] == s["n_subjects"]
+
+
+@pytest.mark.xfail(reason="at lam=1 the uneven-thickness phantoms settle at a median template "
+                   "distance of ~0.12-0.18 voxels (objective trade-off, converged); see "
+                   "docs/evaluation.md", strict=False)
+def test_small_run_meets_paper_template_distance(small_run):
+    _, _, s = small_run
+    t = s["targets"]["template distance median <= 0.09 vox"]
+    assert t["met"], t["measured"]
 
 
 def test_cli_quick_run(tmp_path):
