@@ -667,7 +667,7 @@ def run_cohort(subjects, out, options=None, *, device="cpu", workers=0, batch_si
     """
     import torch
 
-    from . import flatten_batch
+    from .flatten import flatten_batch
     from .pipeline import finish_subject
 
     options = options or CohortOptions()

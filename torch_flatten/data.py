@@ -1,0 +1,257 @@
+"""Flattened placentas for training pipelines: a Dataset over a cohort output folder and
+an on-the-fly transform with an on-disk cache.
+
+Sample dict (both :class:`FlattenedCohort` and :class:`FlattenTransform` return it)::
+
+    {
+      "id":     str,                                   # subject id
+      "image":  (C, X, Y, Z) float32 tensor,           # flat_image; C = frames (1 for 3D)
+      "mask":   (1, X, Y, Z) bool tensor,              # flat_mask
+      "labels": (1, X, Y, Z) int64 tensor,             # flat_labels: 0 outside, 1 fetal,
+                                                       #   2 maternal, 3 rim, 4 interior
+      "affine": (4, 4) float64 tensor,                 # template voxel index -> template mm
+                                                       #   (adjusted for crop / pad)
+      "coords": (3, X0, Y0, Z0) float32 tensor,        # only with coords=True: template mm
+                                                       #   of every input voxel, NaN outside
+      "coords_affine": (4, 4) float64 tensor,          # only with coords=True: input grid
+    }
+
+``shape=(X, Y, Z)`` crops / zero-pads the template volumes symmetrically about their
+centre to a fixed size, so the default ``DataLoader`` collate can stack them (``coords``
+keeps the subject's input grid; pass ``coords_shape`` to crop / pad it too).
+"""
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import os
+
+import numpy as np
+import torch
+
+__all__ = ["FlattenedCohort", "FlattenTransform", "load_sample", "crop_or_pad"]
+
+_NEEDED = ("flat_image.nii.gz", "flat_mask.nii.gz", "flat_labels.nii.gz", "metrics.json")
+
+
+def crop_or_pad(arr, shape, fill=0):
+    """Crop / pad the last three axes of ``arr`` symmetrically about the centre to
+    ``shape``.  Returns ``(out, offset)`` with ``offset`` (3,) the old index of new
+    index 0 (negative where padded): ``old = new + offset``."""
+    arr = np.asarray(arr)
+    lead = arr.shape[:-3]
+    old = np.array(arr.shape[-3:])
+    new = np.array([int(s) for s in shape])
+    if new.shape != (3,) or np.any(new < 1):
+        raise ValueError(f"shape must be three positive sizes, got {shape}")
+    offset = (old - new) // 2
+    out = np.full(lead + tuple(new), fill, dtype=arr.dtype)
+    src, dst = [], []
+    for o, n, s in zip(offset.tolist(), new.tolist(), old.tolist()):
+        a, b = max(o, 0), min(s, o + n)           # old index range kept
+        src.append(slice(a, b))
+        dst.append(slice(a - o, b - o))
+    out[(Ellipsis, *dst)] = arr[(Ellipsis, *src)]
+    return out, offset
+
+
+def _shifted_affine(affine, offset):
+    t = np.eye(4)
+    t[:3, 3] = offset
+    return np.asarray(affine, np.float64) @ t
+
+
+def load_sample(subject_dir, sid=None, *, coords=False, shape=None, coords_shape=None,
+                image=True):
+    """Read one subject folder (DESIGN.md layout) as the sample dict (module docstring)."""
+    import nibabel as nib
+
+    def read(name):
+        img = nib.load(os.path.join(subject_dir, name))
+        return np.asarray(img.dataobj), np.asarray(img.affine, np.float64)
+
+    mask, affine = read("flat_mask.nii.gz")
+    labels, _ = read("flat_labels.nii.gz")
+    mask = mask.astype(bool)[None]
+    labels = labels.astype(np.int64)[None]
+    sample = {"id": sid if sid is not None else os.path.basename(os.path.normpath(subject_dir))}
+    if image:
+        img, _ = read("flat_image.nii.gz")
+        img = img.astype(np.float32)
+        img = img[None] if img.ndim == 3 else np.moveaxis(img, 3, 0)
+    if shape is not None:
+        mask, off = crop_or_pad(mask, shape, False)
+        labels, _ = crop_or_pad(labels, shape, 0)
+        if image:
+            img, _ = crop_or_pad(img, shape, 0.0)
+        affine = _shifted_affine(affine, off)
+    if image:
+        sample["image"] = torch.from_numpy(np.ascontiguousarray(img, np.float32))
+    sample["mask"] = torch.from_numpy(np.ascontiguousarray(mask))
+    sample["labels"] = torch.from_numpy(np.ascontiguousarray(labels))
+    sample["affine"] = torch.from_numpy(affine)
+    if coords:
+        c, caff = read("coords.nii.gz")
+        c = np.moveaxis(c.astype(np.float32).reshape(c.shape[:3] + (3,)), 3, 0)
+        if coords_shape is not None:
+            c, off = crop_or_pad(c, coords_shape, np.nan)
+            caff = _shifted_affine(caff, off)
+        sample["coords"] = torch.from_numpy(np.ascontiguousarray(c, np.float32))
+        sample["coords_affine"] = torch.from_numpy(caff)
+    return sample
+
+
+def _complete(d, coords):
+    need = _NEEDED + (("coords.nii.gz",) if coords else ())
+    return all(os.path.isfile(os.path.join(d, f)) for f in need)
+
+
+class FlattenedCohort(torch.utils.data.Dataset):
+    """Flattened subjects of a cohort output folder (``scripts/flatten_cohort.py``).
+
+    Parameters
+    ----------
+    root : the cohort's ``--out`` folder.
+    ids : subject ids to serve (default: every ``ok`` row of ``summary.csv``, or, without
+        one, every sub-folder holding a complete result), in sorted order.
+    coords : also serve the coordinate maps (``coords``, ``coords_affine``).
+    shape : fixed (X, Y, Z) crop / pad of the template volumes (for batching).
+    coords_shape : fixed crop / pad of ``coords``.
+    image : serve ``image`` (False: masks and labels only, faster).
+    transform : callable applied to each sample dict.
+
+    ``ds[i]`` is the sample dict of the module docstring.
+    """
+
+    def __init__(self, root, ids=None, *, coords=False, shape=None, coords_shape=None,
+                 image=True, transform=None):
+        self.root = os.path.abspath(os.fspath(root))
+        if not os.path.isdir(self.root):
+            raise FileNotFoundError(f"{self.root}: no such cohort folder")
+        if ids is None:
+            summary = os.path.join(self.root, "summary.csv")
+            if os.path.isfile(summary):
+                with open(summary, newline="") as fh:
+                    ids = [r["id"] for r in csv.DictReader(fh) if r.get("status") == "ok"]
+            else:
+                ids = [n for n in os.listdir(self.root) if not n.startswith(".")
+                       and os.path.isdir(os.path.join(self.root, n))]
+                ids = [n for n in ids if _complete(os.path.join(self.root, n), coords)]
+        ids = sorted(str(i) for i in ids)
+        for sid in ids:
+            d = os.path.join(self.root, sid)
+            if os.path.sep in sid or sid in ("", ".", "..") or not _complete(d, coords):
+                raise FileNotFoundError(f"{d}: not a complete flattened subject")
+        self.ids = ids
+        self.coords, self.shape, self.coords_shape = coords, shape, coords_shape
+        self.image, self.transform = image, transform
+
+    def __len__(self):
+        return len(self.ids)
+
+    def __getitem__(self, i):
+        sid = self.ids[i]
+        s = load_sample(os.path.join(self.root, sid), sid, coords=self.coords,
+                        shape=self.shape, coords_shape=self.coords_shape, image=self.image)
+        return self.transform(s) if self.transform is not None else s
+
+    def metrics(self, i):
+        """The subject's metrics.json as a dict."""
+        with open(os.path.join(self.root, self.ids[i], "metrics.json")) as fh:
+            return json.load(fh)
+
+
+class FlattenTransform:
+    """Flatten a subject on the fly: ``(seg path, image path) -> sample dict``, cached.
+
+    The result folder is ``<cache_dir>/<key>/`` with ``key`` the sha256 of the inputs'
+    content and the options, and the mesh is cached in ``<cache_dir>/.mesh_cache/`` by
+    the segmentation's content, so a second call (another epoch, another process) reads
+    the cached result and a rerun after deleting results reuses the same mesh.
+    Concurrent calls on the same subject (DataLoader workers) are safe: results are
+    written to a staged folder and renamed into place.
+
+    Parameters
+    ----------
+    cache_dir : folder for cached results.
+    label, lam, target_tets, voxel_size, h, solver_options, preview : as
+        :func:`torch_flatten.pipeline.flatten_subject`.
+    device : solver / resampling device.
+    coords, shape, coords_shape, image : as :class:`FlattenedCohort`.
+
+    Call as ``t(seg, image=None, id=None)`` or ``t({"seg": ..., "image": ..., "id": ...})``.
+    """
+
+    def __init__(self, cache_dir, *, label=None, lam=1.0, target_tets=6500, voxel_size=None,
+                 h=None, solver_options=None, preview=False, device="cpu", coords=False,
+                 shape=None, coords_shape=None, image=True):
+        from .cohort import CohortOptions
+
+        self.cache_dir = os.path.abspath(os.fspath(cache_dir))
+        self.options = CohortOptions(lam=lam, target_tets=target_tets, label=label,
+                                     voxel_size=voxel_size, h=h,
+                                     solver_options=dict(solver_options or {}),
+                                     preview=preview)
+        self.device = device
+        self.load_kw = {"coords": coords, "shape": shape, "coords_shape": coords_shape,
+                        "image": image}
+
+    def key(self, seg, image=None):
+        """The cache key of a subject (hex)."""
+        from .cohort import Subject, subject_hashes
+        h = subject_hashes(Subject("x", os.fspath(seg), os.fspath(image) if image else None))
+        return hashlib.sha256(f"{h['input']};{self.options.result_hash()}".encode()
+                              ).hexdigest()[:32], h
+
+    def result_dir(self, seg, image=None):
+        """Where the cached result of a subject lives (flattened or not yet)."""
+        return os.path.join(self.cache_dir, self.key(seg, image)[0])
+
+    def __call__(self, seg, image=None, id=None):
+        if isinstance(seg, dict):
+            seg, image, id = seg["seg"], seg.get("image"), seg.get("id", id)
+        seg = os.fspath(seg)
+        image = os.fspath(image) if image else None
+        if id is None:
+            base = os.path.basename(seg)
+            for suf in ("_seg.nii.gz", "_seg.nii", ".nii.gz", ".nii"):
+                if base.endswith(suf):
+                    base = base[: -len(suf)]
+                    break
+            id = base if base not in ("seg", "") else os.path.basename(os.path.dirname(seg))
+        key, hashes = self.key(seg, image)
+        out = os.path.join(self.cache_dir, key)
+        if not self._done(out, hashes):
+            self._flatten(seg, image, out, hashes)
+        return load_sample(out, id, **self.load_kw)
+
+    def _done(self, out, hashes):
+        from .cohort import subject_status
+        return subject_status(out, hashes, self.options)[0]
+
+    def _flatten(self, seg, image, out, hashes):
+        from .flatten import flatten_batch
+        from .cohort import mesh_cache_path, prepare_task
+        from .outputs import OutputDirError
+        from .pipeline import finish_subject
+
+        os.makedirs(self.cache_dir, exist_ok=True)
+        opts = self.options
+        r = prepare_task(("x", seg, image, opts, mesh_cache_path(self.cache_dir, hashes, opts),
+                          None, {}))
+        if not r["ok"]:
+            raise ValueError(r["error"])
+        p = r["prepared"]
+        res = flatten_batch([p.solver_input()], lam=opts.lam, device=self.device,
+                            **opts.solver_options)[0]
+        extra = {"cohort": {"input_sha256": hashes["input"], "seg_sha256": hashes["seg"],
+                            "image_sha256": hashes["image"], "options": opts.result_key(),
+                            "options_sha256": opts.result_hash()}}
+        try:
+            finish_subject(p, res, out, device=self.device, voxel_size=opts.voxel_size,
+                           force=os.path.isdir(out) and not self._done(out, hashes),
+                           preview=opts.preview, extra_metrics=extra)
+        except OutputDirError:
+            if not self._done(out, hashes):     # someone else finished it meanwhile: fine
+                raise
