@@ -231,10 +231,6 @@ def test_sd_energy_fused_matches_reference(kind, dtype, device):
             g2, C.sd_density_backward(w, x, tets, ri))
 
 
-def effective(t, big):
-    return torch.where(t > big, torch.full_like(t, math.inf), t)
-
-
 # ---- flip_free_step ------------------------------------------------------------------------
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("dtype", DTYPES)
@@ -249,13 +245,37 @@ def test_flip_free_step_matches_reference(kind, dtype, device):
     assert got.dtype == torch.float64 and got.shape == (tets.shape[0],)
     exp = flip_free_step_reference(x, p, tets)
     assert torch.equal(got == 0, exp == 0) and (got >= 0).all()
-    # Where det(A + tB) has a double root at u = 1/t = 0 (e.g. a tet with one moving
-    # vertex: d2 = d3 = 0), the computed u is rounding noise of either sign, so the
-    # reference (Sleef acos/cos) and the kernel (libm) may give +inf or a huge finite t
-    # (> 1e7 here, for directions of the mesh's size): both mean "no bound".
-    big = 1e7
-    rel_close(effective(got, big), effective(exp, big), RTOL[torch.float64],
-              "flip_free_step")
+    rel_close(got, exp, RTOL[torch.float64], "flip_free_step")   # inf at the same tets too
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_flip_free_step_degenerate_cubics(device):
+    """det(I + t diag(b)) = prod(1 + t b_i): simple, double (tangent) and triple roots,
+    linear and constant determinants; kernel == reference == the known answer."""
+    b = torch.tensor([[-1.0, 0.5, 0.25],     # simple root t = 1
+                      [-0.5, -0.5, 1.0],     # double root t = 2
+                      [-1.0, -1.0, -1.0],    # triple root t = 1
+                      [-0.25, 0.0, 0.0],     # linear: t = 4
+                      [0.5, 0.0, 0.0],       # linear, root negative: inf
+                      [0.0, 0.0, 0.0],       # constant: inf
+                      [0.5, 0.5, 0.5],       # all roots negative: inf
+                      [-2.0, -1e-9, 3.0]],   # nearly quadratic: t = 0.5
+                     dtype=torch.float64)
+    k = b.shape[0]
+    x = torch.zeros(4 * k, 3, dtype=torch.float64)
+    p = torch.zeros(4 * k, 3, dtype=torch.float64)
+    for j in range(3):
+        x[4 * torch.arange(k) + j + 1, j] = 1.0
+        p[4 * torch.arange(k) + j + 1, j] = b[:, j]
+    off = torch.randn(1, 3, dtype=torch.float64)      # translation changes nothing
+    x, p = (x + off).to(device), p.to(device)
+    tets = torch.arange(4 * k, device=device).reshape(k, 4)
+    got = C.flip_free_step(x, p, tets)
+    exp = flip_free_step_reference(x, p, tets)
+    known = torch.tensor([1.0, 2.0, 1.0, 4.0, math.inf, math.inf, math.inf, 0.5],
+                         dtype=torch.float64)
+    rel_close(got, exp, 1e-12, "kernel vs reference")
+    rel_close(got, known, 1e-4, "kernel vs known roots")   # multiple roots: ~eps^(1/m)
 
 
 @pytest.mark.parametrize("device", DEVICES)
