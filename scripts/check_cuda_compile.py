@@ -16,7 +16,7 @@ the cuBLAS/cuSPARSE/cuSOLVER headers that a bare toolkit may lack.
 Exit status: 0 when everything compiled or when nvcc is absent (the check is skipped, with
 a message); 1 when a compilation failed.
 
-Usage: ``python scripts/check_cuda_compile.py [--arch 80,90] [--keep DIR] [-v]``
+Usage: ``python scripts/check_cuda_compile.py [--arch 80,90] [-j N] [--keep DIR] [-v]``
 """
 from __future__ import annotations
 
@@ -28,6 +28,7 @@ import subprocess
 import sys
 import sysconfig
 import tempfile
+from concurrent.futures import ThreadPoolExecutor
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CSRC = os.path.join(ROOT, "csrc")
@@ -92,6 +93,8 @@ def main(argv=None) -> int:
     ap.add_argument("--arch", default="80,90",
                     help="comma-separated SM versions to build SASS for (default 80,90)")
     ap.add_argument("--keep", default=None, help="keep the object files in this folder")
+    ap.add_argument("-j", "--jobs", type=int, default=os.cpu_count() or 1,
+                    help="parallel compilations (default: all cores)")
     ap.add_argument("-v", "--verbose", action="store_true")
     args = ap.parse_args(argv)
 
@@ -137,11 +140,27 @@ def main(argv=None) -> int:
             print("  note: torch lacks c10/cuda/impl/cuda_cmake_macros.h (CPU-only wheel); "
                   "using a one-line stand-in")
         failures = 0
+        cxx = os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++")
+        jobs = []
         for src in cu_files:
             rel = os.path.relpath(src, ROOT)
             obj = os.path.join(out_dir, rel.replace(os.sep, "_") + ".o")
-            ok, log = run([nvcc, "-c", src, "-o", obj] + nvcc_flags + common + incs,
-                          args.verbose)
+            jobs.append(("cu", src, obj, [nvcc, "-c", src, "-o", obj] + nvcc_flags + common
+                         + incs))
+        for src in cpp_files if cxx else []:
+            jobs.append(("cpp", src, None, [cxx, "-std=c++17", "-fsyntax-only", src] + common
+                         + incs))
+        with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:
+            results = list(pool.map(lambda j: run(j[3], args.verbose), jobs))
+        for (kind, src, obj, _), (ok, log) in zip(jobs, results):
+            rel = os.path.relpath(src, ROOT)
+            if kind == "cpp":
+                print(f"  {os.path.basename(cxx)} -fsyntax-only -DWITH_CUDA {rel}: "
+                      f"{'ok' if ok else 'FAILED'}")
+                if not ok:
+                    print("\n".join("    " + ln for ln in log.splitlines()[-40:]))
+                failures += not ok
+                continue
             regs = [ln.split("ptxas info    :")[-1].strip() for ln in log.splitlines()
                     if "Used" in ln and "registers" in ln]
             status = "ok" if ok else "FAILED"
@@ -151,18 +170,7 @@ def main(argv=None) -> int:
                 print("\n".join("    " + ln for ln in log.splitlines()
                                 if not ok or "registers" in ln))
             failures += not ok
-        cxx = os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++")
-        if cxx:
-            for src in cpp_files:
-                rel = os.path.relpath(src, ROOT)
-                ok, log = run([cxx, "-std=c++17", "-fsyntax-only", src] + common + incs,
-                              args.verbose)
-                print(f"  {os.path.basename(cxx)} -fsyntax-only -DWITH_CUDA {rel}: "
-                      f"{'ok' if ok else 'FAILED'}")
-                if not ok:
-                    print("\n".join("    " + ln for ln in log.splitlines()[-40:]))
-                failures += not ok
-        else:
+        if not cxx:
             print("  no host C++ compiler found: .cpp files not checked with -DWITH_CUDA")
         if failures:
             print(f"check_cuda_compile: {failures} compilation(s) FAILED")
