@@ -22,7 +22,7 @@ def bowl():
     return curved_slab_mesh(shape="bowl", **SMALL)
 
 
-@pytest.mark.parametrize("method", ["preconditioned", "lbfgs"])
+@pytest.mark.parametrize("method", ["preconditioned", "lbfgs", "newton"])
 def test_converges_flip_free_and_monotone(bowl, method):
     v, t, truth = bowl
     dets = []
@@ -48,6 +48,42 @@ def test_preconditioned_and_plain_descent_agree(bowl):
     assert abs(e_pre - e_gd) / e_pre < 1e-6
     assert pre.iterations * 5 < gd.iterations
     assert np.abs(pre.verts - gd.verts).max() < 0.05 * SMALL["spacing"]
+
+
+@pytest.mark.parametrize("method", ["lbfgs", "newton"])
+def test_stronger_directions_reach_the_reference_minimum(bowl, method):
+    v, t, _ = bowl
+    ref = tf.flatten_mesh(v, t, voxel_size=2.0, method="preconditioned", tol=1e-7)
+    r = tf.flatten_mesh(v, t, voxel_size=2.0, method=method, tol=1e-7)
+    assert r.converged and r.iterations < ref.iterations
+    assert abs(r.metrics["energy"] - ref.metrics["energy"]) < 1e-9 * ref.metrics["energy"]
+
+
+def test_newton_hessian_matches_finite_differences(bowl):
+    from torch_flatten.energy import FlattenEnergy
+    from torch_flatten.optim import NewtonDirection
+    v, t, _ = bowl
+    part = {"rest": v, "tets": t, "tet_weight": np.full(len(t), 1.0 / len(t)),
+            "target": np.zeros(len(v)), "vert_weight": np.zeros(len(v))}
+    energy = FlattenEnergy.concatenate([part])
+    # A pure stretch (singular values >= 1.1): every twist eigenvalue is positive, so
+    # the projection changes nothing and the Hessian must be the exact one.
+    x = torch.from_numpy(v * np.array([1.3, 1.2, 1.1]))
+    d = NewtonDirection()
+    d.ctx = {"vert_mesh": energy.vert_mesh, "n_meshes": 1}
+    d.tets, d.rest_inv, d.tet_weight = energy.tets, energy.rest_inv, energy.tet_weight
+    d.tpl, d.fixed_t = 2.0 * energy.vert_weight, None
+    dv = torch.randn(x.shape, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    hv = d.hessian_vector(dv, d._eigensystem(x))
+
+    def grad(p):
+        p = p.clone().requires_grad_(True)
+        energy(p).sum().backward()
+        return p.grad
+
+    eps = 1e-6
+    fd = (grad(x + eps * dv) - grad(x - eps * dv)) / (2 * eps)
+    assert torch.allclose(hv, fd, rtol=1e-5, atol=1e-8 * float(fd.abs().max()))
 
 
 def test_tol_zero_runs_exactly_max_iter(bowl):

@@ -108,9 +108,7 @@ def _run(energy, x0, *, method, tol, rtol, max_iter, target_energy=None, fixed=N
     needs_lap = hasattr(direction, "apply_inverse")
     opt = FlipFreeGD([x], energy.tets, direction, vert_mesh=energy.vert_mesh,
                      tet_mesh=energy.tet_mesh, n_meshes=energy.n_meshes,
-                     laplacian=energy.laplacian() if needs_lap else None,
-                     vert_weight=energy.vert_weight if needs_lap else None,
-                     tol=tol, rtol=rtol, target_energy=target_energy, fixed=fixed)
+                     energy=energy if needs_lap else None, tol=tol, rtol=rtol, target_energy=target_energy, fixed=fixed)
 
     def closure():
         e = energy(x)
@@ -154,7 +152,7 @@ def _split_history(history, b):
 
 
 def flatten_batch(meshes, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
-                  method="preconditioned", tol=1e-4, rtol=0.0, max_iter=None, device=None,
+                  method="newton", tol=1e-4, rtol=0.0, max_iter=None, device=None,
                   dtype=torch.float64, rim_voxels=5.0, callback=None, progress=False):
     """Flatten several meshes in one solver run (concatenated, per-mesh convergence).
 
@@ -217,7 +215,7 @@ def flatten_batch(meshes, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
 
 
 def flatten_mesh(verts, tets, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
-                 method="preconditioned", tol=1e-4, rtol=0.0, max_iter=None, device=None,
+                 method="newton", tol=1e-4, rtol=0.0, max_iter=None, device=None,
                  dtype=torch.float64, rim_voxels=5.0, callback=None, progress=False):
     """Flatten one placenta tet mesh onto the two-plane template.
 
@@ -231,8 +229,10 @@ def flatten_mesh(verts, tets, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
     lam : weight of the distortion term.
     voxel_size : smallest voxel size (mm): the solver works in voxel units (as the
         paper's parameters assume) and template distances are reported in voxels.
-    method : ``"preconditioned"`` (rest-Laplacian metric, default), ``"lbfgs"`` (L-BFGS in
-        that metric) or ``"gd"`` (the paper's plain normalised gradient).
+    method : ``"newton"`` (default: projected Newton, analytic per-tet eigensystem, CG
+        preconditioned by the rest Laplacian), ``"preconditioned"`` (the rest-Laplacian
+        metric), ``"lbfgs"`` (L-BFGS in that metric) or ``"gd"`` (the paper's plain
+        normalised gradient).  Every one is bounded by the flip-free step.
     tol : stop at gradient norm below ``tol`` (the paper's 1e-4); ``tol=0`` with
         ``max_iter=n`` runs ``n`` iterations.
     rtol : also stop when an iteration lowers the energy by less than ``rtol`` (relative).
@@ -267,7 +267,7 @@ class RelaxResult:
 
 
 def relax(init_verts, tets, rest_verts, *, fixed=None, tol=1e-8, max_iter=1000,
-          target_energy=None, method="lbfgs", device=None, dtype=torch.float64, callback=None):
+          target_energy=None, method="newton", device=None, dtype=torch.float64, callback=None):
     """Minimise the volume-weighted symmetric Dirichlet energy alone from an injective map.
 
     Parameters
@@ -278,7 +278,7 @@ def relax(init_verts, tets, rest_verts, *, fixed=None, tol=1e-8, max_iter=1000,
     fixed : indices of vertices that stay put.
     tol : stop at gradient norm below ``tol``.
     target_energy : stop once the energy (normalised so its minimum is 6) is at or below.
-    method : direction (``"lbfgs"`` default, ``"preconditioned"``, ``"gd"``).
+    method : direction (``"newton"`` default, ``"lbfgs"``, ``"preconditioned"``, ``"gd"``).
 
     Returns
     -------

@@ -22,6 +22,7 @@ from . import ops
 from .energy import per_mesh_sum
 
 __all__ = ["FlipFreeGD", "GradientDirection", "LaplacianDirection", "LBFGSDirection",
+           "NewtonDirection",
            "make_direction", "DIRECTIONS"]
 
 
@@ -160,8 +161,130 @@ class LBFGSDirection(LaplacianDirection):
                       for s, y, rho in self.pairs]
 
 
+class NewtonDirection(LaplacianDirection):
+    """Projected Newton: the analytic per-tet eigensystem of the symmetric Dirichlet
+    energy, clamped to PSD, solved inexactly by conjugate gradients preconditioned with
+    the rest Laplacian (its factorisation reused every iteration).
+
+    With ``F = U diag(s) V^T`` (rotations), the Hessian of ``sum s_i^2 + s_i^-2`` in the
+    rotated frame ``U^T dF V`` (Smith, de Goes & Kim 2019) has
+
+    * scaling modes ``e_i e_i^T``: ``2 + 6 s_i^-4`` (always > 0);
+    * flip modes ``(e_i e_j^T + e_j e_i^T)/sqrt2``: ``2 + 2 (s_i^2 + s_i s_j + s_j^2)/(s_i s_j)^3`` (> 0);
+    * twist modes ``(e_i e_j^T - e_j e_i^T)/sqrt2``: ``2 - 2 (s_i^2 - s_i s_j + s_j^2)/(s_i s_j)^3``,
+      the only ones that can be negative: clamped at 0.
+
+    The Hessian is applied matrix-free (gather, 3x3 algebra, scatter), so the solve runs
+    on the tensors' device; only the preconditioner is a CPU sparse solve.
+
+    Parameters
+    ----------
+    cg_max : CG iterations per Newton step.
+    forcing : CG stops at relative residual ``min(0.5, forcing * sqrt(|g| / |g_0|))``.
+    """
+
+    name = "newton"
+
+    def __init__(self, cg_max: int = 60, forcing: float = 0.5, scale: float = 8.0):
+        super().__init__(scale)
+        self.cg_max, self.forcing = cg_max, forcing
+
+    def setup(self, ctx):
+        super().setup(ctx)
+        e = ctx["energy"]
+        self.tets, self.rest_inv, self.tet_weight = e.tets, e.rest_inv, e.tet_weight
+        self.tpl = 2.0 * e.vert_weight
+        self.fixed_t = None if ctx.get("fixed") is None else torch.as_tensor(ctx["fixed"], device=e.tets.device)
+        self.g0 = None
+        self.cg_iterations = []
+
+    def _dot(self, a, b):
+        return per_mesh_sum((a * b).double(), self.ctx["vert_mesh"], self.ctx["n_meshes"])
+
+    def _eigensystem(self, x):
+        from .symmetric_dirichlet import jacobians
+        f = jacobians(x, self.tets, self.rest_inv)
+        u, s, vh = torch.linalg.svd(f)
+        v = vh.transpose(1, 2)
+        # Proper rotations: move reflections into the last singular value (det F > 0).
+        du, dv = torch.linalg.det(u), torch.linalg.det(v)
+        u = u * torch.stack([torch.ones_like(du), torch.ones_like(du), du], -1)[:, None, :]
+        v = v * torch.stack([torch.ones_like(dv), torch.ones_like(dv), dv], -1)[:, None, :]
+        s = s * torch.stack([torch.ones_like(du), torch.ones_like(du), du * dv], -1)
+        w = self.tet_weight[:, None]
+        lam_scale = w * (2.0 + 6.0 * s ** -4)
+        pairs = [(0, 1), (0, 2), (1, 2)]
+        si = torch.stack([s[:, i] for i, _ in pairs], 1)
+        sj = torch.stack([s[:, j] for _, j in pairs], 1)
+        p3 = (si * sj) ** 3
+        lam_flip = w * (2.0 + 2.0 * (si * si + si * sj + sj * sj) / p3)
+        lam_twist = w * torch.clamp(2.0 - 2.0 * (si * si - si * sj + sj * sj) / p3, min=0.0)
+        # Acting on the rotated dF-hat: symmetric part scaled by lam_sym (scaling modes on
+        # the diagonal, flips off it), antisymmetric part by lam_anti (twists).
+        k = f.shape[0]
+        lam_sym = torch.zeros(k, 3, 3, dtype=f.dtype, device=f.device)
+        lam_anti = torch.zeros_like(lam_sym)
+        idx = torch.arange(3, device=f.device)
+        lam_sym[:, idx, idx] = lam_scale
+        for m, (i, j) in enumerate(pairs):
+            lam_sym[:, i, j] = lam_sym[:, j, i] = lam_flip[:, m]
+            lam_anti[:, i, j] = lam_anti[:, j, i] = lam_twist[:, m]
+        rv = self.rest_inv @ v                     # dF V = dE (R V)
+        return u.transpose(1, 2).contiguous(), rv, u, rv.transpose(1, 2).contiguous(), lam_sym, lam_anti
+
+    def hessian_vector(self, v, eig):
+        """Projected Hessian times ``v`` (N, 3)."""
+        from .symmetric_dirichlet import edge_matrices, scatter_edge_gradients
+        ut, rv, u, rvt, lam_sym, lam_anti = eig
+        r = ut @ edge_matrices(v, self.tets) @ rv          # U^T dF V
+        rt = r.transpose(1, 2)
+        out = lam_sym * (0.5 * (r + rt)) + lam_anti * (0.5 * (r - rt))
+        hv = scatter_edge_gradients(u @ out @ rvt, self.tets, v.shape[0])
+        hv[:, 2] += self.tpl * v[:, 2]
+        if self.fixed_t is not None:
+            hv[self.fixed_t] = v[self.fixed_t]
+        return hv
+
+    def __call__(self, x, g):
+        vm = self.ctx["vert_mesh"]
+        eig = self._eigensystem(x.detach())
+        gn = torch.sqrt(self._dot(g, g))
+        if self.g0 is None:
+            self.g0 = torch.clamp(gn, min=1e-300)
+        eta = torch.clamp(self.forcing * torch.sqrt(gn / self.g0), max=0.5)
+        # PCG on H p = -g, per mesh (its own alpha, beta and stopping).
+        p = torch.zeros_like(g)
+        r = -g.clone()
+        z = self.apply_inverse(r)
+        d = z.clone()
+        rz = self._dot(r, z)
+        active = gn > 0
+        its = 0
+        for its in range(1, self.cg_max + 1):
+            hd = self.hessian_vector(d, eig)
+            dhd = self._dot(d, hd)
+            ok = active & (dhd > 0)
+            alpha = torch.where(ok, rz / torch.where(ok, dhd, torch.ones_like(dhd)), torch.zeros_like(rz))
+            p = p + alpha.to(p.dtype)[vm, None] * d
+            r = r - alpha.to(r.dtype)[vm, None] * hd
+            active = ok & (torch.sqrt(self._dot(r, r)) > eta * gn)
+            if not bool(active.any()):
+                break
+            z = self.apply_inverse(r)
+            rz_new = self._dot(r, z)
+            beta = torch.where(active, rz_new / torch.where(rz != 0, rz, torch.ones_like(rz)), torch.zeros_like(rz))
+            d = torch.where(active[vm, None], z + beta.to(z.dtype)[vm, None] * d, d)
+            rz = torch.where(active, rz_new, rz)
+        self.cg_iterations.append(its)
+        # A mesh whose CG made no progress falls back to the preconditioned gradient.
+        none = self._dot(p, p) == 0
+        if bool(none.any()):
+            p = torch.where(none[vm, None], -self.apply_inverse(g), p)
+        return p
+
+
 DIRECTIONS = {"gd": GradientDirection, "preconditioned": LaplacianDirection,
-              "lbfgs": LBFGSDirection}
+              "lbfgs": LBFGSDirection, "newton": NewtonDirection}
 
 
 def make_direction(method):
@@ -195,6 +318,8 @@ class FlipFreeGD(torch.optim.Optimizer):
     n_meshes : number of meshes in the batch.
     laplacian, vert_weight : rest Laplacian (scipy, N x N) and template weights (N,),
         needed by the preconditioned directions.
+    energy : the :class:`~torch_flatten.energy.FlattenEnergy` being minimised; needed by
+        ``"newton"`` (its Hessian), supplies ``laplacian`` and ``vert_weight``.
     fraction : share of the flip-free bound used as the largest trial step (0.9).
     armijo : sufficient-decrease constant.
     backtrack : step shrink factor per failed trial.
@@ -212,7 +337,8 @@ class FlipFreeGD(torch.optim.Optimizer):
     """
 
     def __init__(self, params, tets, direction="preconditioned", *, vert_mesh=None,
-                 tet_mesh=None, n_meshes=1, laplacian=None, vert_weight=None, fraction=0.9,
+                 tet_mesh=None, n_meshes=1, laplacian=None, vert_weight=None, energy=None,
+                 fraction=0.9,
                  armijo=1e-4, backtrack=0.5, max_backtracks=60, tol=0.0, rtol=0.0,
                  target_energy=None, fixed=None):
         super().__init__(params, dict(fraction=fraction))
@@ -233,8 +359,11 @@ class FlipFreeGD(torch.optim.Optimizer):
         self.target_energy = target_energy
         self.fixed = None if fixed is None else torch.as_tensor(fixed, dtype=torch.int64, device=dev)
         self.direction = make_direction(direction)
-        ctx = {"vert_mesh": self.vert_mesh, "n_meshes": self.n_meshes,
+        ctx = {"vert_mesh": self.vert_mesh, "n_meshes": self.n_meshes, "energy": energy,
                "fixed": None if fixed is None else np.asarray(fixed)}
+        if energy is not None:
+            laplacian = energy.laplacian() if laplacian is None else laplacian
+            vert_weight = energy.vert_weight if vert_weight is None else vert_weight
         if getattr(self.direction, "unit_step", False) or hasattr(self.direction, "apply_inverse"):
             if laplacian is None:
                 raise ValueError(f"direction {self.direction.name!r} needs the rest laplacian")
