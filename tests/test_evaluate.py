@@ -159,3 +159,21 @@ def test_cli_quick_run(tmp_path):
     assert s["n_subjects"] == 2 and not s["failed"]
     for f in ("table.md", "table.csv", "subjects.csv", "summary.json"):
         assert (tmp_path / f).exists()
+
+
+def test_pipeline_mode_one_demo_subject(tmp_path):
+    """NIfTI phantom -> flatten_subject -> voxel-level truth comparisons."""
+    pytest.importorskip("pytetwild")
+    try:
+        import torch_flatten.pipeline  # noqa: F401
+    except ImportError as exc:  # pragma: no cover - pipeline not installed
+        pytest.skip(f"pipeline unavailable: {exc}")
+    ph = P.make_phantom("wrap", seed=7, scale=0.55)
+    paths = P.write_phantom(ph, tmp_path / "in", "w1", frames=2)
+    row, per = E.evaluate_pipeline_subject("w1", paths["seg"], paths["image"], paths["truth"],
+                                           str(tmp_path / "out"), target_tets=3000)
+    assert row["flipped_tets"] == 0 and row["side_accuracy"] >= 0.95
+    assert row["inplane_error_median"] < 1.0
+    assert row["texture_corr_inner"] > 0.8 and row["texture_corr_input"] > 0.8
+    assert row["baseline_areal"] > row["volumetric_areal"]
+    assert len(per["w"]) == row["n_tets"]
