@@ -13,12 +13,20 @@ meshing and everything after that is deterministic.
 
 The subject is written into a temporary sibling folder and renamed into place at the
 end: a failure leaves nothing half-written.
+
+For cohorts the work is split in stages that can run in different places:
+:func:`prepare_subject` (load .. tets: CPU-bound, returns a picklable
+:class:`PreparedSubject`, run it in a process pool), the solve (one
+:func:`torch_flatten.flatten_batch` over many prepared subjects on the device) and
+:func:`finish_subject` (resample + write).  :func:`flatten_subject` is exactly
+``prepare_subject`` + ``flatten_mesh`` + ``finish_subject``.
 """
 from __future__ import annotations
 
 import os
 import time
 import warnings
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -29,7 +37,8 @@ from .outputs import (staged_output_dir, check_output_dir, write_json, write_nif
                       write_preview, write_vtu)
 from .resample import FlatMap
 
-__all__ = ["flatten_subject", "STAGES", "OUTPUT_FILES"]
+__all__ = ["flatten_subject", "prepare_subject", "finish_subject", "PreparedSubject",
+           "STAGES", "OUTPUT_FILES"]
 
 STAGES = ("load", "mask", "surface", "tets", "labels", "solve", "resample", "write")
 OUTPUT_FILES = ("flat_image.nii.gz", "flat_mask.nii.gz", "flat_labels.nii.gz",
@@ -80,10 +89,269 @@ def _mask_world_box(mask, affine):
     return w.min(0), w.max(0)
 
 
+@dataclass
+class PreparedSubject:
+    """A subject after load, mask, surface and tets (:func:`prepare_subject`); picklable.
+
+    Attributes
+    ----------
+    seg_path, image_path : the input files (``image_path`` None without an image).
+    label : the placenta label used (None: any non-zero voxel).
+    shape3 : input grid shape; affine : (4, 4) voxel -> world mm; header : the
+        segmentation's nibabel header (copied into ``coords.nii.gz``).
+    mask : (X, Y, Z) bool, the cleaned placenta mask.
+    raw_voxels, n_components, dropped_voxels : mask bookkeeping for metrics.json.
+    h : template half height (mm); h_source ``"given"`` or ``"edt_p95"``.
+    verts : (N, 3) float64 world mm; tets : (K, 4) int64, the mesh to solve on.
+    mesh_info : how the mesh was made (``source``, fTetWild settings, ...).
+    seconds : per stage (``load``, ``mask``, ``surface``, ``tets``).
+    notes : warnings collected so far.
+    image : the loaded image :class:`~torch_flatten.imaging.Volume`, or None when it was
+        not kept (``keep_image=False``: :func:`finish_subject` reads ``image_path`` again,
+        which keeps pool results small for 4D series).
+    image_frames : number of frames of the image (0 without one).
+    """
+
+    seg_path: str
+    image_path: object
+    label: object
+    shape3: tuple
+    affine: np.ndarray
+    header: object
+    mask: np.ndarray
+    raw_voxels: int
+    n_components: int
+    dropped_voxels: int
+    h: float
+    h_source: str
+    verts: np.ndarray
+    tets: np.ndarray
+    mesh_info: dict
+    seconds: dict
+    notes: list = field(default_factory=list)
+    image: object = None
+    image_frames: int = 0
+
+    @property
+    def zooms(self) -> np.ndarray:
+        return imaging.voxel_sizes(self.affine)
+
+    @property
+    def voxel_min(self) -> float:
+        return float(self.zooms.min())
+
+    def solver_input(self) -> dict:
+        """The mesh entry for :func:`torch_flatten.flatten_batch` (``verts``, ``tets``,
+        ``h``, ``voxel_size``), exactly what :func:`flatten_subject` solves."""
+        return {"verts": self.verts, "tets": self.tets, "h": self.h,
+                "voxel_size": self.voxel_min}
+
+
+def prepare_subject(seg, image=None, *, label=None, target_tets=6500, mesh=None, h=None,
+                    progress=None, mesh_options=None, keep_image=True):
+    """Load, validate, clean the mask and mesh one subject (the CPU-bound stages).
+
+    Parameters are those of :func:`flatten_subject` (``mesh_options`` goes to
+    :func:`torch_flatten.imaging.tetrahedralize`); ``keep_image=False`` validates the
+    image but does not keep its voxels in the result (read again when finishing).
+
+    Returns
+    -------
+    :class:`PreparedSubject`
+
+    Raises
+    ------
+    InputError : a problem with an input file (names the file).
+    """
+    seconds = {}
+    notes = []
+
+    def report(stage, t0, msg=""):
+        seconds[stage] = time.perf_counter() - t0
+        if progress is not None:
+            progress(stage, seconds[stage], msg)
+
+    # ---- load --------------------------------------------------------------------
+    t0 = time.perf_counter()
+    segv = imaging.load_segmentation(seg)
+    imgv = imaging.load_image(image, segv) if image is not None else None
+    zooms = segv.zooms
+    vox_min = float(zooms.min())
+    report("load", t0, f"{segv.shape3} voxels of {np.round(zooms, 3).tolist()} mm"
+           + (f", image with {imgv.n_frames} frame(s)" if imgv is not None else ", no image"))
+    # ---- mask --------------------------------------------------------------------
+    t0 = time.perf_counter()
+    raw = imaging.select_label(segv, label)
+    prep = imaging.preprocess_mask(raw, zooms, segv.path)
+    for w in prep.warnings:
+        notes.append(w)
+        warnings.warn(f"{segv.path}: {w}", stacklevel=2)
+    h_source = "given" if h is not None else "edt_p95"
+    h_mm = float(h) if h is not None else imaging.half_height_from_mask(prep.mask, zooms)
+    report("mask", t0, f"{int(prep.mask.sum())} voxels, {prep.n_components} piece(s), "
+                       f"h = {h_mm:.2f} mm")
+    # ---- surface + tets ----------------------------------------------------------
+    if mesh is None:
+        t0 = time.perf_counter()
+        sv, sf = imaging.extract_surface(prep.field, segv.affine)
+        sv, sf = imaging.clean_surface(sv, sf, segv.path)
+        report("surface", t0, f"{len(sv)} vertices, {len(sf)} triangles")
+        t0 = time.perf_counter()
+        verts, tets, tinfo = imaging.tetrahedralize(sv, sf, target_tets, path=segv.path,
+                                                    **dict(mesh_options or {}))
+        mesh_info = {"source": "fTetWild", "surface_vertices": int(len(sv)),
+                     "surface_faces": int(len(sf)), **tinfo, "target_tets": int(target_tets)}
+        report("tets", t0, f"{len(tets)} tets, {len(verts)} vertices (edge "
+                           f"{tinfo['edge_length_mm']:.2f} mm)")
+    else:
+        t0 = time.perf_counter()
+        lo, hi = _mask_world_box(prep.mask, segv.affine)
+        verts, tets, src = _mesh_input(mesh, lo - 2 * vox_min, hi + 2 * vox_min, segv.path)
+        mesh_info = {"source": src}
+        seconds["surface"] = 0.0
+        report("tets", t0, f"given mesh: {len(tets)} tets, {len(verts)} vertices")
+    return PreparedSubject(
+        seg_path=segv.path, image_path=imgv.path if imgv is not None else None, label=label,
+        shape3=tuple(segv.shape3), affine=np.asarray(segv.affine, np.float64),
+        header=segv.header, mask=prep.mask, raw_voxels=int(raw.sum()),
+        n_components=int(prep.n_components), dropped_voxels=int(prep.dropped_voxels),
+        h=h_mm, h_source=h_source, verts=np.asarray(verts, np.float64),
+        tets=np.asarray(tets, np.int64), mesh_info=mesh_info, seconds=seconds, notes=notes,
+        image=imgv if keep_image else None,
+        image_frames=(imgv.n_frames if imgv is not None else 0))
+
+
+def finish_subject(prepared, result, out_dir, *, device="cpu", voxel_size=None, force=False,
+                   preview=True, progress=None, solve_seconds=None, extra_metrics=None,
+                   _t_start=None):
+    """Resample and write one solved subject (the last stages of :func:`flatten_subject`).
+
+    Parameters
+    ----------
+    prepared : :class:`PreparedSubject` from :func:`prepare_subject`.
+    result : its :class:`~torch_flatten.FlattenResult` (from ``flatten_mesh`` or one entry
+        of ``flatten_batch`` over ``prepared.solver_input()``).
+    out_dir, device, voxel_size, force, preview, progress : as :func:`flatten_subject`.
+    solve_seconds : seconds of labels + solve charged to this subject (default: the
+        solver's own total; in a batch pass this subject's share).
+    extra_metrics : dict merged into metrics.json (e.g. a cohort's bookkeeping).
+
+    Returns
+    -------
+    dict as :func:`flatten_subject`.
+    """
+    t_fin = time.perf_counter()
+    device = _check_device(device)
+    check_output_dir(out_dir, force)
+    res = result
+    seconds = dict(prepared.seconds)
+    notes = list(prepared.notes)
+    vox_min = prepared.voxel_min
+    s_solver = dict(res.metrics.get("seconds", {}))
+    t_flat = float(solve_seconds) if solve_seconds is not None else float(s_solver.get("total", 0.0))
+    seconds["labels"] = float(s_solver.get("labels", 0.0))
+    seconds["solve"] = max(t_flat - seconds["labels"], 0.0)
+    if progress is not None:
+        counts = np.bincount(np.asarray(res.labels), minlength=4)
+        progress("labels", seconds["labels"], f"{counts[1]} fetal, {counts[2]} maternal, "
+                                              f"{counts[3]} rim vertices")
+        progress("solve", seconds["solve"], f"{res.iterations} iterations, "
+                 f"{'converged' if res.converged else 'NOT converged'} "
+                 f"({res.metrics.get('stop_reason', '')}), |grad| {res.grad_norm:.2g}")
+    # ---- resample ------------------------------------------------------------------
+    t0 = time.perf_counter()
+    imgv = prepared.image
+    if imgv is None and prepared.image_path is not None:
+        ref = imaging.Volume(np.zeros(prepared.shape3, np.uint8), prepared.affine,
+                             prepared.header, prepared.seg_path)
+        imgv = imaging.load_image(prepared.image_path, ref)
+    spacing = float(voxel_size) if voxel_size is not None else vox_min
+    fmap = FlatMap.from_result(res, prepared.shape3, prepared.affine, spacing=spacing,
+                               device=device)
+    flat_mask = fmap.flat_mask()
+    source = imgv.data if imgv is not None else prepared.mask.astype(np.float32)
+    flat_image = fmap.to_template(source, order=1)
+    flat_labels = fmap.flat_labels()
+    coords, cinfo = fmap.coords(prepared.mask)
+    report_t = time.perf_counter() - t0
+    seconds["resample"] = report_t
+    if progress is not None:
+        progress("resample", report_t, f"template {fmap.template_shape} at {spacing:g} mm, "
+                                       f"{int(flat_mask.sum())} voxels inside; "
+                                       f"{cinfo['extrapolated_voxels']} of {cinfo['voxels']} "
+                                       "input voxels extrapolated")
+    # ---- write ---------------------------------------------------------------------
+    t0 = time.perf_counter()
+    metrics = dict(res.metrics)
+    metrics["solver_seconds"] = s_solver
+    zooms = prepared.zooms
+    metrics.update({
+        "inputs": {"segmentation": os.path.abspath(prepared.seg_path),
+                   "image": os.path.abspath(imgv.path) if imgv is not None else None,
+                   "label": prepared.label, "shape": list(prepared.shape3),
+                   "voxel_size_mm": zooms.tolist(), "affine": prepared.affine.tolist(),
+                   "frames": imgv.n_frames if imgv is not None else 0},
+        "mask": {"voxels": int(prepared.mask.sum()), "raw_voxels": prepared.raw_voxels,
+                 "components": prepared.n_components,
+                 "dropped_voxels": prepared.dropped_voxels},
+        "mesh": prepared.mesh_info, "h_source": prepared.h_source, "device": device,
+        "template": {"shape": list(fmap.template_shape), "spacing_mm": spacing,
+                     "affine": fmap.template_affine.tolist(),
+                     "voxels_inside": int(flat_mask.sum())},
+        "coords": cinfo, "warnings": notes,
+    })
+    if extra_metrics:
+        metrics.update(extra_metrics)
+    tr = None
+    if imgv is not None and imgv.data.ndim == 4:
+        z = imgv.header.get_zooms()
+        tr = float(z[3]) if len(z) > 3 else None
+    with staged_output_dir(out_dir, force) as stage:
+        p = lambda name: os.path.join(stage, name)  # noqa: E731
+        write_nifti(p("flat_image.nii.gz"), flat_image, fmap.template_affine, tr=tr)
+        write_nifti(p("flat_mask.nii.gz"), flat_mask, fmap.template_affine, dtype=np.uint8)
+        write_nifti(p("flat_labels.nii.gz"), flat_labels, fmap.template_affine, dtype=np.uint8)
+        write_nifti(p("coords.nii.gz"), coords, prepared.affine, prepared.header,
+                    intent="vector")
+        point = {"labels": np.asarray(res.labels, np.int32)}
+        cell = {"distortion": np.asarray(res.per_tet_distortion, np.float64),
+                "log2_detJ": np.asarray(res.log2_detJ, np.float64)}
+        write_vtu(p("mesh_original.vtu"), res.rest_verts, res.tets,
+                  {**point, "flat_coords": res.verts}, cell)
+        write_vtu(p("mesh_flat.vtu"), res.verts, res.tets,
+                  {**point, "original_coords": res.rest_verts}, cell)
+        imaging.save_mesh(p("mesh.npz"), res.rest_verts, res.tets)
+        if preview:
+            title = (f"{os.path.basename(prepared.seg_path)}: {metrics['n_tets']} tets, "
+                     f"{metrics['iterations']} it, distortion above min "
+                     f"{metrics['distortion_above_min']:.3f}, template distance p95 "
+                     f"{metrics['template_distance_vox']['p95']:.2f} vox")
+            write_preview(p("preview.png"), flat_image, flat_mask, flat_labels,
+                          fmap.template_affine, res.h, res.per_tet_distortion,
+                          res.log2_detJ, title=title)
+        seconds["write"] = time.perf_counter() - t0
+        seconds["mesh"] = seconds["mask"] + seconds.get("surface", 0.0) + seconds["tets"]
+        if _t_start is not None:
+            seconds["total"] = time.perf_counter() - _t_start
+        else:
+            seconds["total"] = (sum(float(seconds.get(k, 0.0)) for k in STAGES[:4])
+                                + t_flat + time.perf_counter() - t_fin)
+        metrics["seconds"] = {k: float(seconds.get(k, 0.0)) for k in
+                              STAGES + ("mesh", "total")}
+        write_json(p("metrics.json"), metrics)
+        files = sorted(os.listdir(stage))
+    if progress is not None:
+        progress("write", seconds["write"], f"{len(files)} files in {out_dir}")
+    return {"out_dir": os.path.abspath(out_dir), "files": files, "metrics": metrics,
+            "seconds": metrics["seconds"], "warnings": notes, "result": res, "map": fmap}
+
+
 def flatten_subject(seg, image=None, out_dir=None, *, label=None, device="cpu", lam=1.0,
                     target_tets=6500, voxel_size=None, force=False, mesh=None, h=None,
                     progress=None, solver_options=None, mesh_options=None, preview=True):
     """Flatten one subject: segmentation (+ image) NIfTI in, DESIGN.md outputs in ``out_dir``.
+
+    ``prepare_subject`` + :func:`torch_flatten.flatten_mesh` + ``finish_subject``.
 
     Parameters
     ----------
@@ -124,137 +392,16 @@ def flatten_subject(seg, image=None, out_dir=None, *, label=None, device="cpu", 
     if out_dir is None:
         raise ValueError("out_dir is required")
     t_start = time.perf_counter()
-    seconds = {}
-    notes = []
-
-    def report(stage, t0, msg=""):
-        seconds[stage] = time.perf_counter() - t0
-        if progress is not None:
-            progress(stage, seconds[stage], msg)
-
     device = _check_device(device)
     check_output_dir(out_dir, force)             # fail fast, before any work
-    # ---- load --------------------------------------------------------------------
+    prepared = prepare_subject(seg, image, label=label, target_tets=target_tets, mesh=mesh,
+                               h=h, progress=progress, mesh_options=mesh_options,
+                               keep_image=True)
     t0 = time.perf_counter()
-    segv = imaging.load_segmentation(seg)
-    imgv = imaging.load_image(image, segv) if image is not None else None
-    zooms = segv.zooms
-    vox_min = float(zooms.min())
-    report("load", t0, f"{segv.shape3} voxels of {np.round(zooms, 3).tolist()} mm"
-           + (f", image with {imgv.n_frames} frame(s)" if imgv is not None else ", no image"))
-    # ---- mask --------------------------------------------------------------------
-    t0 = time.perf_counter()
-    raw = imaging.select_label(segv, label)
-    prep = imaging.preprocess_mask(raw, zooms, segv.path)
-    for w in prep.warnings:
-        notes.append(w)
-        warnings.warn(f"{segv.path}: {w}", stacklevel=2)
-    h_source = "given" if h is not None else "edt_p95"
-    h_mm = float(h) if h is not None else imaging.half_height_from_mask(prep.mask, zooms)
-    report("mask", t0, f"{int(prep.mask.sum())} voxels, {prep.n_components} piece(s), "
-                       f"h = {h_mm:.2f} mm")
-    # ---- surface + tets ----------------------------------------------------------
-    mesh_info = {}
-    if mesh is None:
-        t0 = time.perf_counter()
-        sv, sf = imaging.extract_surface(prep.field, segv.affine)
-        sv, sf = imaging.clean_surface(sv, sf, segv.path)
-        report("surface", t0, f"{len(sv)} vertices, {len(sf)} triangles")
-        t0 = time.perf_counter()
-        verts, tets, tinfo = imaging.tetrahedralize(sv, sf, target_tets, path=segv.path,
-                                                    **dict(mesh_options or {}))
-        mesh_info = {"source": "fTetWild", "surface_vertices": int(len(sv)),
-                     "surface_faces": int(len(sf)), **tinfo, "target_tets": int(target_tets)}
-        report("tets", t0, f"{len(tets)} tets, {len(verts)} vertices (edge "
-                           f"{tinfo['edge_length_mm']:.2f} mm)")
-    else:
-        t0 = time.perf_counter()
-        lo, hi = _mask_world_box(prep.mask, segv.affine)
-        verts, tets, src = _mesh_input(mesh, lo - 2 * vox_min, hi + 2 * vox_min, segv.path)
-        mesh_info = {"source": src}
-        seconds["surface"] = 0.0
-        report("tets", t0, f"given mesh: {len(tets)} tets, {len(verts)} vertices")
-    # ---- labels + solve ------------------------------------------------------------
-    t0 = time.perf_counter()
-    opts = dict(solver_options or {})
-    res = flatten_mesh(verts, tets, labels=None, h=h_mm, lam=lam, voxel_size=vox_min,
-                       device=device, **opts)
+    inp = prepared.solver_input()
+    res = flatten_mesh(inp["verts"], inp["tets"], labels=None, h=inp["h"], lam=lam,
+                       voxel_size=inp["voxel_size"], device=device, **dict(solver_options or {}))
     t_flat = time.perf_counter() - t0
-    s_solver = dict(res.metrics.get("seconds", {}))
-    seconds["labels"] = float(s_solver.get("labels", 0.0))
-    seconds["solve"] = max(t_flat - seconds["labels"], 0.0)
-    if progress is not None:
-        counts = np.bincount(np.asarray(res.labels), minlength=4)
-        progress("labels", seconds["labels"], f"{counts[1]} fetal, {counts[2]} maternal, "
-                                              f"{counts[3]} rim vertices")
-        progress("solve", seconds["solve"], f"{res.iterations} iterations, "
-                 f"{'converged' if res.converged else 'NOT converged'} "
-                 f"({res.metrics.get('stop_reason', '')}), |grad| {res.grad_norm:.2g}")
-    # ---- resample ------------------------------------------------------------------
-    t0 = time.perf_counter()
-    spacing = float(voxel_size) if voxel_size is not None else vox_min
-    fmap = FlatMap.from_result(res, segv.shape3, segv.affine, spacing=spacing, device=device)
-    flat_mask = fmap.flat_mask()
-    source = imgv.data if imgv is not None else prep.mask.astype(np.float32)
-    flat_image = fmap.to_template(source, order=1)
-    flat_labels = fmap.flat_labels()
-    coords, cinfo = fmap.coords(prep.mask)
-    report("resample", t0, f"template {fmap.template_shape} at {spacing:g} mm, "
-                           f"{int(flat_mask.sum())} voxels inside; "
-                           f"{cinfo['extrapolated_voxels']} of {cinfo['voxels']} input voxels "
-                           "extrapolated")
-    # ---- write ---------------------------------------------------------------------
-    t0 = time.perf_counter()
-    metrics = dict(res.metrics)
-    metrics["solver_seconds"] = s_solver
-    metrics.update({
-        "inputs": {"segmentation": os.path.abspath(segv.path),
-                   "image": os.path.abspath(imgv.path) if imgv is not None else None,
-                   "label": label, "shape": list(segv.shape3),
-                   "voxel_size_mm": zooms.tolist(), "affine": segv.affine.tolist(),
-                   "frames": imgv.n_frames if imgv is not None else 0},
-        "mask": {"voxels": int(prep.mask.sum()), "raw_voxels": int(raw.sum()),
-                 "components": prep.n_components, "dropped_voxels": prep.dropped_voxels},
-        "mesh": mesh_info, "h_source": h_source, "device": device,
-        "template": {"shape": list(fmap.template_shape), "spacing_mm": spacing,
-                     "affine": fmap.template_affine.tolist(),
-                     "voxels_inside": int(flat_mask.sum())},
-        "coords": cinfo, "warnings": notes,
-    })
-    tr = None
-    if imgv is not None and imgv.data.ndim == 4:
-        z = imgv.header.get_zooms()
-        tr = float(z[3]) if len(z) > 3 else None
-    with staged_output_dir(out_dir, force) as stage:
-        p = lambda name: os.path.join(stage, name)  # noqa: E731
-        write_nifti(p("flat_image.nii.gz"), flat_image, fmap.template_affine, tr=tr)
-        write_nifti(p("flat_mask.nii.gz"), flat_mask, fmap.template_affine, dtype=np.uint8)
-        write_nifti(p("flat_labels.nii.gz"), flat_labels, fmap.template_affine, dtype=np.uint8)
-        write_nifti(p("coords.nii.gz"), coords, segv.affine, segv.header, intent="vector")
-        point = {"labels": np.asarray(res.labels, np.int32)}
-        cell = {"distortion": np.asarray(res.per_tet_distortion, np.float64),
-                "log2_detJ": np.asarray(res.log2_detJ, np.float64)}
-        write_vtu(p("mesh_original.vtu"), res.rest_verts, res.tets,
-                  {**point, "flat_coords": res.verts}, cell)
-        write_vtu(p("mesh_flat.vtu"), res.verts, res.tets,
-                  {**point, "original_coords": res.rest_verts}, cell)
-        imaging.save_mesh(p("mesh.npz"), res.rest_verts, res.tets)
-        if preview:
-            title = (f"{os.path.basename(segv.path)}: {metrics['n_tets']} tets, "
-                     f"{metrics['iterations']} it, distortion above min "
-                     f"{metrics['distortion_above_min']:.3f}, template distance p95 "
-                     f"{metrics['template_distance_vox']['p95']:.2f} vox")
-            write_preview(p("preview.png"), flat_image, flat_mask, flat_labels,
-                          fmap.template_affine, res.h, res.per_tet_distortion,
-                          res.log2_detJ, title=title)
-        seconds["write"] = time.perf_counter() - t0
-        seconds["mesh"] = seconds["mask"] + seconds.get("surface", 0.0) + seconds["tets"]
-        seconds["total"] = time.perf_counter() - t_start
-        metrics["seconds"] = {k: float(seconds.get(k, 0.0)) for k in
-                              STAGES + ("mesh", "total")}
-        write_json(p("metrics.json"), metrics)
-        files = sorted(os.listdir(stage))
-    if progress is not None:
-        progress("write", seconds["write"], f"{len(files)} files in {out_dir}")
-    return {"out_dir": os.path.abspath(out_dir), "files": files, "metrics": metrics,
-            "seconds": metrics["seconds"], "warnings": notes, "result": res, "map": fmap}
+    return finish_subject(prepared, res, out_dir, device=device, voxel_size=voxel_size,
+                          force=force, preview=preview, progress=progress,
+                          solve_seconds=t_flat, _t_start=t_start)
