@@ -72,6 +72,7 @@ SUMMARY_COLUMNS = ("id", "status", "error", "template_distance_median_vox",
                    "seconds_load", "seconds_mask", "seconds_surface", "seconds_tets",
                    "seconds_labels", "seconds_solve", "seconds_resample", "seconds_write",
                    "seconds_total", "out_dir")
+NOT_RUN = "not run (interrupted)"
 STAGE_COLUMNS = ("load", "mask", "surface", "tets", "labels", "solve", "resample", "write")
 
 
@@ -606,14 +607,13 @@ class _Preparer:
                 return out
             except BrokenProcessPool:
                 pending = sorted(self.futures)
+                ok = {j for j in pending if self._finished_ok(self.futures[j])}
                 for j in pending:
-                    f = self.futures[j]
-                    if not f.done() or f.exception() is not None:
+                    if j not in ok:
                         self.crashes[j] = self.crashes.get(j, 0) + 1
                 with contextlib.suppress(Exception):
                     self.pool.shutdown(wait=False, cancel_futures=True)
-                keep = {j: f for j, f in self.futures.items()
-                        if f.done() and f.exception() is None}
+                keep = {j: f for j, f in self.futures.items() if j in ok}
                 self.futures = keep
                 self._new_pool()
                 for j in pending:
@@ -628,6 +628,10 @@ class _Preparer:
                         self.futures[j] = f
                     else:
                         self.futures[j] = self.pool.submit(prepare_task, self.tasks[j])
+
+    @staticmethod
+    def _finished_ok(f):
+        return f.done() and not f.cancelled() and f.exception() is None
 
     def cancel(self):
         if self.pool is not None:
@@ -665,8 +669,6 @@ def run_cohort(subjects, out, options=None, *, device="cpu", workers=0, batch_si
     dict with ``records`` (one per subject of the shard, sorted by id), ``wall_seconds``,
     ``processed`` (subjects run now, not reused), ``interrupted``.
     """
-    import torch
-
     from .flatten import flatten_batch
     from .pipeline import finish_subject
 
@@ -785,12 +787,11 @@ def run_cohort(subjects, out, options=None, *, device="cpu", workers=0, batch_si
             prep.cancel()
     for s in mine:
         if s.id not in records:
-            records[s.id] = _record(s, "failed", error="not run (interrupted)", rank=rank)
-    del torch
+            records[s.id] = _record(s, "failed", error=NOT_RUN, rank=rank)
     return {"records": [records[s.id] for s in mine],
             "wall_seconds": time.perf_counter() - t_start,
             "processed": sum(1 for r in records.values() if not r["reused"]
-                             and r["error"] != "not run (interrupted)"),
+                             and r["error"] != NOT_RUN),
             "interrupted": interrupted}
 
 
@@ -1258,7 +1259,8 @@ def _main(args, dist, workers, out):
         subjects = discover(args.input)
     check_layout(subjects, out)
     options = _options(args)
-    torch.set_num_threads(max(1, min(torch.get_num_threads(), (os.cpu_count() or 1))))
+    if world > 1:      # ranks of a node share its cores
+        torch.set_num_threads(max(1, (os.cpu_count() or 1) // max(dist.local_world, 1)))
     rank_file = _rank_file(out, rank, world)
     with _lock(out, rank, world):
         with contextlib.suppress(FileNotFoundError):
@@ -1271,12 +1273,21 @@ def _main(args, dist, workers, out):
         write_json(rank_file, {"records": res["records"], "wall_seconds": res["wall_seconds"],
                                "processed": res["processed"],
                                "interrupted": res["interrupted"]})
-    mine_failed = any(r["status"] != "ok" for r in res["records"])
     dist.barrier()
     if rank != 0:
-        return (EXIT_INTERRUPTED if res["interrupted"] else
-                EXIT_FAILED if mine_failed else EXIT_OK)
-    # ---- rank 0: merge ------------------------------------------------------------------
+        # Wait until rank 0 has written the summary: torchrun stops the other ranks as
+        # soon as one exits non-zero.  Rank 0's exit status is the cohort's.
+        dist.barrier()
+        return EXIT_OK
+    try:
+        return _merge(args, out, world, subjects, input_desc, options, workers, t0)
+    finally:
+        dist.barrier()
+
+
+def _merge(args, out, world, subjects, input_desc, options, workers, t0):
+    """Rank 0: read every rank's records, write summary.csv/json, report.md/png, print."""
+    import torch
     records, processed, interrupted = [], 0, False
     for r in range(world):
         with open(_rank_file(out, r, world)) as fh:
@@ -1300,10 +1311,9 @@ def _main(args, dist, workers, out):
         write_report(out, records, meta)
     except Exception as exc:          # a report problem must not hide the results
         _err(f"could not write the report ({type(exc).__name__}: {exc})")
-    if not args.quiet or True:
-        print(format_table(records, meta))
-        print(f"summary: {os.path.join(out, 'summary.csv')}  report: "
-              f"{os.path.join(out, 'report.md')}")
+    print(format_table(records, meta))
+    print(f"summary: {os.path.join(out, 'summary.csv')}  report: "
+          f"{os.path.join(out, 'report.md')}", flush=True)
     if interrupted:
         return EXIT_INTERRUPTED
     return EXIT_FAILED if meta["failed"] else EXIT_OK

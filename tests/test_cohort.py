@@ -1,0 +1,285 @@
+"""Cohort runner: discovery, ids, sharding, a clean run, resume (after SIGKILL too), a
+corrupt subject, the demo, torchrun with two CPU ranks.
+
+One small phantom cohort (3 demo-size subjects, ~800 tets) is flattened once per session
+(``ref``, tests/cohort_fixtures.py), meshing in a pool of two workers; its mesh cache is
+copied into the other runs' output folders so they do not mesh again (fTetWild is slow
+and not reproducible).
+"""
+import csv
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import nibabel as nib
+import numpy as np
+import pytest
+
+from torch_flatten import cohort
+from torch_flatten.cohort import ListingError, Subject, discover, main, shard
+from torch_flatten.pipeline import OUTPUT_FILES
+
+pytest_plugins = ["cohort_fixtures"]      # the session cohort ``ref`` (shared with test_data)
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SCRIPT = os.path.join(ROOT, "scripts", "flatten_cohort.py")
+N = 3                                     # as in cohort_fixtures (imported as a plugin)
+OPTS = ["--tets", "800", "--max-iter", "150", "--batch-size", "2", "--quiet"]
+NIFTIS = ("flat_image.nii.gz", "flat_mask.nii.gz", "flat_labels.nii.gz", "coords.nii.gz")
+
+
+def _env():
+    env = dict(os.environ)
+    env["PYTHONPATH"] = ROOT + os.pathsep + env.get("PYTHONPATH", "")
+    env.setdefault("OMP_NUM_THREADS", "1")
+    return env
+
+
+def _summary(out):
+    with open(os.path.join(out, "summary.csv"), newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def _with_cache(ref, out):
+    """A fresh output folder holding the reference run's mesh cache."""
+    os.makedirs(out)
+    shutil.copytree(os.path.join(ref["out"], cohort.MESH_CACHE),
+                    os.path.join(out, cohort.MESH_CACHE))
+    return str(out)
+
+
+# ---- discovery and ids ----------------------------------------------------------------
+def test_discover_folder_and_manifest(tmp_path):
+    d = tmp_path / "flat"
+    d.mkdir()
+    for name in ("b_seg.nii.gz", "b_image.nii.gz", "a_seg.nii", "notes.txt", "x_truth.npz"):
+        (d / name).write_bytes(b"")
+    (d / "c").mkdir()
+    (d / "c" / "seg.nii.gz").write_bytes(b"")
+    (d / "c" / "image.nii").write_bytes(b"")
+    (d / "empty").mkdir()
+    subs = discover(str(d))
+    assert [s.id for s in subs] == ["a", "b", "c"]
+    assert subs[0].image is None and subs[1].image.endswith("b_image.nii.gz")
+    assert subs[2].seg.endswith(os.path.join("c", "seg.nii.gz"))
+    assert subs[2].image.endswith(os.path.join("c", "image.nii"))
+    # Manifest: relative paths are relative to the CSV, image optional, sorted by id.
+    m = tmp_path / "sub" / "m.csv"
+    m.parent.mkdir()
+    m.write_text("id,seg,image,extra\nz,../flat/b_seg.nii.gz,,1\ny,/abs/s.nii,i.nii,2\n")
+    subs = discover(str(m))
+    assert [s.id for s in subs] == ["y", "z"]
+    assert subs[1].seg == str(d / "b_seg.nii.gz") and subs[1].image is None
+    assert subs[0].seg == "/abs/s.nii" and subs[0].image == str(m.parent / "i.nii")
+    with pytest.raises(ListingError, match="columns"):
+        (tmp_path / "bad.csv").write_text("name,path\na,b\n")
+        discover(str(tmp_path / "bad.csv"))
+    with pytest.raises(ListingError, match="twice"):
+        (tmp_path / "dup.csv").write_text("id,seg\nA,x\na,y\n")
+        discover(str(tmp_path / "dup.csv"))
+    with pytest.raises(ListingError, match="no subjects"):
+        discover(str(d / "empty"))
+    with pytest.raises(ListingError, match="no such"):
+        discover(str(tmp_path / "nope"))
+
+
+@pytest.mark.parametrize("bad", ["../evil", "a/b", "..", ".hidden", "", "a b", "x..y",
+                                 "summary.csv", "/abs", "é"])
+def test_unsafe_ids_are_refused(tmp_path, bad):
+    m = tmp_path / "m.csv"
+    m.write_text(f"id,seg\n{bad},s.nii.gz\n", encoding="utf-8")
+    with pytest.raises(ListingError):
+        discover(str(m))
+
+
+def test_path_traversal_manifest_writes_nothing_outside(tmp_path, capsys):
+    m = tmp_path / "in" / "m.csv"
+    m.parent.mkdir()
+    m.write_text("id,seg\nok1,s.nii.gz\n../../escape,s.nii.gz\n")
+    out = tmp_path / "in" / "out"
+    before = sorted(os.listdir(tmp_path))
+    assert main([str(m), "--out", str(out), "--quiet"]) == cohort.EXIT_USAGE
+    assert "escape" in capsys.readouterr().err
+    assert sorted(os.listdir(tmp_path)) == before
+    assert not os.path.exists(tmp_path / "escape")
+    # An output folder that would overwrite inputs (sub-folder layout, --out = input).
+    d = tmp_path / "layout"
+    (d / "s1").mkdir(parents=True)
+    (d / "s1" / "seg.nii.gz").write_bytes(b"x")
+    assert main([str(d), "--out", str(d), "--quiet"]) == cohort.EXIT_USAGE
+    assert os.listdir(d / "s1") == ["seg.nii.gz"]
+
+
+def test_shard_every_subject_once():
+    subs = [Subject(f"s{i:02d}", "x") for i in (7, 3, 11, 0, 5, 1, 9)]
+    for world in (1, 2, 3, 8):
+        parts = [shard(subs, r, world) for r in range(world)]
+        got = [s.id for p in parts for s in p]
+        assert sorted(got) == sorted(s.id for s in subs) and len(set(got)) == len(got)
+        order = sorted(s.id for s in subs)
+        for r, p in enumerate(parts):
+            assert [s.id for s in p] == order[r::world]
+
+
+def test_content_hash_ignores_gzip_header(tmp_path):
+    import gzip
+    raw = os.urandom(1000)
+    for i, mtime in enumerate((0, 12345)):
+        with gzip.GzipFile(tmp_path / f"{i}.gz", "wb", mtime=mtime) as fh:
+            fh.write(raw)
+    assert (tmp_path / "0.gz").read_bytes() != (tmp_path / "1.gz").read_bytes()
+    assert cohort.content_sha256(tmp_path / "0.gz") == cohort.content_sha256(tmp_path / "1.gz")
+
+
+# ---- runs -----------------------------------------------------------------------------
+def test_clean_run_outputs(ref):
+    assert ref["rc"] == 0
+    out = ref["out"]
+    rows = _summary(out)
+    with open(os.path.join(out, "summary.csv")) as fh:
+        assert fh.readline().startswith("id,status,error,template_distance_median_vox,")
+    assert [r["id"] for r in rows] == ref["ids"]
+    assert all(r["status"] == "ok" and r["flipped_tets"] == "0" for r in rows)
+    for sid in ref["ids"]:
+        files = set(os.listdir(os.path.join(out, sid)))
+        assert set(OUTPUT_FILES) <= files
+        m = json.load(open(os.path.join(out, sid, "metrics.json")))
+        assert m["cohort"]["batch"]["index"] == ref["ids"].index(sid) // 2
+    js = json.load(open(os.path.join(out, "summary.json")))
+    assert set(js["subjects"]) == set(ref["ids"])
+    assert js["cohort"]["subjects_per_minute"] > 0 and js["cohort"]["processed"] == N
+    for sid, s in js["subjects"].items():
+        assert s["status"] == "ok" and "solve" in s["seconds"]
+        assert s["metrics"]["template_distance_median_vox"] is not None
+    for f in ("report.png", "report.md"):
+        assert os.path.getsize(os.path.join(out, f)) > 0
+    assert len(os.listdir(os.path.join(out, cohort.MESH_CACHE))) == N
+    # No staged leftovers, nothing from fTetWild in the cwd.
+    assert not [n for n in os.listdir(out) if ".partial-" in n]
+    assert not os.path.exists("__tracked_surface.stl")
+
+
+def test_resume_skips_complete_subjects(ref, capsys):
+    out = ref["out"]
+    mt = {s: os.path.getmtime(os.path.join(out, s, "metrics.json")) for s in ref["ids"]}
+    assert main([ref["in"], "--out", out, "--workers", "0", *OPTS]) == 0
+    rows = _summary(out)
+    assert all(r["status"] == "ok" and r["reused"] == "1" for r in rows)
+    assert {s: os.path.getmtime(os.path.join(out, s, "metrics.json")) for s in ref["ids"]} == mt
+    assert "3 reused" in capsys.readouterr().out
+
+
+def _arrays(d):
+    return {n: nib.load(os.path.join(d, n)).get_fdata() for n in NIFTIS}
+
+
+def test_sigkill_then_resume_equals_clean_run(ref, tmp_path):
+    out = _with_cache(ref, tmp_path / "killed")
+    cmd = [sys.executable, SCRIPT, ref["in"], "--out", out, "--workers", "0", *OPTS]
+    proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    first = os.path.join(out, ref["ids"][0], "metrics.json")
+    t0 = time.time()
+    while not os.path.exists(first) and proc.poll() is None and time.time() - t0 < 120:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert os.path.exists(first), "the run ended before writing a subject"
+    # Also leave a half-written subject behind, as a kill during the rename could.
+    part = os.path.join(out, ref["ids"][1])
+    os.makedirs(part, exist_ok=True)
+    open(os.path.join(part, "flat_image.nii.gz"), "wb").close()
+    assert main([ref["in"], "--out", out, "--workers", "0", *OPTS]) == 0
+    rows = {r["id"]: r for r in _summary(out)}
+    assert rows[ref["ids"][0]]["reused"] == "1" and rows[ref["ids"][1]]["reused"] == "0"
+    assert not [n for n in os.listdir(out) if ".partial-" in n]
+    for sid in ref["ids"]:
+        a, b = _arrays(os.path.join(ref["out"], sid)), _arrays(os.path.join(out, sid))
+        for n in NIFTIS:
+            assert np.array_equal(a[n], b[n], equal_nan=True), (sid, n)
+
+
+def test_corrupt_subject_fails_alone(ref, tmp_path):
+    good = [r for r in ref["rows"]][:2]
+    bad = tmp_path / "bad_seg.nii.gz"
+    bad.write_bytes(b"\x1f\x8b not really a gzip file")     # fails while hashing
+    junk = tmp_path / "junk_seg.nii"
+    junk.write_bytes(b"no NIfTI here" * 50)                    # fails while loading
+    empty = tmp_path / "empty_seg.nii.gz"
+    nib.save(nib.Nifti1Image(np.zeros((8, 8, 8), np.uint8), np.eye(4)), str(empty))
+    m = tmp_path / "m.csv"
+    lines = ["id,seg,image"] + [f"{r['id']},{r['seg']},{r['image']}" for r in good]
+    lines += [f"zz_bad,{bad},", f"zz_empty,{empty},", "zz_missing,nowhere_seg.nii.gz,",
+              f"zz_junk,{junk},"]
+    m.write_text("\n".join(lines) + "\n")
+    out = _with_cache(ref, tmp_path / "out")
+    assert main([str(m), "--out", out, "--workers", "0", *OPTS]) == cohort.EXIT_FAILED
+    rows = {r["id"]: r for r in _summary(out)}
+    assert [rows[r["id"]]["status"] for r in good] == ["ok", "ok"]
+    assert rows["zz_bad"]["status"] == "failed" and rows["zz_bad"]["error"]
+    assert "empty mask" in rows["zz_empty"]["error"]
+    assert "does not exist" in rows["zz_missing"]["error"]
+    assert "NIfTI" in rows["zz_junk"]["error"]
+    assert not os.path.exists(os.path.join(out, "zz_bad"))
+    js = json.load(open(os.path.join(out, "summary.json")))
+    assert js["cohort"]["failed"] == 4 and js["subjects"]["zz_bad"]["status"] == "failed"
+
+
+def test_demo_run(ref, tmp_path, capsys):
+    # The demo cohort is make_cohort(size="demo"): the same phantoms as ``ref``, so its
+    # cached meshes apply (same segmentation content).  Reduced to N subjects.
+    out = _with_cache(ref, tmp_path / "demo_out")
+    rc = main(["--out", out, "--demo-dir", str(tmp_path / "demo_in"), "--demo-n", str(N),
+               "--workers", "0", *OPTS[:-1]])
+    assert rc == 0
+    cap = capsys.readouterr()
+    assert "demo cohort" in cap.err and "subjects/minute" in cap.out
+    assert [r["status"] for r in _summary(out)] == ["ok"] * N
+    assert sorted(os.listdir(tmp_path / "demo_in"))[:1] == ["manifest.csv"]
+
+
+def test_torchrun_two_cpu_ranks(ref, tmp_path):
+    out = _with_cache(ref, tmp_path / "dist")
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone",
+           "--nproc-per-node", "2", SCRIPT, ref["in"], "--out", out, "--workers", "0",
+           "--batch-size", "1", *OPTS[:4], "--quiet"]
+    r = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    rows = _summary(out)
+    assert [x["id"] for x in rows] == ref["ids"]               # each exactly once
+    assert all(x["status"] == "ok" for x in rows)
+    assert [int(x["rank"]) for x in rows] == [i % 2 for i in range(N)]
+    js = json.load(open(os.path.join(out, "summary.json")))
+    assert js["cohort"]["world_size"] == 2
+    for rk in (0, 1):
+        assert os.path.exists(cohort._rank_file(out, rk, 2))
+
+
+def test_sigint_stops_cleanly(ref, tmp_path):
+    out = _with_cache(ref, tmp_path / "int")
+    cmd = [sys.executable, SCRIPT, ref["in"], "--out", out, "--workers", "0",
+           "--batch-size", "1", *OPTS[:4], "--quiet"]
+    proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    first = os.path.join(out, ref["ids"][0], "metrics.json")
+    t0 = time.time()
+    while not os.path.exists(first) and proc.poll() is None and time.time() - t0 < 120:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    rows = {r["id"]: r for r in _summary(out)}
+    assert set(rows) == set(ref["ids"])                 # the summary covers everyone
+    assert rows[ref["ids"][0]]["status"] == "ok"
+    if proc.returncode == cohort.EXIT_INTERRUPTED:       # else it had already finished
+        assert "interrupted" in err
+        assert any(r["error"] == cohort.NOT_RUN for r in rows.values())
+    else:
+        assert proc.returncode == 0
+    for sid, r in rows.items():                          # what is there is complete
+        if r["status"] == "ok":
+            assert set(OUTPUT_FILES) <= set(os.listdir(os.path.join(out, sid)))
+    assert not [n for n in os.listdir(out) if ".partial-" in n]
