@@ -267,7 +267,7 @@ class RelaxResult:
 
 
 def relax(init_verts, tets, rest_verts, *, fixed=None, tol=1e-8, max_iter=1000,
-          target_energy=None, method="newton", device=None, dtype=torch.float64, callback=None):
+          target_energy=None, method="lbfgs", device=None, dtype=torch.float64, callback=None):
     """Minimise the volume-weighted symmetric Dirichlet energy alone from an injective map.
 
     Parameters
@@ -278,7 +278,8 @@ def relax(init_verts, tets, rest_verts, *, fixed=None, tol=1e-8, max_iter=1000,
     fixed : indices of vertices that stay put.
     tol : stop at gradient norm below ``tol``.
     target_energy : stop once the energy (normalised so its minimum is 6) is at or below.
-    method : direction (``"newton"`` default, ``"lbfgs"``, ``"preconditioned"``, ``"gd"``).
+    method : direction (``"lbfgs"`` default: fastest from twisted starts, see
+        ``scripts/benchmark.py slim``; ``"newton"``, ``"preconditioned"``, ``"gd"``).
 
     Returns
     -------

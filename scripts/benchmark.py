@@ -1,0 +1,271 @@
+#!/usr/bin/env python
+"""torch_flatten benchmarks, side by side in one process (ratios, not absolute claims).
+
+Subcommands
+-----------
+``paper``    the paper's setting: one full-size phantom at ~6,500 and ~25,000 tets; plain
+             descent (the paper's method) vs the fixed-Laplacian direction vs the default
+             (projected Newton): iterations, seconds, final energy, template distance
+             (median/max, voxels), distortion above minimum.
+``solver``   a family of phantoms (bowl, wrap, fold, saddle, tube) at ~3k / ~25k / ~250k
+             tets: iterations and seconds to the paper's criterion (|grad| < 1e-4) for
+             every direction; speed-up of each over plain descent.
+``slim``     against libigl's SLIM (``pip install libigl``): the same injective but
+             distorted start (a phantom twisted 90 degrees about its long axis and
+             compressed), each timed to E - 6 < 1e-3 of the volume-weighted symmetric
+             Dirichlet energy.
+``scale``    one large phantom (default ~1M tets): time, iterations and peak memory.
+``kernels``  fused kernels vs the torch path (``scripts/bench_kernels.py``).
+
+Plain descent needs thousands of iterations; ``--gd-max-iter`` caps it, and a capped run
+is reported as a lower bound of its time (``>``).
+
+Usage: ``python scripts/benchmark.py {paper,solver,slim,scale,kernels} [options]``
+(``--json PATH`` writes the rows; ``--device cuda`` solves on a GPU).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import sys
+import time
+
+import numpy as np
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import torch_flatten as tf  # noqa: E402
+from torch_flatten.phantoms import curved_slab_mesh, make_phantom, phantom_mesh  # noqa: E402
+
+# (spacing mm, layers) giving about this many tets on the full-size phantoms.
+SIZES = {"3k": (9.0, 2), "6.5k": (6.0, 2), "25k": (4.0, 3), "250k": (1.6, 5), "1M": (1.0, 8)}
+SHAPES = ("bowl", "wrap", "fold", "saddle", "tube")
+METHODS = ("gd", "preconditioned", "lbfgs", "newton")
+
+
+def phantom(shape, size, seed=1):
+    """(verts, tets, truth) of a benchmark phantom.  ``tube``: a constant-thickness slab
+    wrapped ~290 degrees around a cylinder (the hardest unbending)."""
+    spacing, layers = SIZES[size]
+    if shape == "tube":
+        return curved_slab_mesh(semi_axes=(95.0, 45.0), half_thickness=8.0,
+                                spacing=spacing, layers=layers, shape="wrap", radius=37.0)
+    return phantom_mesh(make_phantom(shape, seed=seed), spacing=spacing, layers=layers)
+
+
+def solve_row(verts, tets, method, voxel=3.0, max_iter=None, device=None, **kw):
+    t0 = time.perf_counter()
+    r = tf.flatten_mesh(verts, tets, voxel_size=voxel, method=method, max_iter=max_iter,
+                        device=device, **kw)
+    sec = time.perf_counter() - t0
+    m = r.metrics
+    return {"method": method, "tets": int(len(r.tets)), "iterations": r.iterations,
+            "converged": r.converged, "seconds": sec, "solve_seconds": m["seconds"]["solve"],
+            "energy": m["energy"], "grad_norm": r.grad_norm,
+            "td_median": m["template_distance_vox"]["median"],
+            "td_max": m["template_distance_vox"]["max"],
+            "distortion_above_min": m["distortion_above_min"], "flipped": m["flipped_tets"]}
+
+
+def fmt_table(rows, cols):
+    out = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    for r in rows:
+        cells = []
+        for c in cols:
+            v = r.get(c, "")
+            cells.append(f"{v:.4g}" if isinstance(v, float) else str(v))
+        out.append("| " + " | ".join(cells) + " |")
+    return "\n".join(out)
+
+
+def cmd_paper(args):
+    rows = []
+    for size in args.sizes.split(","):
+        v, t, _ = phantom("bowl", size, seed=args.seed)
+        for method in args.methods.split(","):
+            cap = args.gd_max_iter if method == "gd" else None
+            row = solve_row(v, t, method, max_iter=cap, device=args.device)
+            row["size"] = size
+            rows.append(row)
+            print(f"  {size} {method}: {row['iterations']} it, {row['seconds']:.2f} s", file=sys.stderr)
+    _ratios(rows, key="size")
+    print(fmt_table(rows, ["size", "tets", "method", "iterations", "converged", "seconds",
+                           "speedup_vs_gd", "energy", "td_median", "td_max",
+                           "distortion_above_min", "flipped"]))
+    return rows
+
+
+def _ratios(rows, key):
+    for r in rows:
+        base = [b for b in rows if b[key] == r[key] and b.get("shape") == r.get("shape")
+                and b["method"] == "gd"]
+        if base:
+            s = base[0]["seconds"] / r["seconds"]
+            r["speedup_vs_gd"] = (">" if not base[0]["converged"] else "") + f"{s:.1f}x"
+
+
+def cmd_solver(args):
+    rows = []
+    for size in args.sizes.split(","):
+        for shape in args.shapes.split(","):
+            v, t, _ = phantom(shape, size, seed=args.seed)
+            for method in args.methods.split(","):
+                if method == "gd" and size not in args.gd_sizes.split(","):
+                    continue
+                cap = args.gd_max_iter if method == "gd" else None
+                row = solve_row(v, t, method, max_iter=cap, device=args.device)
+                row.update(size=size, shape=shape)
+                rows.append(row)
+                print(f"  {size} {shape} {method}: {row['iterations']} it, "
+                      f"{row['seconds']:.2f} s", file=sys.stderr, flush=True)
+    for r in rows:
+        base = [b for b in rows if b["size"] == r["size"] and b["shape"] == r["shape"]
+                and b["method"] == "gd"]
+        if base:
+            s = base[0]["seconds"] / r["seconds"]
+            r["speedup_vs_gd"] = (">" if not base[0]["converged"] else "") + f"{s:.1f}x"
+    print(fmt_table(rows, ["size", "shape", "tets", "method", "iterations", "converged",
+                           "seconds", "speedup_vs_gd", "energy", "td_median",
+                           "distortion_above_min", "flipped"]))
+    return rows
+
+
+def twisted_start(verts):
+    """Twist 90 degrees about the long principal axis and compress it to 70%."""
+    c = verts - verts.mean(0)
+    _, _, vt = np.linalg.svd(c, full_matrices=False)
+    q = c @ vt.T                                        # principal frame, x longest
+    s = (q[:, 0] - q[:, 0].min()) / np.ptp(q[:, 0])
+    ang = s * np.pi / 2
+    out = np.stack([0.7 * q[:, 0], np.cos(ang) * q[:, 1] - np.sin(ang) * q[:, 2],
+                    np.sin(ang) * q[:, 1] + np.cos(ang) * q[:, 2]], 1)
+    return out
+
+
+def sd_energy_np(rest, x, tets):
+    from torch_flatten.metrics import tet_jacobians
+    j = tet_jacobians(rest, x, tets)
+    det = np.linalg.det(j)
+    if (det <= 0).any():
+        return np.inf
+    e = rest[tets[:, 1:]] - rest[tets[:, :1]]
+    vol = np.abs(np.linalg.det(e))
+    d = (j ** 2).sum((1, 2)) + (np.linalg.inv(j) ** 2).sum((1, 2))
+    return float((vol * d).sum() / vol.sum())
+
+
+def cmd_slim(args):
+    import igl
+    rows = []
+    for size in args.sizes.split(","):
+        v, t, _ = phantom("bowl", size, seed=args.seed)
+        mesh = tf.TetMesh(v, t)
+        rest, tets = mesh.verts, mesh.tets
+        start = twisted_start(rest)
+        # The twist of the principal frame may be a reflection: keep tets positive.
+        if np.linalg.det(np.linalg.svd(rest - rest.mean(0))[2]) < 0:
+            start[:, 2] *= -1
+        e0 = sd_energy_np(rest, start, tets)
+        target = 6.0 + args.target
+        for method in args.methods.split(","):
+            t0 = time.perf_counter()
+            r = tf.relax(start, tets, rest, target_energy=target, tol=0.0, method=method,
+                         max_iter=args.max_iter, device=args.device)
+            rows.append({"size": size, "tets": len(tets), "solver": f"torch_flatten:{method}",
+                         "iterations": r.iterations, "seconds": time.perf_counter() - t0,
+                         "E-6": r.energy - 6.0, "reached": r.energy <= target, "E0-6": e0 - 6})
+            print(f"  {size} {method}: {r.iterations} it {rows[-1]['seconds']:.2f} s", file=sys.stderr)
+        # SLIM: time only its own calls; our energy evaluation is excluded.
+        t0 = time.perf_counter()
+        data = igl.slim_precompute(np.asfortranarray(rest), np.asfortranarray(tets.astype(np.int32)),
+                                   np.asfortranarray(start), igl.MappingEnergyType.SYMMETRIC_DIRICHLET,
+                                   np.zeros(0, np.int32), np.zeros((0, 3)), 0.0)
+        spent = time.perf_counter() - t0
+        it, e = 0, e0
+        while it < args.max_iter and e > target:
+            t0 = time.perf_counter()
+            x = igl.slim_solve(data, 1)
+            spent += time.perf_counter() - t0
+            it += 1
+            e = sd_energy_np(rest, np.asarray(x), tets)
+        rows.append({"size": size, "tets": len(tets), "solver": "libigl SLIM", "iterations": it,
+                     "seconds": spent, "E-6": e - 6.0, "reached": e <= target, "E0-6": e0 - 6})
+        print(f"  {size} SLIM: {it} it {spent:.2f} s", file=sys.stderr)
+    for r in rows:
+        slim = [s for s in rows if s["size"] == r["size"] and s["solver"] == "libigl SLIM"]
+        if slim:
+            r["speedup_vs_slim"] = f"{slim[0]['seconds'] / r['seconds']:.1f}x"
+    print(fmt_table(rows, ["size", "tets", "solver", "iterations", "seconds", "speedup_vs_slim",
+                           "E0-6", "E-6", "reached"]))
+    return rows
+
+
+def cmd_scale(args):
+    v, t, _ = phantom(args.shape, args.size, seed=args.seed)
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    row = solve_row(v, t, args.method, device=args.device)
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    row.update(size=args.size, shape=args.shape, peak_rss_mib=rss, rss_before_mib=rss0)
+    if args.device and str(args.device).startswith("cuda"):
+        row["peak_cuda_mib"] = torch.cuda.max_memory_allocated() / 2 ** 20
+    print(fmt_table([row], [c for c in ["size", "shape", "tets", "method", "iterations",
+                                        "converged", "seconds", "solve_seconds", "td_median",
+                                        "distortion_above_min", "flipped", "peak_rss_mib",
+                                        "peak_cuda_mib"] if c in row]))
+    return [row]
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    sub = p.add_subparsers(dest="cmd", required=True)
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--device", default=None)
+    common.add_argument("--seed", type=int, default=1)
+    common.add_argument("--json", default=None)
+    common.add_argument("--threads", type=int, default=None)
+    a = sub.add_parser("paper", parents=[common])
+    a.add_argument("--sizes", default="6.5k,25k")
+    a.add_argument("--methods", default="gd,preconditioned,newton")
+    a.add_argument("--gd-max-iter", type=int, default=10000)
+    b = sub.add_parser("solver", parents=[common])
+    b.add_argument("--sizes", default="3k,25k")
+    b.add_argument("--shapes", default=",".join(SHAPES))
+    b.add_argument("--methods", default=",".join(METHODS))
+    b.add_argument("--gd-sizes", default="3k", help="sizes at which plain descent runs")
+    b.add_argument("--gd-max-iter", type=int, default=10000)
+    c = sub.add_parser("slim", parents=[common])
+    c.add_argument("--sizes", default="25k")
+    c.add_argument("--methods", default="newton,lbfgs")
+    c.add_argument("--target", type=float, default=1e-3, help="stop at E - 6 below this")
+    c.add_argument("--max-iter", type=int, default=500)
+    d = sub.add_parser("scale", parents=[common])
+    d.add_argument("--size", default="1M", choices=sorted(SIZES))
+    d.add_argument("--shape", default="bowl")
+    d.add_argument("--method", default="newton")
+    sub.add_parser("kernels", add_help=False)
+    args, rest = p.parse_known_args(argv)
+    if args.cmd == "kernels":
+        sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+        import bench_kernels
+        return bench_kernels.main(rest)
+    if rest:
+        p.error(f"unrecognised arguments: {' '.join(rest)}")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    print(f"torch_flatten backend: {tf.backend(args.device or 'cpu')}, torch threads: "
+          f"{torch.get_num_threads()}", file=sys.stderr)
+    # Warm-up: first calls pay for lazy initialisation (linalg, the extension, scipy).
+    wv, wt, _ = curved_slab_mesh(semi_axes=(20.0, 15.0), half_thickness=5.0, spacing=5.0, layers=2)
+    for m in METHODS:
+        tf.flatten_mesh(wv, wt, method=m, max_iter=3, device=args.device)
+    rows = {"paper": cmd_paper, "solver": cmd_solver, "slim": cmd_slim, "scale": cmd_scale}[args.cmd](args)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(rows, f, indent=1, default=str)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
