@@ -135,15 +135,20 @@ def _common_row(sid, shape, voxel, m, res_like, tet_store):
             "h_mm": m.get("h_mm")}
 
 
-def evaluate_mesh_subject(sid, ph, *, spacing=6.0, layers=2, oracle=False, lam=1.0,
-                          solver_options=None, baseline=True):
-    """Mesh-level evaluation of one phantom: returns ``(row, per_tet)``."""
+def evaluate_mesh_subject(sid, ph, *, spacing=6.0, layers=2, oracle=False, oracle_h=False,
+                          lam=1.0, solver_options=None, baseline=True):
+    """Mesh-level evaluation of one phantom: returns ``(row, per_tet)``.
+
+    ``oracle`` gives the solver the true labels and ``h``; ``oracle_h`` the true ``h`` only.
+    """
     import torch_flatten
     verts, tets, truth = P.phantom_mesh(ph, spacing=spacing, layers=layers)
     voxel = float(min(ph.voxel_size))
     kw = dict(solver_options or {})
     if oracle:
         kw.update(labels=truth["labels"], h=truth["h"])
+    elif oracle_h:
+        kw.update(h=truth["h"])
     t0 = time.perf_counter()
     res = torch_flatten.flatten_mesh(verts, tets, lam=lam, voxel_size=voxel, **kw)
     secs = time.perf_counter() - t0
@@ -397,7 +402,8 @@ def write_table(out, s, mode):
     add("distortion above minimum (%)", 100 * s["distortion_above_min_median"],
         100 * s["distortion_above_min_max"], "3.87 / 9.04")
     add("iterations", s["iterations_median"], s["iterations_max"], "4083 (mean)")
-    add("seconds (flatten)", s["seconds_median"], s["seconds_max"], "< 1200 (GPU)")
+    add("seconds (mesh: flatten_mesh; pipeline: whole subject)", s["seconds_median"],
+        s["seconds_max"], "< 1200 (GPU)")
     lines += ["", f"Flipped tets over all subjects: {s['flipped_tets_total']}; converged "
               f"(gradient tolerance): {s['converged']} / {s['n_subjects']}.", ""]
     lines += ["## Ground truth, per shape family", "",
@@ -605,7 +611,12 @@ def run(args):
                      for i, s in enumerate(("bowl", "wrap", "fold", "saddle"))]
         else:
             specs = P.cohort_specs(n, args.seed, "full")
-        opts = dict(spacing=spacing, layers=args.layers, oracle=args.oracle, lam=args.lam,
+        if args.uniform:
+            from dataclasses import replace
+            specs = [(sid, replace(ph, t_rim=ph.t_center, thick_offset=(0.0, 0.0)))
+                     for sid, ph in specs]
+        opts = dict(spacing=spacing, layers=args.layers, oracle=args.oracle,
+                    oracle_h=args.oracle_h, lam=args.lam,
                     solver_options=solver, baseline=not args.no_baseline)
         jobs = [(sid, ph, dict(opts, threads=max(1, args.threads))) for sid, ph in specs]
         if args.workers > 1:
@@ -691,6 +702,10 @@ def parse_args(argv=None):
     ap.add_argument("--layers", type=int, default=2)
     ap.add_argument("--oracle", action="store_true",
                     help="mesh level: give the solver the true side labels and h")
+    ap.add_argument("--oracle-h", action="store_true",
+                    help="mesh level: give the solver the true h (labels still estimated)")
+    ap.add_argument("--uniform", action="store_true",
+                    help="mesh level: constant-thickness variants of the phantoms")
     ap.add_argument("--max-iter", type=int, default=None)
     ap.add_argument("--method", default=None)
     ap.add_argument("--workers", type=int, default=1, help="mesh level: processes")
