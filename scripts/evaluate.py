@@ -386,9 +386,26 @@ def _fmt(x, nd=3):
     return f"{x:.{nd}g}" if abs(x) < 1e-3 and x != 0 else f"{x:.{nd}f}"
 
 
+def code_version():
+    """``<commit>`` of the checkout, ``+dirty`` when torch_flatten/ has local changes."""
+    import subprocess
+    root = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, text=True,
+                              capture_output=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "torch_flatten"],
+                               cwd=root, text=True, capture_output=True, timeout=10).stdout.strip()
+        return (head or "unknown") + ("+dirty" if dirty else "")
+    except Exception:  # noqa: BLE001 - not a git checkout
+        import torch_flatten
+        return torch_flatten.__version__
+
+
 def write_table(out, s, mode):
     """``table.md`` and ``table.csv``: the paper's numbers and ours."""
     lines = [f"# Evaluation ({mode} level, {s['n_subjects']} subjects)", "",
+             f"Code: {s.get('code', code_version())}; solver options: "
+             f"{s.get('solver', {}) or 'defaults'}.", "",
              "| quantity | median | max | paper |", "|---|---|---|---|"]
     csv_rows = []
 
@@ -666,6 +683,9 @@ def run(args):
     write_subjects(args.out, rows)
     s = summarize(ok)
     s["failed"] = [r["id"] for r in rows if "error" in r]
+    s["code"] = code_version()
+    s["solver"] = dict(solver, lam=args.lam, oracle=args.oracle, oracle_h=args.oracle_h,
+                       uniform=args.uniform)
     if per_tets:
         plot_distortions(args.out, ok, per_tets)
     if not args.no_baseline:
