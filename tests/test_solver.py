@@ -41,8 +41,8 @@ def test_converges_flip_free_and_monotone(bowl, method):
 
 def test_preconditioned_and_plain_descent_agree(bowl):
     v, t, truth = bowl
-    pre = tf.flatten_mesh(v, t, voxel_size=2.0, method="preconditioned", tol=1e-7)
-    gd = tf.flatten_mesh(v, t, voxel_size=2.0, method="gd", tol=1e-5, max_iter=5000)
+    pre = tf.flatten_mesh(v, t, voxel_size=2.0, method="preconditioned", tol=1e-7, fit_h=False)
+    gd = tf.flatten_mesh(v, t, voxel_size=2.0, method="gd", tol=1e-5, max_iter=5000, fit_h=False)
     assert gd.converged and pre.converged
     e_pre, e_gd = pre.metrics["energy"], gd.metrics["energy"]
     assert abs(e_pre - e_gd) / e_pre < 1e-6
@@ -72,7 +72,7 @@ def test_newton_hessian_matches_finite_differences(bowl):
     d = NewtonDirection()
     d.ctx = {"vert_mesh": energy.vert_mesh, "n_meshes": 1}
     d.tets, d.rest_inv, d.tet_weight = energy.tets, energy.rest_inv, energy.tet_weight
-    d.tpl, d.fixed_t = 2.0 * energy.vert_weight, None
+    d.template_hv, d.fixed_t = energy.template_hessian_vector, None
     dv = torch.randn(x.shape, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
     hv = d.hessian_vector(dv, d._eigensystem(x))
 
@@ -84,6 +84,22 @@ def test_newton_hessian_matches_finite_differences(bowl):
     eps = 1e-6
     fd = (grad(x + eps * dv) - grad(x - eps * dv)) / (2 * eps)
     assert torch.allclose(hv, fd, rtol=1e-5, atol=1e-8 * float(fd.abs().max()))
+
+
+def test_fitted_h_is_optimal(bowl):
+    from torch_flatten.mesh import TetMesh
+    v, t, truth = bowl
+    r = tf.flatten_mesh(v, t, voxel_size=2.0, tol=1e-8)
+    assert r.metrics["h_fitted"] and r.converged
+    # Stationarity in h: h is the area-weighted mean of +z (fetal) and -z (maternal).
+    a = TetMesh(v, t).normalized_boundary_areas()
+    f, m = r.labels == FETAL, r.labels == MATERNAL
+    h_star = ((a[f] * r.verts[f, 2]).sum() - (a[m] * r.verts[m, 2]).sum()) / (a[f].sum() + a[m].sum())
+    assert abs(r.h - h_star) < 1e-6
+    # And no fixed h nearby does better.
+    for dh in (-0.5, 0.5):
+        fixed = tf.flatten_mesh(v, t, voxel_size=2.0, h=r.h + dh, labels=r.labels, tol=1e-8)
+        assert fixed.metrics["energy"] > r.metrics["energy"]
 
 
 def test_tol_zero_runs_exactly_max_iter(bowl):

@@ -9,10 +9,15 @@ Meshes are concatenated (vertex and tet indices offset), so one op call evaluate
 cohort; ``vert_mesh``/``tet_mesh`` say which mesh each vertex/tet belongs to and the
 per-mesh energies are scatter-summed.  The energy is separable across meshes, so each mesh
 keeps its own line search and convergence in :class:`~torch_flatten.optim.FlipFreeGD`.
+
+The half height ``h`` of a mesh can be a variable too (the authors' later code fits it
+jointly): it is then the z coordinate of one extra row of ``x`` appended to that mesh's
+vertices (used by no tet), and the template targets are ``+-x[h_row, 2]``.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Optional
 
 import numpy as np
 import scipy.sparse as sp
@@ -45,6 +50,9 @@ class FlattenEnergy:
     target, vert_weight : (N,) template heights and weights ``A_m`` (0 off the sides).
     vert_mesh, tet_mesh : (N,), (K,) int64 mesh index of each vertex / tet.
     n_meshes : number of meshes B.
+    h_row : (N,) int64 row of ``x`` whose z is this vertex's (fitted) ``h``, -1 where the
+        target is fixed; None when no mesh fits ``h``.
+    side_sign : (N,) +1 fetal, -1 maternal, 0 elsewhere (with ``h_row``).
     """
 
     rest: torch.Tensor
@@ -56,25 +64,68 @@ class FlattenEnergy:
     vert_mesh: torch.Tensor
     tet_mesh: torch.Tensor
     n_meshes: int
+    h_row: Optional[torch.Tensor] = None
+    side_sign: Optional[torch.Tensor] = None
 
     @classmethod
     def concatenate(cls, parts, device=None, dtype=torch.float64):
         """Build a batch from a list of dicts with numpy ``rest`` (N,3), ``tets`` (K,4),
-        ``tet_weight`` (K,), ``target`` (N,), ``vert_weight`` (N,)."""
-        offs = np.cumsum([0] + [len(p["rest"]) for p in parts])
+        ``tet_weight`` (K,), ``target`` (N,), ``vert_weight`` (N,) and optionally
+        ``fit_h`` (with ``h0``, the start, and ``side_sign`` (N,)): then one row
+        ``(0, 0, h0)`` is appended to that mesh's vertices and ``h`` is solved for."""
+        parts = [_with_h_row(p) for p in parts]
+        sizes = [len(p["rest"]) for p in parts]
+        offs = np.cumsum([0] + sizes)
         cat = lambda key: np.concatenate([p[key] for p in parts])  # noqa: E731
         tets = np.concatenate([p["tets"] + o for p, o in zip(parts, offs)])
         rest = cat("rest")
         e = (rest[tets[:, 1:]] - rest[tets[:, :1]]).transpose(0, 2, 1)
         t = lambda a, dt=dtype: torch.as_tensor(np.ascontiguousarray(a), dtype=dt, device=device)  # noqa: E731
+        fit = any(p.get("fit_h") for p in parts)
+        h_row = (np.concatenate([np.where(p["h_row"] >= 0, p["h_row"] + o, -1)
+                                 for p, o in zip(parts, offs)]) if fit else None)
         return cls(rest=t(rest), tets=t(tets, torch.int64), rest_inv=t(np.linalg.inv(e)),
                    tet_weight=t(cat("tet_weight")), target=t(cat("target")),
                    vert_weight=t(cat("vert_weight")),
-                   vert_mesh=t(np.repeat(np.arange(len(parts)), [len(p["rest"]) for p in parts]),
-                               torch.int64),
+                   vert_mesh=t(np.repeat(np.arange(len(parts)), sizes), torch.int64),
                    tet_mesh=t(np.repeat(np.arange(len(parts)), [len(p["tets"]) for p in parts]),
                               torch.int64),
-                   n_meshes=len(parts))
+                   n_meshes=len(parts),
+                   h_row=t(h_row, torch.int64) if fit else None,
+                   side_sign=t(cat("side_sign")) if fit else None)
+
+    def targets(self, x: torch.Tensor) -> torch.Tensor:
+        """(N,) template heights: fixed, or ``+-h`` read from the ``h`` rows of ``x``."""
+        if self.h_row is None:
+            return self.target
+        hz = x[:, 2][self.h_row.clamp(min=0)]
+        return torch.where(self.h_row >= 0, self.side_sign * hz, self.target)
+
+    def template_hessian_vector(self, v: torch.Tensor) -> torch.Tensor:
+        """(N, 3) Hessian of the template term times ``v`` (only z is non-zero)."""
+        out = torch.zeros_like(v)
+        r = v[:, 2]
+        if self.h_row is not None:
+            fitted = self.h_row >= 0
+            r = r - torch.where(fitted, self.side_sign * v[:, 2][self.h_row.clamp(min=0)], 0.0)
+            out[:, 2].index_add_(0, self.h_row[fitted], -2.0 * (self.vert_weight * self.side_sign * r)[fitted])
+        out[:, 2] += 2.0 * self.vert_weight * r
+        return out
+
+    def template_hessian(self) -> sp.csr_matrix:
+        """(N, N) Hessian of the template term in z (scipy)."""
+        n = self.n_verts
+        w = self.vert_weight.detach().cpu().double().numpy()
+        h = sp.diags(2.0 * w).tocsr()
+        if self.h_row is not None:
+            hr = self.h_row.cpu().numpy()
+            s = self.side_sign.cpu().double().numpy()
+            i = np.flatnonzero(hr >= 0)
+            c = -2.0 * w[i] * s[i]
+            h = h + sp.coo_matrix((np.concatenate([c, c, 2.0 * w[i] * s[i] ** 2]),
+                                   (np.concatenate([i, hr[i], hr[i]]),
+                                    np.concatenate([hr[i], i, hr[i]]))), shape=(n, n)).tocsr()
+        return h
 
     @property
     def n_verts(self) -> int:
@@ -87,7 +138,7 @@ class FlattenEnergy:
 
     def template(self, x: torch.Tensor) -> torch.Tensor:
         """(B,) template term ``sum_m A_m T(x_m)``."""
-        t = ops.template_density(x, self.target, self.vert_weight)
+        t = ops.template_density(x, self.targets(x), self.vert_weight)
         return per_mesh_sum(t, self.vert_mesh, self.n_meshes)
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
@@ -97,6 +148,19 @@ class FlattenEnergy:
     def laplacian(self) -> sp.csr_matrix:
         """(N, N) rest-pose Dirichlet Laplacian ``sum_k w_k G_k G_k^T`` (scipy)."""
         return rest_laplacian(self.rest_inv, self.tets, self.tet_weight, self.n_verts)
+
+
+def _with_h_row(part):
+    """Append the ``(0, 0, h0)`` row of a mesh that fits its ``h``."""
+    n = len(part["rest"])
+    if not part.get("fit_h"):
+        return {**part, "h_row": np.full(n, -1), "side_sign": np.zeros(n)}
+    sign = np.asarray(part["side_sign"], np.float64)
+    return {**part, "rest": np.vstack([part["rest"], [[0.0, 0.0, part["h0"]]]]),
+            "target": np.append(part["target"], 0.0),
+            "vert_weight": np.append(part["vert_weight"], 0.0),
+            "side_sign": np.append(sign, 0.0),
+            "h_row": np.append(np.where(sign != 0, n, -1), -1)}
 
 
 def rest_laplacian(rest_inv, tets, weights, n_verts) -> sp.csr_matrix:

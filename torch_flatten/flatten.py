@@ -15,7 +15,7 @@ from .mesh import MeshError, TetMesh
 from .metrics import count_flipped, map_metrics
 from .optim import FlipFreeGD, make_direction
 from .sides import label_sides
-from .template import half_height_from_mesh, template_targets
+from .template import FETAL, MATERNAL, half_height_from_mesh, template_targets
 
 __all__ = ["FlattenResult", "flatten_mesh", "flatten_batch", "relax", "RelaxResult"]
 
@@ -73,7 +73,7 @@ def _unpack(item):
     return {"verts": verts, "tets": tets}
 
 
-def _prepare(item, *, labels, h, lam, voxel_size, dtype, rim_voxels):
+def _prepare(item, *, labels, h, lam, voxel_size, dtype, rim_voxels, h_init=None, fit_h=None):
     t0 = time.perf_counter()
     mesh = TetMesh(item["verts"], item["tets"], dtype=dtype)
     if labels is not None:
@@ -86,8 +86,10 @@ def _prepare(item, *, labels, h, lam, voxel_size, dtype, rim_voxels):
     else:
         labels, label_info = label_sides(mesh, rim_width=rim_voxels * voxel_size)
     t_labels = time.perf_counter() - t0
+    fit = h is None and (fit_h is None or fit_h)
     if h is None:
-        h = half_height_from_mesh(mesh.verts, mesh.tets, mesh.boundary_faces)
+        h = h_init if h_init is not None else half_height_from_mesh(mesh.verts, mesh.tets,
+                                                                    mesh.boundary_faces)
     h = float(h)
     if not (np.isfinite(h) and h > 0):
         raise MeshError(f"half height h must be positive and finite, got {h}")
@@ -98,7 +100,8 @@ def _prepare(item, *, labels, h, lam, voxel_size, dtype, rim_voxels):
             "voxel_size": float(voxel_size), "label_info": label_info,
             "t_labels": t_labels, "rest": rest, "tets": mesh.tets,
             "tet_weight": lam * mesh.normalized_volumes(), "target": target,
-            "vert_weight": weight}
+            "vert_weight": weight, "fit_h": fit, "h0": h / voxel_size,
+            "side_sign": np.where(labels == FETAL, 1.0, np.where(labels == MATERNAL, -1.0, 0.0))}
 
 
 def _run(energy, x0, *, method, tol, rtol, max_iter, target_energy=None, fixed=None,
@@ -153,14 +156,15 @@ def _split_history(history, b):
 
 def flatten_batch(meshes, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
                   method="newton", tol=1e-4, rtol=0.0, max_iter=None, device=None,
-                  dtype=torch.float64, rim_voxels=5.0, callback=None, progress=False):
+                  dtype=torch.float64, rim_voxels=5.0, h_init=None, fit_h=None,
+                  callback=None, progress=False):
     """Flatten several meshes in one solver run (concatenated, per-mesh convergence).
 
     Parameters
     ----------
     meshes : list of ``(verts, tets)`` pairs, :class:`TetMesh` or dicts with ``verts``,
-        ``tets`` and optionally ``labels``, ``h``, ``voxel_size``, ``lam`` overriding the
-        shared keyword arguments for that mesh.
+        ``tets`` and optionally ``labels``, ``h``, ``h_init``, ``voxel_size``, ``lam``
+        overriding the shared keyword arguments for that mesh.
     Other parameters : as :func:`flatten_mesh`, shared by all meshes.
 
     Returns
@@ -179,7 +183,8 @@ def flatten_batch(meshes, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
         item = _unpack(item)
         parts.append(_prepare(item, labels=item.get("labels", labels), h=item.get("h", h),
                               lam=item.get("lam", lam), voxel_size=item.get("voxel_size", voxel_size),
-                              dtype=dtype, rim_voxels=rim_voxels))
+                              dtype=dtype, rim_voxels=rim_voxels,
+                              h_init=item.get("h_init", h_init), fit_h=fit_h))
     energy = FlattenEnergy.concatenate(parts, device=device, dtype=dtype)
     t_prep = time.perf_counter() - t0
     t1 = time.perf_counter()
@@ -192,6 +197,8 @@ def flatten_batch(meshes, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
     for b, part in enumerate(parts):
         mesh, vs = part["mesh"], part["voxel_size"]
         flat = x[vm == b] * vs
+        if part["fit_h"]:                     # the last row is the fitted h
+            part["h"], flat = float(flat[-1, 2]), flat[:-1]
         metrics, per_tet = map_metrics(mesh.verts, flat, mesh.tets, part["labels"],
                                        part["h"], vs)
         if metrics["flipped_tets"] != 0:      # the line search makes this impossible
@@ -199,6 +206,7 @@ def flatten_batch(meshes, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
         metrics.update(iterations=int(opt.iterations[b]), converged=bool(opt.converged[b]),
                        stop_reason=opt.stop_reason[b], grad_norm=float(gnorm[b]),
                        energy=float(final[b]), method=method_name, lam=float(lam),
+                       h_fitted=bool(part["fit_h"]), h_start_mm=float(part["h0"] * vs),
                        backend=_ext.backend(device),
                        seconds={"labels": part["t_labels"], "prepare": t_prep,
                                 "solve": t_solve, "total": time.perf_counter() - t0})
@@ -216,7 +224,8 @@ def flatten_batch(meshes, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
 
 def flatten_mesh(verts, tets, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
                  method="newton", tol=1e-4, rtol=0.0, max_iter=None, device=None,
-                 dtype=torch.float64, rim_voxels=5.0, callback=None, progress=False):
+                 dtype=torch.float64, rim_voxels=5.0, h_init=None, fit_h=None,
+                 callback=None, progress=False):
     """Flatten one placenta tet mesh onto the two-plane template.
 
     Parameters
@@ -225,7 +234,10 @@ def flatten_mesh(verts, tets, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
     tets : (K, 4) int array or tensor.
     labels : (N,) vertex labels (0 interior, 1 fetal, 2 maternal, 3 rim), used as given;
         default: spectral clustering of the boundary (Sec. 2.2).
-    h : template half height in mm, used as given; default: from the mesh depth.
+    h : template half height in mm, used as given (fixed).  By default ``h`` is a
+        variable solved for jointly with the vertices (the authors' later code does so),
+        started from ``h_init`` or, without it, from the mesh depth.
+    h_init, fit_h : start of the fitted ``h`` (mm); ``fit_h=False`` keeps the start fixed.
     lam : weight of the distortion term.
     voxel_size : smallest voxel size (mm): the solver works in voxel units (as the
         paper's parameters assume) and template distances are reported in voxels.
@@ -248,7 +260,7 @@ def flatten_mesh(verts, tets, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
     return flatten_batch([{"verts": verts, "tets": tets}], labels=labels, h=h, lam=lam,
                          voxel_size=voxel_size, method=method, tol=tol, rtol=rtol,
                          max_iter=max_iter, device=device, dtype=dtype, rim_voxels=rim_voxels,
-                         callback=callback, progress=progress)[0]
+                         h_init=h_init, fit_h=fit_h, callback=callback, progress=progress)[0]
 
 
 @dataclass

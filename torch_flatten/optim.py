@@ -78,10 +78,13 @@ class LaplacianDirection:
         eps = 1e-9 * float(d.mean())          # x/y translations are free: keep P regular
         fixed = ctx.get("fixed")
         mats = []
-        for extra in (np.zeros(n), 2.0 * ctx["vert_weight"]):
-            m = (lap + sp.diags(extra + eps)).tolil() if fixed is not None else lap + sp.diags(extra + eps)
+        tpl = ctx.get("template_hessian")
+        if tpl is None:
+            tpl = sp.diags(2.0 * ctx["vert_weight"])
+        for extra in (sp.csr_matrix((n, n)), tpl):
+            m = (lap + extra + sp.diags(np.full(n, eps))).tocsr()
             if fixed is not None:
-                m = _identity_rows(m.tocsr(), fixed)
+                m = _identity_rows(m, fixed)
             mats.append(spla.splu(sp.csc_matrix(m)))
         self.solve_xy, self.solve_z = mats
 
@@ -193,7 +196,7 @@ class NewtonDirection(LaplacianDirection):
         super().setup(ctx)
         e = ctx["energy"]
         self.tets, self.rest_inv, self.tet_weight = e.tets, e.rest_inv, e.tet_weight
-        self.tpl = 2.0 * e.vert_weight
+        self.template_hv = e.template_hessian_vector
         self.fixed_t = None if ctx.get("fixed") is None else torch.as_tensor(ctx["fixed"], device=e.tets.device)
         self.g0 = None
         self.cg_iterations = []
@@ -240,7 +243,7 @@ class NewtonDirection(LaplacianDirection):
         rt = r.transpose(1, 2)
         out = lam_sym * (0.5 * (r + rt)) + lam_anti * (0.5 * (r - rt))
         hv = scatter_edge_gradients(u @ out @ rvt, self.tets, v.shape[0])
-        hv[:, 2] += self.tpl * v[:, 2]
+        hv += self.template_hv(v)
         if self.fixed_t is not None:
             hv[self.fixed_t] = v[self.fixed_t]
         return hv
@@ -364,6 +367,7 @@ class FlipFreeGD(torch.optim.Optimizer):
         if energy is not None:
             laplacian = energy.laplacian() if laplacian is None else laplacian
             vert_weight = energy.vert_weight if vert_weight is None else vert_weight
+            ctx["template_hessian"] = energy.template_hessian()
         if getattr(self.direction, "unit_step", False) or hasattr(self.direction, "apply_inverse"):
             if laplacian is None:
                 raise ValueError(f"direction {self.direction.name!r} needs the rest laplacian")

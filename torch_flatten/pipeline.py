@@ -143,7 +143,10 @@ class PreparedSubject:
     def solver_input(self) -> dict:
         """The mesh entry for :func:`torch_flatten.flatten_batch` (``verts``, ``tets``,
         ``h``, ``voxel_size``), exactly what :func:`flatten_subject` solves."""
-        return {"verts": self.verts, "tets": self.tets, "h": self.h,
+        # A given h is used as is; the distance-transform estimate only starts the fit
+        # (h is solved for jointly with the vertices).
+        key = "h" if self.h_source == "given" else "h_init"
+        return {"verts": self.verts, "tets": self.tets, key: self.h,
                 "voxel_size": self.voxel_min}
 
 
@@ -399,7 +402,8 @@ def flatten_subject(seg, image=None, out_dir=None, *, label=None, device="cpu", 
                                keep_image=True)
     t0 = time.perf_counter()
     inp = prepared.solver_input()
-    res = flatten_mesh(inp["verts"], inp["tets"], labels=None, h=inp["h"], lam=lam,
+    res = flatten_mesh(inp["verts"], inp["tets"], labels=None, h=inp.get("h"),
+                       h_init=inp.get("h_init"), lam=lam,
                        voxel_size=inp["voxel_size"], device=device, **dict(solver_options or {}))
     t_flat = time.perf_counter() - t0
     return finish_subject(prepared, res, out_dir, device=device, voxel_size=voxel_size,
