@@ -361,9 +361,25 @@ def _worker_init():
     """Pool worker: one thread for torch / BLAS (the pool is the parallelism), ignore
     SIGINT (the parent decides how to stop)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _die_with_parent()
     try:
         import torch
         torch.set_num_threads(1)
+    except Exception:  # pragma: no cover
+        pass
+
+
+def _die_with_parent():
+    """Linux: end this worker when the parent dies (a SIGKILLed run must not leave
+    workers meshing for nobody).  Elsewhere a no-op: workers exit at their next task."""
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        import ctypes
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGKILL, 0, 0, 0)        # PR_SET_PDEATHSIG
+        if os.getppid() == 1:                          # parent already gone
+            os._exit(1)
     except Exception:  # pragma: no cover
         pass
 
@@ -783,11 +799,12 @@ def run_cohort(subjects, out, options=None, *, device="cpu", workers=0, batch_si
             if interrupted:
                 break
         if interrupted or stop.requested:
-            interrupted = True
             prep.cancel()
+    interrupted = False
     for s in mine:
-        if s.id not in records:
+        if s.id not in records:            # only after a stop request
             records[s.id] = _record(s, "failed", error=NOT_RUN, rank=rank)
+            interrupted = True
     return {"records": [records[s.id] for s in mine],
             "wall_seconds": time.perf_counter() - t_start,
             "processed": sum(1 for r in records.values() if not r["reused"]
@@ -1102,9 +1119,13 @@ def _lock(out, rank, world):
 # ---------------------------------------------------------------------------------------
 # Command line
 # ---------------------------------------------------------------------------------------
-def _default_workers(local_world=1):
-    n = os.cpu_count() or 1
-    return max(1, min(4, n // max(local_world, 1)))
+def _default_workers(local_world=1, device="cpu"):
+    """min(4, CPUs per rank); on CPU one core fewer, left to the main process (solve,
+    resample, write), which otherwise competes with the pool (measured on 2 cores)."""
+    n = max(1, (os.cpu_count() or 1) // max(local_world, 1))
+    if not str(device).startswith("cuda"):
+        n -= 1
+    return max(1, min(4, n))
 
 
 def build_parser():
@@ -1128,7 +1149,8 @@ def build_parser():
                         "cuda:LOCAL_RANK")
     p.add_argument("--workers", type=int, default=None, metavar="N",
                    help="processes for the CPU-bound stages (mask, surface, fTetWild); 0 = "
-                        "in the main process (default min(4, CPUs per rank))")
+                        "in the main process (default min(4, CPUs per rank), one fewer on "
+                        "cpu)")
     p.add_argument("--batch-size", type=int, default=None, metavar="B",
                    help="subjects per batched solve (default 1 on cpu, where batching does "
                         "not speed the solve up and a batch delays its first subject, 8 on "
@@ -1212,7 +1234,8 @@ def main(argv=None) -> int:
     except SystemExit as exc:          # argparse: 2 on bad usage, 0 on --help
         return int(exc.code or 0)
     world, rank, local_rank, local_world = _dist_env()
-    workers = args.workers if args.workers is not None else _default_workers(local_world)
+    workers = (args.workers if args.workers is not None
+               else _default_workers(local_world, args.device))
     if args.batch_size is None:
         args.batch_size = 8 if str(args.device).startswith("cuda") else 1
     if workers < 0 or args.batch_size < 1:
