@@ -166,7 +166,9 @@ def test_4d_every_frame_same_map(run_a):
 def test_same_phantom_in_two_orientations(run_a, run_b):
     ma, mb = run_a["out"]["metrics"], run_b["out"]["metrics"]
     assert ma["mask"]["voxels"] == mb["mask"]["voxels"]
-    assert ma["h_mm"] == pytest.approx(mb["h_mm"], rel=1e-6)
+    # The distance-transform start of h is exact; the fitted h depends on the mesh.
+    assert ma["h_start_mm"] == pytest.approx(mb["h_start_mm"], rel=1e-6)
+    assert ma["h_mm"] == pytest.approx(mb["h_mm"], rel=0.02)
     assert mb["flipped_tets"] == 0
     assert abs(ma["distortion_above_min"] - mb["distortion_above_min"]) < 0.25
     assert abs(ma["template_distance_vox"]["median"] - mb["template_distance_vox"]["median"]) < 1.0
