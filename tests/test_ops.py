@@ -102,6 +102,9 @@ def test_opcheck(dtype):
     torch.library.opcheck(ops.sd_density, (x.clone().requires_grad_(), tets, rinv))
     torch.library.opcheck(ops.sd_density_backward, (torch.rand(10, dtype=dtype), x, tets, rinv))
     torch.library.opcheck(ops.flip_free_step, (x, p, tets))
+    from torch_flatten.symmetric_dirichlet import sd_projected_hessian_frames
+    frames = sd_projected_hessian_frames(x, tets, rinv, torch.rand(10, dtype=dtype))
+    torch.library.opcheck(ops.sd_hessian_vector, (p, tets, *frames))
     torch.library.opcheck(ops.template_density,
                           (x.clone().requires_grad_(), torch.zeros(len(x), dtype=dtype),
                            torch.ones(len(x), dtype=dtype)))

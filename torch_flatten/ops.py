@@ -17,16 +17,17 @@ from torch import Tensor
 
 from . import _ext
 from .step_bound import flip_free_step_reference
-from .symmetric_dirichlet import sd_density_backward_reference, sd_density_reference
+from .symmetric_dirichlet import (sd_density_backward_reference, sd_density_reference,
+                                  sd_hessian_vector_reference)
 from .template import template_density_backward_reference, template_density_reference
 
 __all__ = ["sd_density", "sd_density_backward", "template_density", "flip_free_step",
-           "sd_energy", "sd_energy_fused", "sd_energy_and_grad"]
+           "sd_energy", "sd_hessian_vector", "sd_energy_fused", "sd_energy_and_grad"]
 
 
 def _kernel(name: str, device: torch.device):
     """The compiled kernel ``name`` for ``device``, or None."""
-    if _ext.has_kernel(device):
+    if _ext.has_kernel(device) and hasattr(torch.ops.torch_flatten_C, name):
         return getattr(torch.ops.torch_flatten_C, name)
     return None
 
@@ -216,3 +217,22 @@ def flip_free_step(verts: Tensor, direction: Tensor, tets: Tensor) -> Tensor:
 @flip_free_step.register_fake
 def _(verts, direction, tets):
     return verts.new_empty(tets.shape[0], dtype=torch.float64)
+
+
+# ---- projected Newton: Hessian-vector product -------------------------------------------
+@torch.library.custom_op("torch_flatten::sd_hessian_vector", mutates_args=())
+def sd_hessian_vector(v: Tensor, tets: Tensor, u: Tensor, rv: Tensor, lam_sym: Tensor,
+                      lam_anti: Tensor) -> Tensor:
+    """(N, 3) projected SD Hessian times ``v``; the per-tet frames come from
+    :func:`torch_flatten.symmetric_dirichlet.sd_projected_hessian_frames`."""
+    _check_mesh_args(v, tets)
+    k = _kernel("sd_hessian_vector", v.device)
+    if k is not None:
+        return k(v.contiguous(), tets.contiguous(), u.contiguous(), rv.contiguous(),
+                 lam_sym.contiguous(), lam_anti.contiguous())
+    return sd_hessian_vector_reference(v, tets, u, rv, lam_sym, lam_anti)
+
+
+@sd_hessian_vector.register_fake
+def _(v, tets, u, rv, lam_sym, lam_anti):
+    return torch.empty_like(v)

@@ -169,15 +169,8 @@ class NewtonDirection(LaplacianDirection):
     energy, clamped to PSD, solved inexactly by conjugate gradients preconditioned with
     the rest Laplacian (its factorisation reused every iteration).
 
-    With ``F = U diag(s) V^T`` (rotations), the Hessian of ``sum s_i^2 + s_i^-2`` in the
-    rotated frame ``U^T dF V`` (Smith, de Goes & Kim 2019) has
-
-    * scaling modes ``e_i e_i^T``: ``2 + 6 s_i^-4`` (always > 0);
-    * flip modes ``(e_i e_j^T + e_j e_i^T)/sqrt2``: ``2 + 2 (s_i^2 + s_i s_j + s_j^2)/(s_i s_j)^3`` (> 0);
-    * twist modes ``(e_i e_j^T - e_j e_i^T)/sqrt2``: ``2 - 2 (s_i^2 - s_i s_j + s_j^2)/(s_i s_j)^3``,
-      the only ones that can be negative: clamped at 0.
-
-    The Hessian is applied matrix-free (gather, 3x3 algebra, scatter), so the solve runs
+    The eigensystem (:func:`~torch_flatten.symmetric_dirichlet.sd_projected_hessian_frames`)
+    is computed once per iteration; the Hessian is applied matrix-free (gather, 3x3 algebra, scatter), so the solve runs
     on the tensors' device; only the preconditioner is a CPU sparse solve.
 
     Parameters
@@ -205,45 +198,12 @@ class NewtonDirection(LaplacianDirection):
         return per_mesh_sum((a * b).double(), self.ctx["vert_mesh"], self.ctx["n_meshes"])
 
     def _eigensystem(self, x):
-        from .symmetric_dirichlet import jacobians
-        f = jacobians(x, self.tets, self.rest_inv)
-        u, s, vh = torch.linalg.svd(f)
-        v = vh.transpose(1, 2)
-        # Proper rotations: move reflections into the last singular value (det F > 0).
-        du, dv = torch.linalg.det(u), torch.linalg.det(v)
-        u = u * torch.stack([torch.ones_like(du), torch.ones_like(du), du], -1)[:, None, :]
-        v = v * torch.stack([torch.ones_like(dv), torch.ones_like(dv), dv], -1)[:, None, :]
-        s = s * torch.stack([torch.ones_like(du), torch.ones_like(du), du * dv], -1)
-        w = self.tet_weight[:, None]
-        lam_scale = w * (2.0 + 6.0 * s ** -4)
-        pairs = [(0, 1), (0, 2), (1, 2)]
-        si = torch.stack([s[:, i] for i, _ in pairs], 1)
-        sj = torch.stack([s[:, j] for _, j in pairs], 1)
-        p3 = (si * sj) ** 3
-        lam_flip = w * (2.0 + 2.0 * (si * si + si * sj + sj * sj) / p3)
-        lam_twist = w * torch.clamp(2.0 - 2.0 * (si * si - si * sj + sj * sj) / p3, min=0.0)
-        # Acting on the rotated dF-hat: symmetric part scaled by lam_sym (scaling modes on
-        # the diagonal, flips off it), antisymmetric part by lam_anti (twists).
-        k = f.shape[0]
-        lam_sym = torch.zeros(k, 3, 3, dtype=f.dtype, device=f.device)
-        lam_anti = torch.zeros_like(lam_sym)
-        idx = torch.arange(3, device=f.device)
-        lam_sym[:, idx, idx] = lam_scale
-        for m, (i, j) in enumerate(pairs):
-            lam_sym[:, i, j] = lam_sym[:, j, i] = lam_flip[:, m]
-            lam_anti[:, i, j] = lam_anti[:, j, i] = lam_twist[:, m]
-        rv = self.rest_inv @ v                     # dF V = dE (R V)
-        return u.transpose(1, 2).contiguous(), rv, u, rv.transpose(1, 2).contiguous(), lam_sym, lam_anti
+        from .symmetric_dirichlet import sd_projected_hessian_frames
+        return sd_projected_hessian_frames(x, self.tets, self.rest_inv, self.tet_weight)
 
     def hessian_vector(self, v, eig):
-        """Projected Hessian times ``v`` (N, 3)."""
-        from .symmetric_dirichlet import edge_matrices, scatter_edge_gradients
-        ut, rv, u, rvt, lam_sym, lam_anti = eig
-        r = ut @ edge_matrices(v, self.tets) @ rv          # U^T dF V
-        rt = r.transpose(1, 2)
-        out = lam_sym * (0.5 * (r + rt)) + lam_anti * (0.5 * (r - rt))
-        hv = scatter_edge_gradients(u @ out @ rvt, self.tets, v.shape[0])
-        hv += self.template_hv(v)
+        """Projected Hessian of the whole objective times ``v`` (N, 3)."""
+        hv = ops.sd_hessian_vector(v, self.tets, *eig) + self.template_hv(v)
         if self.fixed_t is not None:
             hv[self.fixed_t] = v[self.fixed_t]
         return hv

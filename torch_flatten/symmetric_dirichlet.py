@@ -14,7 +14,8 @@ from __future__ import annotations
 import torch
 
 __all__ = ["edge_matrices", "jacobians", "det3", "adjugate3", "sd_density_reference",
-           "sd_density_backward_reference", "scatter_edge_gradients"]
+           "sd_density_backward_reference", "scatter_edge_gradients",
+           "sd_projected_hessian_frames", "sd_hessian_vector_reference"]
 
 
 def edge_matrices(verts: torch.Tensor, tets: torch.Tensor) -> torch.Tensor:
@@ -89,3 +90,64 @@ def sd_density_backward_reference(grad_density, verts, tets, rest_inv):
     g_edges = (g_j @ rest_inv.transpose(1, 2)) * grad_density[:, None, None]
     g_edges = torch.where(grad_density[:, None, None] != 0, g_edges, torch.zeros_like(g_edges))
     return scatter_edge_gradients(g_edges, tets, verts.shape[0])
+
+
+def sd_projected_hessian_frames(verts, tets, rest_inv, weights):
+    """Per-tet eigensystem of the weighted symmetric Dirichlet Hessian, projected to PSD.
+
+    With ``F = U diag(s) V^T`` (proper rotations; det F > 0), the Hessian of
+    ``sum_i s_i^2 + s_i^-2`` acting on ``R = U^T dF V`` (Smith, de Goes & Kim 2019) has
+
+    * scaling modes ``e_i e_i^T``: ``2 + 6 s_i^-4`` (always > 0);
+    * flip modes ``(e_i e_j^T + e_j e_i^T)/sqrt2``:
+      ``2 + 2 (s_i^2 + s_i s_j + s_j^2) / (s_i s_j)^3`` (always > 0);
+    * twist modes ``(e_i e_j^T - e_j e_i^T)/sqrt2``:
+      ``2 - 2 (s_i^2 - s_i s_j + s_j^2) / (s_i s_j)^3``, the only ones that can be
+      negative: clamped at 0.
+
+    Returns
+    -------
+    u : (K, 3, 3) left rotations.
+    rv : (K, 3, 3) ``(Z_k B)^{-1} V``, so that ``dF V = dE rv``.
+    lam_sym : (K, 3, 3) weights of the symmetric part of ``R`` (scaling modes on the
+        diagonal, flips off it), times ``weights``.
+    lam_anti : (K, 3, 3) weights of the antisymmetric part (twists), times ``weights``.
+    """
+    f = jacobians(verts, tets, rest_inv)
+    u, s, vh = torch.linalg.svd(f)
+    v = vh.transpose(1, 2)
+    # Proper rotations: move reflections into the last singular value (det F > 0).
+    du, dv = torch.linalg.det(u), torch.linalg.det(v)
+    one = torch.ones_like(du)
+    u = u * torch.stack([one, one, du], -1)[:, None, :]
+    v = v * torch.stack([one, one, dv], -1)[:, None, :]
+    s = s * torch.stack([one, one, du * dv], -1)
+    w = weights[:, None]
+    pairs = [(0, 1), (0, 2), (1, 2)]
+    si = torch.stack([s[:, i] for i, _ in pairs], 1)
+    sj = torch.stack([s[:, j] for _, j in pairs], 1)
+    p3 = (si * sj) ** 3
+    lam_flip = w * (2.0 + 2.0 * (si * si + si * sj + sj * sj) / p3)
+    lam_twist = w * torch.clamp(2.0 - 2.0 * (si * si - si * sj + sj * sj) / p3, min=0.0)
+    k = f.shape[0]
+    lam_sym = torch.zeros(k, 3, 3, dtype=f.dtype, device=f.device)
+    lam_anti = torch.zeros_like(lam_sym)
+    idx = torch.arange(3, device=f.device)
+    lam_sym[:, idx, idx] = w * (2.0 + 6.0 * s ** -4)
+    for m, (i, j) in enumerate(pairs):
+        lam_sym[:, i, j] = lam_sym[:, j, i] = lam_flip[:, m]
+        lam_anti[:, i, j] = lam_anti[:, j, i] = lam_twist[:, m]
+    return u.contiguous(), (rest_inv @ v).contiguous(), lam_sym, lam_anti
+
+
+def sd_hessian_vector_reference(v, tets, u, rv, lam_sym, lam_anti):
+    """Projected Hessian of ``sum_k w_k D_k`` times ``v`` (N, 3), matrix-free.
+
+    Per tet: ``R = U^T dE rv`` (``dE`` the edge matrix of ``v``),
+    ``out = lam_sym * sym(R) + lam_anti * skew(R)``, ``dE-gradient = U out rv^T``,
+    scattered to the vertices like the gradient.
+    """
+    r = u.transpose(1, 2) @ edge_matrices(v, tets) @ rv
+    rt = r.transpose(1, 2)
+    out = lam_sym * (0.5 * (r + rt)) + lam_anti * (0.5 * (r - rt))
+    return scatter_edge_gradients(u @ out @ rv.transpose(1, 2), tets, v.shape[0])
