@@ -354,7 +354,7 @@ def check_targets(s):
         s["template_distance_subject_median_max_vox"], 0.30,
         s["template_distance_subject_median_max_vox"] <= 0.30)
     t["distortion above minimum median <= 3.9 %"] = (
-        s["distortion_above_min_median"], 0.039, s["distortion_above_min_median"] <= 0.039)
+        100 * s["distortion_above_min_median"], 3.9, s["distortion_above_min_median"] <= 0.039)
     for f, d in s["families"].items():
         t[f"side labels >= 95 % correct ({f}, worst subject)"] = (
             d["side_accuracy_min"], 0.95, d["side_accuracy_min"] >= 0.95)
@@ -423,10 +423,12 @@ def write_table(out, s, mode):
         s["seconds_max"], "< 1200 (GPU)")
     lines += ["", f"Flipped tets over all subjects: {s['flipped_tets_total']}; converged "
               f"(gradient tolerance): {s['converged']} / {s['n_subjects']}.", ""]
-    lines += ["## Ground truth, per shape family", "",
+    gt = ["## Ground truth, per shape family", "",
               "| family | n | side labels correct (worst / median) | in-plane error median "
               "(vox; median / worst subject) | in-plane p95 (vox, median) | template dist. "
               "median (vox) | distortion above min (%) |", "|---|---|---|---|---|---|---|"]
+    if s["families"]:
+        lines += gt
     for f, d in s["families"].items():
         lines.append(f"| {f} | {d['n']} | {_fmt(d['side_accuracy_min'])} / "
                      f"{_fmt(d['side_accuracy_median'])} | {_fmt(d['inplane_error_median'])} / "

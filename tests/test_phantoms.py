@@ -92,6 +92,13 @@ def test_phantom_mesh_truth(shape):
     assert min(ph.t_rim, ph.t_center) < truth["h"] < max(ph.t_rim, ph.t_center)
 
 
+def test_phantom_mesh_from_shape_name():
+    v1, t1, tr1 = P.phantom_mesh("fold", 10.0, seed=5, scale=0.5)
+    v2, t2, tr2 = P.phantom_mesh(P.make_phantom("fold", seed=5, scale=0.5), 10.0)
+    assert np.array_equal(v1, v2) and np.array_equal(t1, t2)
+    assert tr1["phantom"].to_dict() == tr2["phantom"].to_dict()
+
+
 def test_full_size_mesh_is_paper_sized():
     verts, tets, _ = P.phantom_mesh(P.make_phantom("bowl", seed=0), spacing=6.0, layers=2)
     assert 4000 < len(tets) < 12000

@@ -629,7 +629,7 @@ def make_phantom(shape="bowl", seed=0, *, scale=1.0, voxel_size=None, offcentre=
 # --------------------------------------------------------------------------------------
 # Structured tet mesh of a phantom
 # --------------------------------------------------------------------------------------
-def phantom_mesh(phantom, spacing=6.0, layers=2, *, scanner=True):
+def phantom_mesh(phantom, spacing=6.0, layers=2, *, scanner=True, seed=0, **phantom_kw):
     """A structured Kuhn tet mesh of a phantom with per-vertex truth.
 
     The flat disc is gridded at ``spacing`` (cells whose centre lies inside the ellipse),
@@ -638,7 +638,8 @@ def phantom_mesh(phantom, spacing=6.0, layers=2, *, scanner=True):
 
     Parameters
     ----------
-    phantom : :class:`Phantom`, or a shape name (``make_phantom(shape, seed=0)``).
+    phantom : :class:`Phantom`, or a shape name: then ``make_phantom(shape, seed,
+        **phantom_kw)``.
     spacing : in-plane grid spacing (mm).  ~6 mm and 2 layers gives ~7,000 tets for the
         full-size placenta (the paper's meshes: ~6,500).
     layers : cell layers through the thickness.
@@ -652,7 +653,8 @@ def phantom_mesh(phantom, spacing=6.0, layers=2, *, scanner=True):
         (1 fetal top, 2 maternal bottom, 3 side wall, 0 interior), ``h`` (area-mean half
         thickness), ``phantom`` (the :class:`Phantom`).
     """
-    ph = phantom if isinstance(phantom, Phantom) else make_phantom(phantom, seed=0)
+    ph = phantom if isinstance(phantom, Phantom) else make_phantom(phantom, seed=seed,
+                                                                    **phantom_kw)
     a, b = ph.semi_axes
     nx, ny = int(np.ceil(a / spacing)), int(np.ceil(b / spacing))
     xs = np.arange(-nx, nx + 1) * spacing
