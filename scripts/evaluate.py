@@ -121,7 +121,7 @@ def volume_weights(rest, tets):
 # --------------------------------------------------------------------------------------
 # One subject
 # --------------------------------------------------------------------------------------
-def _common_row(sid, shape, voxel, m, res_like, tet_store):
+def _common_row(sid, shape, voxel, m):
     td = m["template_distance_vox"]
     return {"id": sid, "shape": shape, "voxel_mm": voxel,
             "n_tets": m.get("n_tets"), "flipped_tets": m.get("flipped_tets"),
@@ -157,7 +157,7 @@ def evaluate_mesh_subject(sid, ph, *, spacing=6.0, layers=2, oracle=False, oracl
     order[res.vertex_map[keep]] = keep          # result index -> input index
     tflat = truth["flat"][order]
     tlab = truth["labels"][order]
-    row = _common_row(sid, ph.shape, voxel, res.metrics, res, None)
+    row = _common_row(sid, ph.shape, voxel, res.metrics)
     row["seconds"] = secs
     row["h_true_mm"] = truth["h"]
     row["offcentre"] = bool(np.hypot(*ph.thick_offset) > 0)
@@ -168,8 +168,6 @@ def evaluate_mesh_subject(sid, ph, *, spacing=6.0, layers=2, oracle=False, oracl
     ip = inplane_error(res.verts[:, :2], tflat[:, :2], voxel)
     row.update({"inplane_error_median": ip["median"], "inplane_error_p95": ip["p95"],
                 "inplane_scale": ip["scale"]})
-    # The truth map itself as a reference (its own distortion; not a solver output).
-    row["texture_corr"] = float("nan")
     if baseline:
         b = compare_2d_baseline(res.verts, res.rest_verts, res.tets, voxel)
         row.update({k: b[k] for k in ("baseline_areal", "baseline_metric", "volumetric_areal",
@@ -204,7 +202,7 @@ def evaluate_pipeline_subject(sid, seg, image, truth_path, out_dir, *, lam=1.0,
     truth = P.load_truth(truth_path) if truth_path and os.path.exists(truth_path) else None
     ph = truth["phantom"] if truth is not None else None
     voxel = float(min(nib.load(seg).header.get_zooms()[:3]))
-    row = _common_row(sid, shape or (ph.shape if ph else ""), voxel, m, None, None)
+    row = _common_row(sid, shape or (ph.shape if ph else ""), voxel, m)
     row["seconds"] = float(m.get("seconds", {}).get("total", secs))
     rest, tets, g_o = _read_vtu(os.path.join(out_dir, "mesh_original.vtu"))
     flat = np.asarray(g_o.point_data["flat_coords"], float)
