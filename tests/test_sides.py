@@ -27,3 +27,18 @@ def test_half_height_close_to_truth():
     mesh = TetMesh(v, t)
     h = half_height_from_mesh(mesh.verts, mesh.tets, mesh.boundary_faces)
     assert abs(h - truth["h"]) < 0.15 * truth["h"]
+
+
+@pytest.mark.parametrize("shape", ["wrap", "fold"])
+def test_constant_thickness_sides_not_swapped(shape):
+    # Cylinder-like maternal sides defeat a hull-vertex count (qhull keeps only the ends
+    # of the rulings); the hull-area vote must still call the convex side maternal.
+    from torch_flatten.phantoms import make_phantom, phantom_mesh
+    ph = make_phantom(shape, seed=1, t_center=11.0, t_rim=11.0, thick_offset=(0.0, 0.0))
+    v, t, truth = phantom_mesh(ph, spacing=6.0, layers=2)
+    mesh = TetMesh(v, t)
+    labels, info = label_sides(mesh, rim_width=15.0)
+    tl = truth["labels"][mesh.vertex_map >= 0]
+    side = (labels == FETAL) | (labels == MATERNAL)
+    assert (labels[side] == tl[side]).mean() >= 0.95
+    assert info["hull_area_share"][0] > 0.8          # maternal holds most hull area

@@ -2,8 +2,8 @@
 
 Affinity ``w_ij = exp(gamma * n_i . n_j)`` between boundary vertices at most ``ring``
 edges apart, the normalised Laplacian ``L = I - D^-1/2 W D^-1/2``, and the sign of its
-second eigenvector.  The cluster with more convex-hull vertices is maternal (the uterine
-side is the convex one).  The rim starts as the vertices with a neighbour in the other
+second eigenvector.  The cluster with more boundary area on its convex hull is maternal
+(the uterine side is the convex one; the paper counts hull vertices).  The rim starts as the vertices with a neighbour in the other
 cluster and is dilated to a geodesic width along the boundary; it is widened until
 neither side falls apart into pieces.
 """
@@ -70,8 +70,17 @@ def spectral_bipartition(normals: np.ndarray, adjacency: sp.csr_matrix, gamma: f
     return second > 0
 
 
+def hull_distance(points: np.ndarray, chunk: int = 4096) -> np.ndarray:
+    """(P,) distance of each point to the surface of the points' convex hull (>= 0)."""
+    eq = ConvexHull(points).equations                 # n . x + d <= 0 inside, |n| = 1
+    out = np.empty(len(points))
+    for i in range(0, len(points), chunk):
+        out[i:i + chunk] = -(points[i:i + chunk] @ eq[:, :3].T + eq[:, 3]).max(axis=1)
+    return np.maximum(out, 0.0)
+
+
 def label_sides(mesh: TetMesh, rim_width: float, gamma: float = 20.0, ring: int = 3,
-                max_widen: int = 6):
+                max_widen: int = 6, hull_tol: float | None = None):
     """Vertex labels 0 interior, 1 fetal, 2 maternal, 3 rim.
 
     Parameters
@@ -81,6 +90,8 @@ def label_sides(mesh: TetMesh, rim_width: float, gamma: float = 20.0, ring: int 
     gamma, ring : spectral clustering parameters.
     max_widen : how many times the rim may grow by ``rim_width / 2`` to keep each side in
         one piece.
+    hull_tol : distance (mm) within which boundary area counts as on the convex hull
+        (default ``rim_width / 5``, one voxel for the default rim).
 
     Returns
     -------
@@ -95,9 +106,7 @@ def label_sides(mesh: TetMesh, rim_width: float, gamma: float = 20.0, ring: int 
     normals = mesh.boundary_vertex_normals()[bv]
     adj = boundary_adjacency(lf, len(bv))
     cluster = spectral_bipartition(normals, adj, gamma, ring)
-    hull = np.zeros(len(bv), bool)
-    hull[ConvexHull(mesh.verts[bv]).vertices] = True
-    maternal = cluster if hull[cluster].sum() > hull[~cluster].sum() else ~cluster
+    maternal = cluster
     # Rim seeds: vertices with a neighbour in the other cluster.
     coo = adj.tocoo()
     cross = maternal[coo.row] != maternal[coo.col]
@@ -111,9 +120,19 @@ def label_sides(mesh: TetMesh, rim_width: float, gamma: float = 20.0, ring: int 
         if _sides_connected(adj, rim, maternal) or rim.all():
             break
         width += 0.5 * rim_width
+    # The maternal side is the convex one (on the uterine wall): the cluster with more
+    # boundary area on the convex hull, rim excluded.  Area within a tolerance of the hull
+    # surface rather than a count of hull vertices: on a cylinder-like side qhull keeps
+    # only the ends of the rulings, next to the rim, and the count becomes a coin toss.
+    areas = mesh.boundary_vertex_areas()[bv]
+    near = hull_distance(mesh.verts[bv]) <= (hull_tol if hull_tol is not None else rim_width / 5.0)
+    score = [float((areas * (near & ~rim & side)).sum()) for side in (cluster, ~cluster)]
+    maternal = cluster if score[0] >= score[1] else ~cluster
     labels = np.full(mesh.n_verts, INTERIOR, np.int64)
     labels[bv] = np.where(rim, RIM, np.where(maternal, MATERNAL, FETAL))
-    info = {"rim_width": float(width), "n_fetal": int((labels == FETAL).sum()),
+    info = {"rim_width": float(width), "hull_area_share": [x / max(sum(score), 1e-300) for x in
+                                                           (score if maternal is cluster else score[::-1])],
+            "n_fetal": int((labels == FETAL).sum()),
             "n_maternal": int((labels == MATERNAL).sum()), "n_rim": int((labels == RIM).sum())}
     if info["n_fetal"] == 0 or info["n_maternal"] == 0:
         raise ValueError("side labelling found no fetal or no maternal vertices outside "
