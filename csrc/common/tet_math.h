@@ -214,13 +214,14 @@ TF_HD double flip_free_step_of(const double a[3][3], const double b[3][3]) {
       d1 += adj_a[j][i] * b[i][j];
       d2 += adj_b[j][i] * a[i][j];
     }
-  const double safe = d0 > 0.0 ? d0 : 1.0;
-  const double c1 = d1 / safe, c2 = d2 / safe, c3 = d3 / safe;
+  if (!(d0 > 0.0)) return 0.0;  // inverted or collapsed (or NaN): 0, as the reference
+  const double c1 = d1 / d0, c2 = d2 / d0, c3 = d3 / d0;
   const double u = largest_real_root_monic_cubic(c1, c2, c3);
   // A root within rounding of u = 0 means t = inf (same rule as step_bound.py ROOT_EPS).
-  const bool positive = u > 1e-7 * (fabs(c1) + sqrt(fabs(c2)) + cbrt(fabs(c3)));
-  const double t = positive ? 1.0 / u : std::numeric_limits<double>::infinity();
-  return d0 > 0.0 ? t : 0.0;
+  // The scale is >= 0 (or NaN, comparing false), so it is needed only when u > 0.
+  const bool positive =
+      u > 0.0 && u > 1e-7 * (std::fabs(c1) + std::sqrt(std::fabs(c2)) + std::cbrt(std::fabs(c3)));
+  return positive ? 1.0 / u : std::numeric_limits<double>::infinity();
 }
 
 }  // namespace tet
