@@ -226,9 +226,11 @@ def test_sd_energy_fused_matches_reference(kind, dtype, device):
     assert abs(e.item() - exp.item()) <= rtol * abs(exp.item())
     e2, g2 = C.sd_energy_and_grad(x, tets, ri, w)
     assert e2.item() == e.item()
-    torch.testing.assert_close(g2, C.sd_density_backward(w, x, tets, ri), rtol=0, atol=0) \
-        if device == "cpu" else torch.testing.assert_close(
-            g2, C.sd_density_backward(w, x, tets, ri))
+    g1 = C.sd_density_backward(w, x, tets, ri)
+    if device == "cpu":                      # same per-corner values, same gather order
+        assert torch.equal(g2, g1)
+    else:                                    # atomicAdd order differs
+        torch.testing.assert_close(g2, g1)
 
 
 # ---- flip_free_step ------------------------------------------------------------------------
