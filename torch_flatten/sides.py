@@ -70,9 +70,15 @@ def spectral_bipartition(normals: np.ndarray, adjacency: sp.csr_matrix, gamma: f
     return second > 0
 
 
-def hull_distance(points: np.ndarray, chunk: int = 4096) -> np.ndarray:
-    """(P,) distance of each point to the surface of the points' convex hull (>= 0)."""
-    eq = ConvexHull(points).equations                 # n . x + d <= 0 inside, |n| = 1
+def hull_distance(points: np.ndarray, merge: float = 0.0, chunk: int = 4096) -> np.ndarray:
+    """(P,) distance of each point to the surface of the points' convex hull (>= 0).
+
+    ``merge > 0`` lets qhull merge facets whose centrums lie within ``merge`` of each
+    other's planes (option ``C-merge``): distances then err by up to ``merge``, and a dense
+    smooth hull has a hundred facets instead of tens of thousands.
+    """
+    hull = ConvexHull(points, qhull_options=f"C-{merge:g}") if merge > 0 else ConvexHull(points)
+    eq = hull.equations                               # n . x + d <= 0 inside, |n| = 1
     out = np.empty(len(points))
     for i in range(0, len(points), chunk):
         out[i:i + chunk] = -(points[i:i + chunk] @ eq[:, :3].T + eq[:, 3]).max(axis=1)
@@ -125,7 +131,8 @@ def label_sides(mesh: TetMesh, rim_width: float, gamma: float = 20.0, ring: int 
     # surface rather than a count of hull vertices: on a cylinder-like side qhull keeps
     # only the ends of the rulings, next to the rim, and the count becomes a coin toss.
     areas = mesh.boundary_vertex_areas()[bv]
-    near = hull_distance(mesh.verts[bv]) <= (hull_tol if hull_tol is not None else rim_width / 5.0)
+    tol = hull_tol if hull_tol is not None else rim_width / 5.0
+    near = hull_distance(mesh.verts[bv], merge=0.2 * tol) <= tol
     score = [float((areas * (near & ~rim & side)).sum()) for side in (cluster, ~cluster)]
     maternal = cluster if score[0] >= score[1] else ~cluster
     labels = np.full(mesh.n_verts, INTERIOR, np.int64)
