@@ -65,7 +65,9 @@ def spectral_bipartition(normals: np.ndarray, adjacency: sp.csr_matrix, gamma: f
     s = sp.diags(dinv) @ wmat @ sp.diags(dinv)
     # The two largest eigenvalues of S are the two smallest of L = I - S.
     v0 = np.cos(np.arange(m) * 0.7) + 1.5         # deterministic start vector
-    vals, vecs = spla.eigsh(s, k=2, which="LA", v0=v0, tol=1e-10, maxiter=20 * m)
+    # tol 1e-6: only the sign pattern is used; identical labels to 1e-10 on a 289k-tet
+    # mesh, 2.5x faster (1e-5 already moved 0.04% of the labels).
+    vals, vecs = spla.eigsh(s, k=2, which="LA", v0=v0, tol=1e-6, maxiter=20 * m)
     second = vecs[:, np.argsort(vals)[0]] * dinv
     return second > 0
 
