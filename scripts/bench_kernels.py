@@ -207,24 +207,34 @@ def bench_solver(n_tets=20000, max_iter=300):
     verts, tets, _ = curved_slab_mesh(spacing=spacing, layers=3)
     out = []
     real_has_kernel = _ext.has_kernel
+
+    def timed(n_iter):
+        t0 = time.perf_counter()
+        res = flatten_mesh(verts, tets, method="gd", tol=0, max_iter=n_iter)
+        return res, time.perf_counter() - t0
+
     for label, patch in (("fused", None), ("torch", lambda device: False)):
         if patch is not None:
             _ext.has_kernel = patch
         try:
-            t0 = time.perf_counter()
-            res = flatten_mesh(verts, tets, method="gd", tol=0, max_iter=max_iter)
-            dt = time.perf_counter() - t0
+            _, t_setup = timed(1)       # labels, h, alignment, 1 iteration: same both ways
+            res, dt = timed(max_iter)
         finally:
             _ext.has_kernel = real_has_kernel
+        hist = getattr(res, "history", None)
+        energy = (float(hist[-1]["energy"]) if hist and isinstance(hist[-1], dict)
+                  and "energy" in hist[-1] else None)
         out.append(dict(path=label, tets=int(len(tets)), iterations=int(res.iterations),
-                        seconds=dt, energy=float(res.history[-1]["energy"])
-                        if getattr(res, "history", None) and isinstance(res.history[-1], dict)
-                        else None))
+                        seconds=dt, setup_seconds=t_setup,
+                        per_iter_ms=1e3 * (dt - t_setup) / max(1, res.iterations - 1),
+                        energy=energy))
     return out
 
 
 def markdown(rows, solver_rows, header):
-    lines = [header, "",
+    lines = [header, ""]
+    if rows:
+        lines += [
              "| device | dtype | op | tets | torch ms (median) | fused ms (median) | "
              "torch/fused | torch/fused of minima | fused GB/s | % of copy BW |",
              "|---|---|---|---:|---:|---:|---:|---:|---:|---:|"]
@@ -237,16 +247,19 @@ def markdown(rows, solver_rows, header):
     lines.append("")
     lines += [f"Reference copy bandwidth on {d}: {b:.2f} GB/s (read + write)." for d, b in bws]
     if solver_rows:
-        lines += ["", "| solver path | tets | iterations | seconds | final energy |",
-                  "|---|---:|---:|---:|---:|"]
+        lines += ["", "flatten_mesh(method='gd', tol=0): total seconds; per-iteration ms "
+                  "excludes the setup (labels, h, alignment) timed by a 1-iteration run.", "",
+                  "| solver path | tets | iterations | seconds | ms / iteration | final energy |",
+                  "|---|---:|---:|---:|---:|---:|"]
         for r in solver_rows:
-            e = f"{r['energy']:.6g}" if r["energy"] is not None else "-"
+            e = f"{r['energy']:.10g}" if r["energy"] is not None else "-"
             lines.append(f"| {r['path']} | {r['tets']:,} | {r['iterations']} | "
-                         f"{r['seconds']:.2f} | {e} |")
+                         f"{r['seconds']:.2f} | {r['per_iter_ms']:.1f} | {e} |")
         if len(solver_rows) == 2:
+            a, b = solver_rows
             lines.append("")
-            lines.append(f"Solver speed-up with kernels: "
-                         f"{solver_rows[1]['seconds'] / solver_rows[0]['seconds']:.2f}x")
+            lines.append(f"Solver speed-up with kernels: {b['seconds'] / a['seconds']:.2f}x "
+                         f"total, {b['per_iter_ms'] / a['per_iter_ms']:.2f}x per iteration")
     return "\n".join(lines)
 
 
