@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from torch_flatten import _ext, ops
-from torch_flatten.step_bound import flip_free_step_reference
+from torch_flatten.step_bound import det_cubic_coefficients, flip_free_step_reference
 from torch_flatten.symmetric_dirichlet import (edge_matrices, sd_density_backward_reference,
                                                sd_density_reference)
 
@@ -28,6 +28,12 @@ DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
     not _CUDA, reason="needs a CUDA device and torch_flatten._C built WITH_CUDA"))]
 DTYPES = [torch.float64, torch.float32]
 RTOL = {torch.float64: 1e-12, torch.float32: 1e-5}
+
+
+@pytest.fixture(autouse=True)
+def _seed():
+    """Every test draws the same numbers whatever runs before it."""
+    torch.manual_seed(0)
 
 
 # ---- meshes ------------------------------------------------------------------------------
@@ -284,16 +290,21 @@ def test_flip_free_step_degenerate_cubics(device):
 def test_flip_free_step_mixed_dtypes_and_bound_is_tight(device):
     rest, tets = kuhn_grid(dtype=torch.float64)
     x = deformed(rest).to(device)
-    p = torch.randn(x.shape, dtype=torch.float32, device=device)
+    g = torch.Generator().manual_seed(11)
+    p = torch.randn(x.shape, generator=g, dtype=torch.float32).to(device)
     tets = tets.to(device)
     t = C.flip_free_step(x, p, tets)
     torch.testing.assert_close(t, flip_free_step_reference(x, p, tets), rtol=1e-11, atol=0)
-    # det(A + t B) vanishes at the returned finite steps.
+    # det(A + t B) vanishes at the returned finite steps, relative to the size of the
+    # cubic's terms there (t reaches ~1e3 where d3 is tiny).
     fin = torch.isfinite(t)
     a = edge_matrices(x, tets)[fin]
     b = edge_matrices(p.double(), tets)[fin]
-    det_t = torch.linalg.det(a + t[fin, None, None] * b)
-    assert (det_t.abs() <= 1e-8 * torch.linalg.det(a).abs().max()).all()
+    tt = t[fin]
+    det_t = torch.linalg.det(a + tt[:, None, None] * b)
+    co = det_cubic_coefficients(a, b)
+    size = sum((co[:, i] * tt ** i).abs() for i in range(4))
+    assert (det_t.abs() <= 1e-10 * size).all()
 
 
 # ---- empty and non-contiguous -----------------------------------------------------------
