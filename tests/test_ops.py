@@ -201,3 +201,14 @@ def test_bound_float32_positions_computed_in_float64():
     fin = torch.isfinite(t64)
     assert t32.dtype == torch.float64
     assert torch.allclose(t32[fin], t64[fin], rtol=1e-4)
+
+
+def test_cuda_kernel_lookup_matches_build():
+    # has_kernel("cuda") must follow the extension's own cuda_built() (a wrong namespace
+    # silently sent every CUDA op to the torch fallback).
+    from torch_flatten import _ext
+    if not _ext.extension_loaded():
+        pytest.skip("extension not built")
+    built = bool(torch.ops.torch_flatten_C.cuda_built())
+    assert _ext.has_kernel(torch.device("cuda")) == built
+    assert torch_flatten.backend("cuda") == ("cuda" if built else "torch")

@@ -41,8 +41,8 @@ def has_kernel(device: torch.device) -> bool:
     if device.type == "cpu":
         return True
     if device.type == "cuda":
-        return bool(getattr(torch.ops.torch_flatten, "cuda_built", None)
-                    and torch.ops.torch_flatten.cuda_built())
+        return bool(hasattr(torch.ops.torch_flatten_C, "cuda_built")
+                    and torch.ops.torch_flatten_C.cuda_built())
     return False
 
 
