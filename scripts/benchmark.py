@@ -18,7 +18,9 @@ Subcommands
 ``kernels``  fused kernels vs the torch path (``scripts/bench_kernels.py``).
 
 Plain descent needs thousands of iterations; ``--gd-max-iter`` caps it, and a capped run
-is reported as a lower bound of its time (``>``).
+is reported as a lower bound of its time (``>``).  Every method solves the same problem:
+``h`` fixed from the mesh depth as in the paper (``--fit-h`` fits it jointly instead, the
+library's default, which plain descent handles badly).
 
 Usage: ``python scripts/benchmark.py {paper,solver,slim,scale,kernels} [options]``
 (``--json PATH`` writes the rows; ``--device cuda`` solves on a GPU).
@@ -55,10 +57,13 @@ def phantom(shape, size, seed=1):
     return phantom_mesh(make_phantom(shape, seed=seed), spacing=spacing, layers=layers)
 
 
+FIT_H = False   # set by --fit-h; the paper (and its plain descent) keeps h fixed
+
+
 def solve_row(verts, tets, method, voxel=3.0, max_iter=None, device=None, **kw):
     t0 = time.perf_counter()
     r = tf.flatten_mesh(verts, tets, voxel_size=voxel, method=method, max_iter=max_iter,
-                        device=device, **kw)
+                        device=device, fit_h=FIT_H, **kw)
     sec = time.perf_counter() - t0
     m = r.metrics
     return {"method": method, "tets": int(len(r.tets)), "iterations": r.iterations,
@@ -225,6 +230,9 @@ def main(argv=None):
     common.add_argument("--seed", type=int, default=1)
     common.add_argument("--json", default=None)
     common.add_argument("--threads", type=int, default=None)
+    common.add_argument("--fit-h", action="store_true",
+                        help="fit h jointly (the library default); off: h fixed from the "
+                             "mesh depth, the paper's problem, for every method alike")
     a = sub.add_parser("paper", parents=[common])
     a.add_argument("--sizes", default="6.5k,25k")
     a.add_argument("--methods", default="gd,preconditioned,newton")
@@ -254,6 +262,8 @@ def main(argv=None):
         p.error(f"unrecognised arguments: {' '.join(rest)}")
     if args.threads:
         torch.set_num_threads(args.threads)
+    global FIT_H
+    FIT_H = bool(getattr(args, "fit_h", False))
     print(f"torch_flatten backend: {tf.backend(args.device or 'cpu')}, torch threads: "
           f"{torch.get_num_threads()}", file=sys.stderr)
     # Warm-up: first calls pay for lazy initialisation (linalg, the extension, scipy).

@@ -184,7 +184,10 @@ def flatten_batch(meshes, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
         parts.append(_prepare(item, labels=item.get("labels", labels), h=item.get("h", h),
                               lam=item.get("lam", lam), voxel_size=item.get("voxel_size", voxel_size),
                               dtype=dtype, rim_voxels=rim_voxels,
-                              h_init=item.get("h_init", h_init), fit_h=fit_h))
+                              h_init=item.get("h_init", h_init),
+                              # The paper's plain descent keeps h fixed (as the paper
+                              # does): its unit-norm steps barely move the h row.
+                              fit_h=fit_h if fit_h is not None else method_name != "gd"))
     energy = FlattenEnergy.concatenate(parts, device=device, dtype=dtype)
     t_prep = time.perf_counter() - t0
     t1 = time.perf_counter()
@@ -237,7 +240,8 @@ def flatten_mesh(verts, tets, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
     h : template half height in mm, used as given (fixed).  By default ``h`` is a
         variable solved for jointly with the vertices (the authors' later code does so),
         started from ``h_init`` or, without it, from the mesh depth.
-    h_init, fit_h : start of the fitted ``h`` (mm); ``fit_h=False`` keeps the start fixed.
+    h_init, fit_h : start of the fitted ``h`` (mm); ``fit_h=False`` keeps the start fixed
+        (the default for ``method="gd"``, the paper's setting).
     lam : weight of the distortion term.
     voxel_size : smallest voxel size (mm): the solver works in voxel units (as the
         paper's parameters assume) and template distances are reported in voxels.
