@@ -9,6 +9,7 @@
 
 #include "flip_free_step/flip_free_step.h"
 #include "sd_density/sd_density.h"
+#include "sd_hessian_vector/sd_hessian_vector.h"
 
 namespace torch_flatten {
 namespace {
@@ -32,6 +33,8 @@ TORCH_LIBRARY(torch_flatten_C, m) {
   m.def("sd_energy_and_grad(Tensor verts, Tensor tets, Tensor rest_inv, Tensor weights) "
         "-> (Tensor, Tensor)");
   m.def("flip_free_step(Tensor verts, Tensor direction, Tensor tets) -> Tensor");
+  m.def("sd_hessian_vector(Tensor v, Tensor tets, Tensor u, Tensor rv, Tensor lam_sym, "
+        "Tensor lam_anti) -> Tensor");
   m.def("cuda_built() -> bool", &torch_flatten::cuda_built);
 }
 
@@ -41,6 +44,7 @@ TORCH_LIBRARY_IMPL(torch_flatten_C, CPU, m) {
   m.impl("sd_energy", &torch_flatten::sd_energy);
   m.impl("sd_energy_and_grad", &torch_flatten::sd_energy_and_grad);
   m.impl("flip_free_step", &torch_flatten::flip_free_step);
+  m.impl("sd_hessian_vector", &torch_flatten::sd_hessian_vector);
 }
 
 #ifdef WITH_CUDA
@@ -50,6 +54,7 @@ TORCH_LIBRARY_IMPL(torch_flatten_C, CUDA, m) {
   m.impl("sd_energy", &torch_flatten::sd_energy);
   m.impl("sd_energy_and_grad", &torch_flatten::sd_energy_and_grad);
   m.impl("flip_free_step", &torch_flatten::flip_free_step);
+  m.impl("sd_hessian_vector", &torch_flatten::sd_hessian_vector);
 }
 #endif
 
