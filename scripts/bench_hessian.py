@@ -8,7 +8,7 @@
 - ``--solver``: ``torch_flatten.flatten_mesh(verts, tets, voxel_size=2.0,
   method="newton")`` on a ~25k-tet curved slab phantom with the kernels and with
   ``torch_flatten._ext.has_kernel`` monkeypatched to False (every kernel off), and with
-  only the HVP kernel off (iterations, seconds).
+  only the HVP kernel off (iterations, seconds; after an untimed warm-up solve).
 
 Usage: ``python scripts/bench_hessian.py [--sizes 10000,100000,1000000] [--dtype float64]
 [--repeats 5] [--solver] [--threads N]``
@@ -101,6 +101,8 @@ def bench_solver(spacing):
              ("HVP kernel off", lambda: setattr(ops, "_kernel", lambda n, d: None
                                                if n == "sd_hessian_vector" else real_kernel(n, d))),
              ("all kernels off", lambda: setattr(_ext, "has_kernel", lambda d: False))]
+    # untimed warm-up: the first solve in a process pays ~1 s of one-time costs
+    torch_flatten.flatten_mesh(verts, tets, voxel_size=2.0, method="newton", max_iter=1)
     res = {}
     for name, patch in cases:
         patch()
