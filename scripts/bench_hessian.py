@@ -16,48 +16,23 @@ Usage: ``python scripts/bench_hessian.py [--sizes 10000,100000,1000000] [--dtype
 from __future__ import annotations
 
 import argparse
-import itertools
 import statistics
 import time
 
 import numpy as np
 import torch
 
-import torch_flatten
-from torch_flatten import _ext, ops
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from bench_kernels import grid_mesh  # noqa: E402
+
+import torch_flatten  # noqa: E402
+from torch_flatten import _ext, ops  # noqa: E402
 from torch_flatten.phantoms import curved_slab_mesh
-from torch_flatten.symmetric_dirichlet import (edge_matrices, sd_hessian_vector_reference,
+from torch_flatten.symmetric_dirichlet import (sd_hessian_vector_reference,  # noqa: E402
                                                sd_projected_hessian_frames)
-
-
-def kuhn_grid(n_tets, seed=0):
-    """Jittered Kuhn grid (6 tets per cube, slab ~4:3:1) with about n_tets tets."""
-    cubes = n_tets / 6.0
-    nz = max(1, round((cubes / 12.0) ** (1 / 3)))
-    nx = max(1, round((cubes / nz * 4 / 3) ** 0.5))
-    ny = max(1, round(cubes / (nx * nz)))
-    idx = torch.arange((nx + 1) * (ny + 1) * (nz + 1)).reshape(nx + 1, ny + 1, nz + 1)
-    corners = torch.stack([idx[dx:nx + dx, dy:ny + dy, dz:nz + dz].reshape(-1)
-                           for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)], 1)
-    kuhn = []
-    for perm in itertools.permutations(range(3)):
-        p, path = [0, 0, 0], [0]
-        for ax in perm:
-            p[ax] = 1
-            path.append(p[0] * 4 + p[1] * 2 + p[2])
-        kuhn.append(path)
-    tets = corners[:, torch.tensor(kuhn)].reshape(-1, 4)
-    g = torch.Generator().manual_seed(seed)
-    gx, gy, gz = torch.meshgrid(torch.arange(nx + 1.0), torch.arange(ny + 1.0),
-                                torch.arange(nz + 1.0), indexing="ij")
-    rest = torch.stack([gx, gy, gz], -1).reshape(-1, 3).double()
-    rest += 0.15 * (torch.rand(rest.shape, generator=g, dtype=torch.float64) - 0.5)
-    neg = torch.linalg.det(edge_matrices(rest, tets)) < 0
-    tets[neg, 2], tets[neg, 3] = tets[neg, 3].clone(), tets[neg, 2].clone()
-    x = rest.clone()
-    x[:, 2] += 0.02 * x[:, 0] ** 2 / max(nx, 1)
-    x[:, 0] = 1.2 * x[:, 0] + 0.2 * x[:, 1]
-    return rest, x, tets
 
 
 def median_time(fn, repeats):
@@ -76,9 +51,7 @@ def bench_hvp(sizes, dtype, repeats):
     print(f"{'tets':>9} {'verts':>8} {'fused ms':>9} {'torch ms':>9} {'torch/fused':>11} "
           f"{'max rel diff':>12}")
     for n in sizes:
-        rest, x, tets = kuhn_grid(n)
-        ri = torch.linalg.inv(edge_matrices(rest, tets))
-        w = torch.ones(tets.shape[0], dtype=torch.float64)
+        x, tets, ri, w, _ = grid_mesh(n)             # the kernel benchmark's mesh
         fr = [f.to(dtype) for f in sd_projected_hessian_frames(x, tets, ri, w)]
         v = torch.randn(x.shape, generator=torch.Generator().manual_seed(1),
                         dtype=torch.float64).to(dtype)
