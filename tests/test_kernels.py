@@ -18,16 +18,9 @@ from torch_flatten.step_bound import det_cubic_coefficients, flip_free_step_refe
 from torch_flatten.symmetric_dirichlet import (edge_matrices, sd_density_backward_reference,
                                                sd_density_reference)
 
-pytestmark = pytest.mark.skipif(not _ext.extension_loaded(),
-                                reason="torch_flatten._C not built (or TORCH_FLATTEN_NO_EXT)")
+from kernel_params import C, DEVICES, DTYPES, RTOL, requires_extension
 
-C = torch.ops.torch_flatten_C if _ext.extension_loaded() else None
-_CUDA = (torch.cuda.is_available() and _ext.extension_loaded()
-         and bool(torch.ops.torch_flatten_C.cuda_built()))
-DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
-    not _CUDA, reason="needs a CUDA device and torch_flatten._C built WITH_CUDA"))]
-DTYPES = [torch.float64, torch.float32]
-RTOL = {torch.float64: 1e-12, torch.float32: 1e-5}
+pytestmark = requires_extension
 
 
 @pytest.fixture(autouse=True)
