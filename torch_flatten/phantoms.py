@@ -234,6 +234,45 @@ def bend_points(flat: np.ndarray, shape: str = "bowl", radius: float = 60.0, *,
     raise ValueError(f"unknown shape {shape!r}; expected one of {SHAPES}")
 
 
+def _elliptic_kuhn_grid(semi_axes, spacing, layers):
+    """Kuhn tets (6 per cell) of the grid cells whose centre lies in an ellipse.
+
+    Returns the used nodes' ``u``, ``v`` (mm) and normalised height ``s`` in [-1, 1]
+    (``layers`` cells through the thickness), and (K, 4) tets indexing those nodes.
+    """
+    a, b = semi_axes
+    nx, ny = int(np.ceil(a / spacing)), int(np.ceil(b / spacing))
+    xs = np.arange(-nx, nx + 1) * spacing
+    ys = np.arange(-ny, ny + 1) * spacing
+    ss = np.linspace(-1.0, 1.0, layers + 1)
+    gx, gy, gs = np.meshgrid(xs, ys, ss, indexing="ij")
+    idx = np.arange(gx.size).reshape(gx.shape)
+    cx = 0.5 * (xs[:-1] + xs[1:])
+    cy = 0.5 * (ys[:-1] + ys[1:])
+    ii, jj = np.nonzero((cx[:, None] / a) ** 2 + (cy[None, :] / b) ** 2 <= 1.0)
+    corners = np.concatenate([np.stack([idx[ii + dx, jj + dy, k + dz]
+                                        for dx, dy, dz in _CORNER], 1) for k in range(layers)])
+    tets = corners[:, _KUHN].reshape(-1, 4)
+    used = np.unique(tets)
+    remap = np.full(gx.size, -1)
+    remap[used] = np.arange(len(used))
+    return gx.ravel()[used], gy.ravel()[used], gs.ravel()[used], remap[tets]
+
+
+def _orient_and_label(verts, tets, s):
+    """Positively orient ``tets`` on ``verts``; truth labels from the height ``s``:
+    1 fetal top (s = 1), 2 maternal bottom (s = -1), 3 other boundary (side wall)."""
+    from .mesh import boundary_faces
+    e = verts[tets[:, 1:]] - verts[tets[:, :1]]
+    neg = np.linalg.det(e) < 0
+    tets[neg, 2], tets[neg, 3] = tets[neg, 3].copy(), tets[neg, 2].copy()
+    labels = np.zeros(len(verts), np.int64)
+    labels[np.unique(boundary_faces(tets))] = 3
+    labels[s == 1.0] = 1
+    labels[s == -1.0] = 2
+    return tets.astype(np.int64), labels
+
+
 def curved_slab_mesh(semi_axes=(60.0, 40.0), half_thickness=9.0, spacing=6.0, layers=3,
                      shape="bowl", radius=60.0):
     """An elliptic slab tet mesh bent into a curved placenta-like shape.
@@ -253,44 +292,11 @@ def curved_slab_mesh(semi_axes=(60.0, 40.0), half_thickness=9.0, spacing=6.0, la
     truth : dict with ``flat`` (N, 3) true template coordinates, ``labels`` (N,) int
         (1 fetal top, 2 maternal bottom, 3 side wall, 0 interior) and ``h``.
     """
-    a, b = semi_axes
-    nx, ny = int(np.ceil(a / spacing)), int(np.ceil(b / spacing))
-    xs = np.arange(-nx, nx + 1) * spacing
-    ys = np.arange(-ny, ny + 1) * spacing
-    zs = np.linspace(-half_thickness, half_thickness, layers + 1)
-    gx, gy, gz = np.meshgrid(xs, ys, zs, indexing="ij")
-    grid = np.stack([gx, gy, gz], -1).reshape(-1, 3)
-    idx = np.arange(len(grid)).reshape(len(xs), len(ys), len(zs))
-    cx = 0.5 * (xs[:-1] + xs[1:])
-    cy = 0.5 * (ys[:-1] + ys[1:])
-    inside = (cx[:, None] / a) ** 2 + (cy[None, :] / b) ** 2 <= 1.0
-    ii, jj = np.nonzero(inside)
-    cells = []
-    for k in range(layers):
-        corners = np.stack([idx[ii + dx, jj + dy, k + dz] for dx, dy, dz in _CORNER], 1)
-        cells.append(corners)
-    corners = np.concatenate(cells)                       # (C, 8)
-    tets = corners[:, _KUHN].reshape(-1, 4)
-    used = np.unique(tets)
-    remap = np.full(len(grid), -1)
-    remap[used] = np.arange(len(used))
-    tets = remap[tets]
-    flat = grid[used]
+    u, v, s, tets = _elliptic_kuhn_grid(semi_axes, spacing, layers)
+    flat = np.stack([u, v, s * half_thickness], 1)
     verts = bend_points(flat, shape, radius)
-    e = verts[tets[:, 1:]] - verts[tets[:, :1]]
-    neg = np.linalg.det(e) < 0
-    tets[neg, 2], tets[neg, 3] = tets[neg, 3].copy(), tets[neg, 2].copy()
-    top = np.isclose(flat[:, 2], half_thickness)
-    bottom = np.isclose(flat[:, 2], -half_thickness)
-    # Side walls: vertices on the boundary of the cell footprint, not on top or bottom.
-    from .mesh import boundary_faces
-    bverts = np.zeros(len(flat), bool)
-    bverts[boundary_faces(tets).ravel()] = True
-    labels = np.zeros(len(flat), np.int64)
-    labels[bverts] = 3
-    labels[top] = 1
-    labels[bottom] = 2
-    return verts, tets.astype(np.int64), {"flat": flat, "labels": labels, "h": half_thickness}
+    tets, labels = _orient_and_label(verts, tets, s)
+    return verts, tets, {"flat": flat, "labels": labels, "h": half_thickness}
 
 
 # --------------------------------------------------------------------------------------
@@ -655,39 +661,11 @@ def phantom_mesh(phantom, spacing=6.0, layers=2, *, scanner=True, seed=0, **phan
     """
     ph = phantom if isinstance(phantom, Phantom) else make_phantom(phantom, seed=seed,
                                                                     **phantom_kw)
-    a, b = ph.semi_axes
-    nx, ny = int(np.ceil(a / spacing)), int(np.ceil(b / spacing))
-    xs = np.arange(-nx, nx + 1) * spacing
-    ys = np.arange(-ny, ny + 1) * spacing
-    ss = np.linspace(-1.0, 1.0, layers + 1)
-    gx, gy, gs = np.meshgrid(xs, ys, ss, indexing="ij")
-    grid = np.stack([gx, gy, gs * ph.half_thickness(gx, gy)], -1).reshape(-1, 3)
-    idx = np.arange(len(grid)).reshape(len(xs), len(ys), len(ss))
-    cx = 0.5 * (xs[:-1] + xs[1:])
-    cy = 0.5 * (ys[:-1] + ys[1:])
-    inside = (cx[:, None] / a) ** 2 + (cy[None, :] / b) ** 2 <= 1.0
-    ii, jj = np.nonzero(inside)
-    corners = np.concatenate([np.stack([idx[ii + dx, jj + dy, k + dz]
-                                        for dx, dy, dz in _CORNER], 1) for k in range(layers)])
-    tets = corners[:, _KUHN].reshape(-1, 4)
-    used = np.unique(tets)
-    remap = np.full(len(grid), -1)
-    remap[used] = np.arange(len(used))
-    tets = remap[tets]
-    flat = grid[used]
-    s_used = gs.reshape(-1)[used]
+    u, v, s, tets = _elliptic_kuhn_grid(ph.semi_axes, spacing, layers)
+    flat = np.stack([u, v, s * ph.half_thickness(u, v)], 1)
     verts = ph.to_scanner(flat) if scanner else ph.bend(flat)
-    e = verts[tets[:, 1:]] - verts[tets[:, :1]]
-    neg = np.linalg.det(e) < 0
-    tets[neg, 2], tets[neg, 3] = tets[neg, 3].copy(), tets[neg, 2].copy()
-    from .mesh import boundary_faces
-    bverts = np.zeros(len(flat), bool)
-    bverts[boundary_faces(tets).ravel()] = True
-    labels = np.zeros(len(flat), np.int64)
-    labels[bverts] = 3
-    labels[s_used == 1.0] = 1
-    labels[s_used == -1.0] = 2
-    return verts, tets.astype(np.int64), {"flat": flat, "labels": labels, "h": ph.true_h(),
+    tets, labels = _orient_and_label(verts, tets, s)
+    return verts, tets, {"flat": flat, "labels": labels, "h": ph.true_h(),
                                           "phantom": ph}
 
 
