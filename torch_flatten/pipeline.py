@@ -297,7 +297,10 @@ def finish_subject(prepared, result, out_dir, *, device="cpu", voxel_size=None, 
         "mask": {"voxels": int(prepared.mask.sum()), "raw_voxels": prepared.raw_voxels,
                  "components": prepared.n_components,
                  "dropped_voxels": prepared.dropped_voxels},
-        "mesh": prepared.mesh_info, "h_source": prepared.h_source, "device": device,
+        "mesh": prepared.mesh_info, "device": device,
+        # A distance-transform h only starts the joint fit (solver's h_fitted / h_start_mm).
+        "h_source": (f"fitted from {prepared.h_source} {prepared.h:.2f} mm"
+                     if result.metrics.get("h_fitted") else prepared.h_source),
         "template": {"shape": list(fmap.template_shape), "spacing_mm": spacing,
                      "affine": fmap.template_affine.tolist(),
                      "voxels_inside": int(flat_mask.sum())},
