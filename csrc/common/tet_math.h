@@ -34,6 +34,19 @@ TF_HD void edge_matrix(const scalar_t* x, const int64_t* t, scalar_t e[3][3]) {
   }
 }
 
+#ifdef __CUDACC__
+// The four vertex indices of tet k, each range-checked on the device (CUDA kernels only;
+// the CPU kernels raise a RuntimeError instead).  Needs CUDA_KERNEL_ASSERT (c10 Macros.h).
+__device__ __forceinline__ void load_tet_indices(const int64_t* __restrict__ tets, int64_t k,
+                                                 int64_t n_verts, int64_t t[4]) {
+#pragma unroll
+  for (int c = 0; c < 4; ++c) {
+    t[c] = tets[4 * k + c];
+    CUDA_KERNEL_ASSERT(t[c] >= 0 && t[c] < n_verts);
+  }
+}
+#endif
+
 // c = a @ b
 template <typename scalar_t>
 TF_HD void matmul(const scalar_t a[3][3], const scalar_t b[3][3], scalar_t c[3][3]) {

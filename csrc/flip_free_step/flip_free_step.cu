@@ -27,11 +27,7 @@ __global__ void flip_free_step_kernel(const scalar_t* __restrict__ x,
   for (int64_t k = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; k < n_tets;
        k += (int64_t)blockDim.x * gridDim.x) {
     int64_t t[4];
-#pragma unroll
-    for (int c = 0; c < 4; ++c) {
-      t[c] = tets[4 * k + c];
-      CUDA_KERNEL_ASSERT(t[c] >= 0 && t[c] < n_verts);
-    }
+    tet::load_tet_indices(tets, k, n_verts, t);
     double a[3][3], b[3][3];
 #pragma unroll
     for (int j = 0; j < 3; ++j)

@@ -34,11 +34,7 @@ __device__ __forceinline__ void load_tet(const scalar_t* __restrict__ x,
                                          const scalar_t* __restrict__ rinv, int64_t k,
                                          int64_t n_verts, int64_t t[4], scalar_t e[3][3],
                                          scalar_t r[3][3]) {
-#pragma unroll
-  for (int c = 0; c < 4; ++c) {
-    t[c] = tets[4 * k + c];
-    CUDA_KERNEL_ASSERT(t[c] >= 0 && t[c] < n_verts);
-  }
+  tet::load_tet_indices(tets, k, n_verts, t);
   tet::edge_matrix(x, t, e);
 #pragma unroll
   for (int i = 0; i < 3; ++i)

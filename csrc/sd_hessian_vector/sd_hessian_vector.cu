@@ -43,11 +43,7 @@ __global__ void sd_hessian_vector_kernel(const scalar_t* __restrict__ x,
   for (int64_t k = blockIdx.x * (int64_t)blockDim.x + threadIdx.x; k < n_tets;
        k += (int64_t)blockDim.x * gridDim.x) {
     int64_t t[4];
-#pragma unroll
-    for (int c = 0; c < 4; ++c) {
-      t[c] = tets[4 * k + c];
-      CUDA_KERNEL_ASSERT(t[c] >= 0 && t[c] < n_verts);
-    }
+    tet::load_tet_indices(tets, k, n_verts, t);
     scalar_t e[3][3], uk[3][3], rk[3][3], lsk[3][3], lak[3][3], g[4][3];
     tet::edge_matrix(x, t, e);
     load3x3(u + 9 * k, uk);
