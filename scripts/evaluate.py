@@ -369,6 +369,14 @@ def check_targets(s):
     return {k: {"measured": v[0], "threshold": v[1], "met": bool(v[2])} for k, v in t.items()}
 
 
+def _print_row(sid, row, extra):
+    """One progress line of a subject's headline figures (plus ``extra``)."""
+    keys = ("template_distance_median", "distortion_above_min", "side_accuracy",
+            "inplane_error_median", extra, "seconds", "error")
+    print(f"{sid}: " + ", ".join(f"{k}={_fmt(v)}" for k, v in row.items() if k in keys),
+          flush=True)
+
+
 def _fmt(x, nd=3):
     if x is None:
         return ""
@@ -646,11 +654,7 @@ def run(args):
             rows.append(row)
             if pt is not None:
                 per_tets.append(pt)
-            print(f"{sid}: " + ", ".join(f"{k}={_fmt(v)}" for k, v in row.items()
-                                         if k in ("template_distance_median",
-                                                  "distortion_above_min", "side_accuracy",
-                                                  "inplane_error_median", "iterations",
-                                                  "seconds", "error")), flush=True)
+            _print_row(sid, row, "iterations")
     else:
         if args.input:
             man = args.input if args.input.endswith(".csv") else os.path.join(args.input,
@@ -674,11 +678,7 @@ def run(args):
             rows.append(row)
             if pt is not None:
                 per_tets.append(pt)
-            print(f"{r['id']}: " + ", ".join(f"{k}={_fmt(v)}" for k, v in row.items()
-                                             if k in ("template_distance_median",
-                                                      "distortion_above_min", "side_accuracy",
-                                                      "inplane_error_median", "texture_corr",
-                                                      "seconds", "error")), flush=True)
+            _print_row(r["id"], row, "texture_corr")
     ok = [r for r in rows if "error" not in r]
     write_subjects(args.out, rows)
     s = summarize(ok)

@@ -111,7 +111,8 @@ def _run(energy, x0, *, method, tol, rtol, max_iter, target_energy=None, fixed=N
     needs_lap = hasattr(direction, "apply_inverse")
     opt = FlipFreeGD([x], energy.tets, direction, vert_mesh=energy.vert_mesh,
                      tet_mesh=energy.tet_mesh, n_meshes=energy.n_meshes,
-                     energy=energy if needs_lap else None, tol=tol, rtol=rtol, target_energy=target_energy, fixed=fixed)
+                     energy=energy if needs_lap else None, tol=tol, rtol=rtol,
+                     target_energy=target_energy, fixed=fixed)
 
     def closure():
         e = energy(x)

@@ -99,6 +99,10 @@ class LaplacianDirection:
     def __call__(self, x, g):
         return -self.apply_inverse(g)
 
+    def _dot(self, a, b):
+        """(B,) per-mesh inner products of (N, 3) fields, in float64."""
+        return per_mesh_sum((a * b).double(), self.ctx["vert_mesh"], self.ctx["n_meshes"])
+
     def update(self, s, y, accepted):
         pass
 
@@ -127,9 +131,6 @@ class LBFGSDirection(LaplacianDirection):
     def setup(self, ctx):
         super().setup(ctx)
         self.pairs = []                       # list of (s, y, rho (B,))
-
-    def _dot(self, a, b):
-        return per_mesh_sum(a * b, self.ctx["vert_mesh"], self.ctx["n_meshes"])
 
     def __call__(self, x, g):
         vm = self.ctx["vert_mesh"]
@@ -193,9 +194,6 @@ class NewtonDirection(LaplacianDirection):
         self.fixed_t = None if ctx.get("fixed") is None else torch.as_tensor(ctx["fixed"], device=e.tets.device)
         self.g0 = None
         self.cg_iterations = []
-
-    def _dot(self, a, b):
-        return per_mesh_sum((a * b).double(), self.ctx["vert_mesh"], self.ctx["n_meshes"])
 
     def _eigensystem(self, x):
         from .symmetric_dirichlet import sd_projected_hessian_frames
@@ -328,7 +326,7 @@ class FlipFreeGD(torch.optim.Optimizer):
             laplacian = energy.laplacian() if laplacian is None else laplacian
             vert_weight = energy.vert_weight if vert_weight is None else vert_weight
             ctx["template_hessian"] = energy.template_hessian()
-        if getattr(self.direction, "unit_step", False) or hasattr(self.direction, "apply_inverse"):
+        if hasattr(self.direction, "apply_inverse"):      # preconditioned directions
             if laplacian is None:
                 raise ValueError(f"direction {self.direction.name!r} needs the rest laplacian")
             ctx["laplacian"] = laplacian
