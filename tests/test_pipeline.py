@@ -110,7 +110,10 @@ def test_round_trip_coords_then_forward(run_a):
     back = resample.sample_linear(fi[..., 0], vox, mask=fm > 0).numpy()
     orig = ph["image"][..., 0][seg]
     r = np.corrcoef(back, orig)[0, 1]
-    assert r > 0.95, r
+    assert r > 0.99, r
+    # Segmentation voxels that lie outside the meshed surface map by extrapolation, up to
+    # a voxel or so past the flat mask; none may come back empty.
+    assert np.all(back > 0), int((back <= 0).sum())
     plain = resample.sample_linear(fi[..., 0], vox).numpy()  # blends with the zeros outside
     assert np.corrcoef(plain, orig)[0, 1] < r
     # map_to_original with order=1 is the same operation, in one call.
@@ -249,3 +252,18 @@ def test_output_folder_rules_and_nothing_half_written(run_a, tmp_path, monkeypat
     assert fi.ndim == 3 and 0.0 <= fi.min() and fi.max() <= 1.0 + 1e-6
     assert res["metrics"]["inputs"]["image"] is None
     assert sorted(os.listdir(tmp_path)) == ["o"]
+
+
+def test_flat_placenta_side_choice_is_flagged_ambiguous(tmp_path):
+    """A flat disc's sides reach the convex hull equally: the run warns, says how to
+    turn the result over, and records the vote in metrics.json."""
+    ph = make_phantom(zooms=(3.0, 3.0, 3.0), semi_axes=(40.0, 30.0), half_thickness=7.0,
+                      radius=1e5)
+    seg, _ = _write(tmp_path, ph, "in")
+    with pytest.warns(UserWarning, match="ambiguous"):
+        out = flatten_subject(seg, None, tmp_path / "out", target_tets=TEST_TETS,
+                              solver_options={"max_iter": 5}, preview=False)
+    m = out["metrics"]
+    assert m["sides"]["ambiguous"] and not m["sides"]["swapped"]
+    assert abs(m["sides"]["margin"]) < 0.2
+    assert any("--swap-sides" in w and "mesh.npz" in w for w in m["warnings"])

@@ -191,3 +191,26 @@ def test_sample_linear_and_nearest():
     assert lin[2] == 0
     near = rs.sample_nearest(vol, pts).numpy()
     assert near[0] == vol[1, 2, 3] and near[2] == 0 and near[3] == vol[2, 4, 0]
+
+
+def test_sample_linear_masked_renormalises_and_falls_back_to_nearest_masked_voxel():
+    vol = np.arange(6 * 6 * 6, dtype=np.float32).reshape(6, 6, 6)
+    mask = np.zeros((6, 6, 6), bool)
+    mask[1:3, 1:3, 1:3] = True
+    pts = torch.tensor([[2.5, 2.0, 2.0],     # half its corners masked: their mean
+                        [3.5, 2.0, 2.0],     # no masked corner, 1.5 voxels from [2,2,2]
+                        [4.5, 4.5, 4.5],     # 2.5 * sqrt(3) voxels away: beyond reach
+                        [1.25, 1.5, 1.75]])  # all corners masked: plain trilinear
+    out = rs.sample_linear(vol, pts, mask=mask).numpy()
+    assert out[0] == vol[2, 2, 2]
+    assert out[1] == vol[2, 2, 2]
+    assert out[2] == 0
+    np.testing.assert_allclose(out[3], rs.sample_linear(vol, pts[3:]).numpy()[0], rtol=1e-6)
+    # reach=0 keeps the strict normalised convolution; a 4D volume falls back frame-wise.
+    assert rs.sample_linear(vol, pts, mask=mask, reach=0).numpy()[1] == 0
+    vol4 = np.stack([vol, -vol], -1)
+    out4 = rs.sample_linear(vol4, pts, mask=mask).numpy()
+    np.testing.assert_array_equal(out4[:, 0], out)
+    np.testing.assert_array_equal(out4[:, 1], -out)
+    # An empty mask: nothing to fall back on.
+    assert np.all(rs.sample_linear(vol, pts, mask=np.zeros_like(mask)).numpy() == 0)

@@ -199,13 +199,16 @@ def _gather_frames(flat, lin, valid):
     return out * valid[:, None].to(out.dtype)
 
 
-def sample_linear(volume, points_vox, *, mask=None, chunk=None):
+def sample_linear(volume, points_vox, *, mask=None, chunk=None, reach=2.0):
     """Trilinear samples of ``volume`` (X, Y, Z[, T]) at (P, 3) voxel index coordinates.
 
     Voxels outside the grid count as 0 (like ``grid_sample`` with zero padding).  With
     ``mask`` (X, Y, Z bool), only voxels inside it contribute and the weights are
     renormalised over them (normalised convolution: no blending with what lies outside,
-    e.g. the zeros around a flattened placenta); points with no masked neighbour get 0.
+    e.g. the zeros around a flattened placenta).  A point none of whose 8 neighbours is
+    masked takes the value of the nearest masked voxel within ``reach`` voxels (points
+    just past the mask's edge: segmentation voxels outside the meshed surface, mapped by
+    extrapolation); farther points get 0.
     Returns (P,) or (P, T) tensors in the volume's dtype (float).
     """
     vol = volume if isinstance(volume, torch.Tensor) else torch.as_tensor(np.asarray(volume))
@@ -219,7 +222,7 @@ def sample_linear(volume, points_vox, *, mask=None, chunk=None):
     strides = torch.tensor([shape[1] * shape[2], shape[2], 1], device=vol.device)
     if chunk is None:                 # bound the (chunk, frames) gathers to ~2^24 values
         chunk = max(4096, (1 << 24) // max(flat.shape[1], 1))
-    mflat = None
+    mflat = tree = None
     if mask is not None:
         mflat = _t(mask, vol.device, torch.bool).reshape(-1)
     outs = []
@@ -244,9 +247,38 @@ def sample_linear(volume, points_vox, *, mask=None, chunk=None):
             ok = wsum > 1e-6
             acc = torch.where(ok[:, None], acc / torch.where(ok, wsum, 1.0)[:, None],
                               torch.zeros((), dtype=acc.dtype, device=acc.device))
+            if reach > 0 and not bool(ok.all()):
+                lost = torch.nonzero(~ok).squeeze(1)
+                if tree is None:
+                    tree = _masked_voxel_tree(mflat, shape)
+                lin = _nearest_masked_voxel(tree, p[lost], reach)
+                hit = lin >= 0
+                acc[lost[hit]] = flat[lin[hit]]
         outs.append(acc)
     out = torch.cat(outs) if outs else torch.zeros((0, flat.shape[1]), dtype=flat.dtype, device=vol.device)
     return out.reshape((len(pts),) + tuple(frames))
+
+
+def _masked_voxel_tree(mflat, shape):
+    """(KD-tree over the masked voxels' indices, their linear indices) for the
+    nearest-masked-voxel fallback of :func:`sample_linear`."""
+    from scipy.spatial import cKDTree
+
+    lin = torch.nonzero(mflat).squeeze(1).cpu()
+    ijk = np.stack(np.unravel_index(lin.numpy(), shape), 1).astype(np.float64)
+    return (cKDTree(ijk) if len(ijk) else None), lin
+
+
+def _nearest_masked_voxel(tree, points, reach):
+    """Linear index of the nearest masked voxel within ``reach`` voxels of each point,
+    -1 where there is none (ties: the lowest index, as cKDTree is deterministic)."""
+    kd, lin = tree
+    out = torch.full((len(points),), -1, dtype=torch.long)
+    if kd is not None and len(points):
+        dist, idx = kd.query(points.cpu().numpy(), k=1, distance_upper_bound=float(reach))
+        found = np.isfinite(dist)
+        out[torch.as_tensor(found)] = lin[torch.as_tensor(idx[found], dtype=torch.long)]
+    return out.to(points.device)
 
 
 def sample_nearest(volume, points_vox, fill=0):
