@@ -64,6 +64,23 @@ def test_cli_success_progress_and_summary(small_run, capsys):
     assert rc == 2 and "not a torch-flatten result folder" in capsys.readouterr().err
     rc = main(["unflatten", str(out), str(out / "flat_labels.nii.gz"), "--out", str(back)])
     assert rc == 2 and "exists" in capsys.readouterr().err
+    # --swap-sides on the same mesh: the same labelling with fetal and maternal exchanged.
+    out2 = small_run["tmp"] / "out_swapped"
+    rc = main([small_run["seg"], "--out", str(out2), "--mesh", str(out / "mesh.npz"),
+               "--max-iter", "5", "--swap-sides", "--quiet", "--no-preview"])
+    cap = capsys.readouterr()
+    assert rc == 0, cap.err
+    assert "sides" in cap.out and "swapped by --swap-sides" in cap.out
+    import json
+    import pyvista as pv
+    from torch_flatten.sides import swap_sides
+    m1 = json.load(open(out / "metrics.json"))
+    m2 = json.load(open(out2 / "metrics.json"))
+    assert m1["sides"]["swapped"] is False and m2["sides"]["swapped"] is True
+    assert m2["sides"]["maternal_hull_share"] == m1["sides"]["maternal_hull_share"]
+    l1 = np.asarray(pv.read(out / "mesh_original.vtu").point_data["labels"])
+    l2 = np.asarray(pv.read(out2 / "mesh_original.vtu").point_data["labels"])
+    np.testing.assert_array_equal(l2, swap_sides(l1))
 
 
 def _bad_cases(tmp):

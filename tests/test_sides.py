@@ -42,3 +42,28 @@ def test_constant_thickness_sides_not_swapped(shape):
     side = (labels == FETAL) | (labels == MATERNAL)
     assert (labels[side] == tl[side]).mean() >= 0.95
     assert info["hull_area_share"][0] > 0.8          # maternal holds most hull area
+
+
+def test_side_vote_margin_flags_flat_disc_as_ambiguous():
+    # A flat disc lies wholly on its hull on both sides: the vote is a tie and says so;
+    # a bowl's vote is decisive.
+    from torch_flatten.sides import SIDE_MARGIN
+    flat = TetMesh(*curved_slab_mesh(shape="flat")[:2])
+    _, info = label_sides(flat, rim_width=9.0)
+    assert info["ambiguous"] and abs(info["side_margin"]) < SIDE_MARGIN
+    np.testing.assert_allclose(sum(info["hull_area_share"]), 1.0)
+    bowl = TetMesh(*curved_slab_mesh(shape="bowl", radius=60.0)[:2])
+    _, info = label_sides(bowl, rim_width=9.0)
+    assert not info["ambiguous"] and info["side_margin"] > 0.5
+    np.testing.assert_allclose(info["side_margin"],
+                               info["hull_area_share"][0] - info["hull_area_share"][1])
+
+
+def test_swap_sides_exchanges_fetal_and_maternal_only():
+    from torch_flatten.sides import swap_sides
+    from torch_flatten.template import INTERIOR
+    lab = np.array([INTERIOR, FETAL, MATERNAL, RIM, FETAL, MATERNAL])
+    out = swap_sides(lab)
+    np.testing.assert_array_equal(out, [INTERIOR, MATERNAL, FETAL, RIM, MATERNAL, FETAL])
+    np.testing.assert_array_equal(swap_sides(out), lab)
+    np.testing.assert_array_equal(lab, [INTERIOR, FETAL, MATERNAL, RIM, FETAL, MATERNAL])

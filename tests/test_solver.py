@@ -121,6 +121,24 @@ def test_given_labels_and_h_used_as_is(bowl):
     assert 5.0 < np.median(r5.verts[lab == FETAL, 2]) < np.median(r6.verts[lab == FETAL, 2])
 
 
+def test_swap_sides_turns_the_placenta_over(bowl):
+    v, t, truth = bowl
+    a = tf.flatten_mesh(v, t, voxel_size=2.0)
+    b = tf.flatten_mesh(v, t, voxel_size=2.0, swap_sides=True)
+    assert a.metrics["sides"]["swapped"] is False and b.metrics["sides"]["swapped"] is True
+    assert a.metrics["sides"]["ambiguous"] is False      # a bowl's vote is decisive
+    np.testing.assert_array_equal(b.labels, tf.sides.swap_sides(a.labels))
+    # The true maternal side is now the one on the fetal plane (+h), and vice versa.
+    tl = truth["labels"]
+    assert np.median(a.verts[tl == MATERNAL, 2]) < 0 < np.median(b.verts[tl == MATERNAL, 2])
+    assert np.median(b.verts[tl == FETAL, 2]) < 0
+    assert b.metrics["flipped_tets"] == 0 and b.converged
+    # Given labels can be swapped too.
+    c = tf.flatten_mesh(v, t, labels=tl, voxel_size=2.0, swap_sides=True)
+    np.testing.assert_array_equal(c.labels, tf.sides.swap_sides(tl))
+    assert c.metrics["sides"] == {"source": "given", "swapped": True}
+
+
 def test_deterministic(bowl):
     v, t, _ = bowl
     a = tf.flatten_mesh(v, t, voxel_size=2.0, max_iter=30)

@@ -58,6 +58,10 @@ def build_parser():
                         "distance transform)")
     p.add_argument("--max-iter", type=int, default=None, metavar="N",
                    help="solver iteration cap (default: the solver's)")
+    p.add_argument("--swap-sides", action="store_true",
+                   help="exchange the fetal and maternal sides of the automatic labelling "
+                        "(for a placenta that came out upside down; pair it with --mesh "
+                        "OUT/mesh.npz to keep the same mesh)")
     p.add_argument("--force", action="store_true", help="replace a non-empty output folder")
     p.add_argument("--no-preview", action="store_true", help="do not write preview.png")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
@@ -109,6 +113,16 @@ def _unflatten(argv):
     return 0
 
 
+def _sides_line(sides):
+    if sides.get("source") == "given":
+        return "given" + (", swapped" if sides.get("swapped") else "")
+    if "margin" not in sides:
+        return "n/a"
+    return (f"maternal/fetal hull-area share {sides['maternal_hull_share']:.2f}/"
+            f"{sides['fetal_hull_share']:.2f}" + (" (AMBIGUOUS)" if sides["ambiguous"] else "")
+            + (", swapped by --swap-sides" if sides.get("swapped") else ""))
+
+
 def _summary(out):
     m = out["metrics"]
     s = m["seconds"]
@@ -125,6 +139,7 @@ def _summary(out):
         f"max {td['max']:.2f}",
         f"  distortion  above min {m['distortion_above_min']:.4f}, log2 detJ mean "
         f"{m['log2_detJ']['mean']:+.3f} std {m['log2_detJ']['std']:.3f}, flipped {m['flipped_tets']}",
+        f"  sides       {_sides_line(m.get('sides', {}))}",
         f"  coords      {m['coords']['voxels']} voxels, {m['coords']['extrapolated_voxels']} "
         "outside the mesh (extrapolated)",
         "  seconds     " + ", ".join(f"{k} {s[k]:.1f}" for k in
@@ -157,6 +172,8 @@ def main(argv=None) -> int:
     opts = {}
     if args.max_iter is not None:
         opts["max_iter"] = args.max_iter
+    if args.swap_sides:
+        opts["swap_sides"] = True
     with warnings.catch_warnings():
         warnings.simplefilter("always")
         warnings.showwarning = show

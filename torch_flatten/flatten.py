@@ -14,7 +14,7 @@ from .energy import FlattenEnergy, per_mesh_sum
 from .mesh import MeshError, TetMesh
 from .metrics import count_flipped, map_metrics
 from .optim import FlipFreeGD, make_direction
-from .sides import label_sides
+from .sides import label_sides, swap_sides as _swap_sides
 from .template import FETAL, MATERNAL, half_height_from_mesh, template_targets
 
 __all__ = ["FlattenResult", "flatten_mesh", "flatten_batch", "relax", "RelaxResult"]
@@ -73,7 +73,8 @@ def _unpack(item):
     return {"verts": verts, "tets": tets}
 
 
-def _prepare(item, *, labels, h, lam, voxel_size, dtype, rim_voxels, h_init=None, fit_h=None):
+def _prepare(item, *, labels, h, lam, voxel_size, dtype, rim_voxels, h_init=None, fit_h=None,
+             swap_sides=False):
     t0 = time.perf_counter()
     mesh = TetMesh(item["verts"], item["tets"], dtype=dtype)
     if labels is not None:
@@ -85,6 +86,9 @@ def _prepare(item, *, labels, h, lam, voxel_size, dtype, rim_voxels, h_init=None
         label_info = {"given": True}
     else:
         labels, label_info = label_sides(mesh, rim_width=rim_voxels * voxel_size)
+    label_info["swapped"] = bool(swap_sides)
+    if swap_sides:
+        labels = _swap_sides(labels)
     t_labels = time.perf_counter() - t0
     fit = h is None and (fit_h is None or fit_h)
     if h is None:
@@ -102,6 +106,17 @@ def _prepare(item, *, labels, h, lam, voxel_size, dtype, rim_voxels, h_init=None
             "tet_weight": lam * mesh.normalized_volumes(), "target": target,
             "vert_weight": weight, "fit_h": fit, "h0": h / voxel_size,
             "side_sign": np.where(labels == FETAL, 1.0, np.where(labels == MATERNAL, -1.0, 0.0))}
+
+
+def _side_metrics(info):
+    """The side decision for metrics.json: how it was made and how sure it is."""
+    if info.get("given"):
+        return {"source": "given", "swapped": info["swapped"]}
+    share = info["hull_area_share"]
+    return {"source": "convex-hull area vote", "maternal_hull_share": float(share[0]),
+            "fetal_hull_share": float(share[1]), "margin": float(info["side_margin"]),
+            "ambiguous": bool(info["ambiguous"]), "swapped": info["swapped"],
+            "rim_width_mm": float(info["rim_width"])}
 
 
 def _run(energy, x0, *, method, tol, rtol, max_iter, target_energy=None, fixed=None,
@@ -158,14 +173,14 @@ def _split_history(history, b):
 def flatten_batch(meshes, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
                   method="newton", tol=1e-4, rtol=0.0, max_iter=None, device=None,
                   dtype=torch.float64, rim_voxels=5.0, h_init=None, fit_h=None,
-                  callback=None, progress=False):
+                  swap_sides=False, callback=None, progress=False):
     """Flatten several meshes in one solver run (concatenated, per-mesh convergence).
 
     Parameters
     ----------
     meshes : list of ``(verts, tets)`` pairs, :class:`TetMesh` or dicts with ``verts``,
-        ``tets`` and optionally ``labels``, ``h``, ``h_init``, ``voxel_size``, ``lam``
-        overriding the shared keyword arguments for that mesh.
+        ``tets`` and optionally ``labels``, ``h``, ``h_init``, ``voxel_size``, ``lam``,
+        ``swap_sides`` overriding the shared keyword arguments for that mesh.
     Other parameters : as :func:`flatten_mesh`, shared by all meshes.
 
     Returns
@@ -186,6 +201,7 @@ def flatten_batch(meshes, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
                               lam=item.get("lam", lam), voxel_size=item.get("voxel_size", voxel_size),
                               dtype=dtype, rim_voxels=rim_voxels,
                               h_init=item.get("h_init", h_init),
+                              swap_sides=item.get("swap_sides", swap_sides),
                               # The paper's plain descent keeps h fixed (as the paper
                               # does): its unit-norm steps barely move the h row.
                               fit_h=fit_h if fit_h is not None else method_name != "gd"))
@@ -211,7 +227,7 @@ def flatten_batch(meshes, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
                        stop_reason=opt.stop_reason[b], grad_norm=float(gnorm[b]),
                        energy=float(final[b]), method=method_name, lam=float(lam),
                        h_fitted=bool(part["fit_h"]), h_start_mm=float(part["h0"] * vs),
-                       backend=_ext.backend(device),
+                       backend=_ext.backend(device), sides=_side_metrics(part["label_info"]),
                        seconds={"labels": part["t_labels"], "prepare": t_prep,
                                 "solve": t_solve, "total": time.perf_counter() - t0})
         results.append(FlattenResult(
@@ -229,7 +245,7 @@ def flatten_batch(meshes, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
 def flatten_mesh(verts, tets, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
                  method="newton", tol=1e-4, rtol=0.0, max_iter=None, device=None,
                  dtype=torch.float64, rim_voxels=5.0, h_init=None, fit_h=None,
-                 callback=None, progress=False):
+                 swap_sides=False, callback=None, progress=False):
     """Flatten one placenta tet mesh onto the two-plane template.
 
     Parameters
@@ -256,6 +272,9 @@ def flatten_mesh(verts, tets, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
     max_iter : iteration cap (default 500, 10000 for ``"gd"``).
     device, dtype : where and in which precision to solve (float64 default).
     rim_voxels : rim half width in voxels for the labelling.
+    swap_sides : exchange fetal and maternal after labelling (given or computed): for a
+        placenta that came out upside down (``metrics["sides"]`` says how sure the
+        automatic choice was).
     callback : ``callback(iteration, x, optimizer)`` after every iteration.
 
     Returns
@@ -265,7 +284,8 @@ def flatten_mesh(verts, tets, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
     return flatten_batch([{"verts": verts, "tets": tets}], labels=labels, h=h, lam=lam,
                          voxel_size=voxel_size, method=method, tol=tol, rtol=rtol,
                          max_iter=max_iter, device=device, dtype=dtype, rim_voxels=rim_voxels,
-                         h_init=h_init, fit_h=fit_h, callback=callback, progress=progress)[0]
+                         h_init=h_init, fit_h=fit_h, swap_sides=swap_sides,
+                         callback=callback, progress=progress)[0]
 
 
 @dataclass

@@ -249,6 +249,14 @@ def finish_subject(prepared, result, out_dir, *, device="cpu", voxel_size=None, 
     res = result
     seconds = dict(prepared.seconds)
     notes = list(prepared.notes)
+    sides = res.metrics.get("sides", {})
+    if sides.get("ambiguous") and not sides.get("swapped"):
+        msg = (f"the fetal/maternal choice is ambiguous (convex-hull area share "
+               f"{sides['maternal_hull_share']:.2f} maternal vs {sides['fetal_hull_share']:.2f} "
+               "fetal): check preview.png; if the placenta is upside down, rerun with "
+               f"--swap-sides --mesh {os.path.join(os.path.abspath(out_dir), 'mesh.npz')}")
+        notes.append(msg)
+        warnings.warn(f"{prepared.seg_path}: {msg}", stacklevel=2)
     vox_min = prepared.voxel_min
     s_solver = dict(res.metrics.get("seconds", {}))
     t_flat = float(solve_seconds) if solve_seconds is not None else float(s_solver.get("total", 0.0))

@@ -3,9 +3,14 @@
 Affinity ``w_ij = exp(gamma * n_i . n_j)`` between boundary vertices at most ``ring``
 edges apart, the normalised Laplacian ``L = I - D^-1/2 W D^-1/2``, and the sign of its
 second eigenvector.  The cluster with more boundary area on its convex hull is maternal
-(the uterine side is the convex one; the paper counts hull vertices).  The rim starts as the vertices with a neighbour in the other
-cluster and is dilated to a geodesic width along the boundary; it is widened until
-neither side falls apart into pieces.
+(the uterine side is the convex one; the paper counts hull vertices).  The rim starts
+as the vertices with a neighbour in the other cluster and is dilated to a geodesic width
+along the boundary; it is widened until neither side falls apart into pieces.
+
+Which cluster is maternal is a vote, and on a nearly flat or saddle-shaped placenta both
+sides reach the hull about equally: the vote's margin is reported (``side_margin``), a
+margin under :data:`SIDE_MARGIN` is flagged ``ambiguous``, and :func:`swap_sides` lets a
+user who has looked at the result turn it over.
 """
 from __future__ import annotations
 
@@ -18,7 +23,13 @@ from scipy.spatial import ConvexHull
 from .mesh import TetMesh
 from .template import FETAL, INTERIOR, MATERNAL, RIM
 
-__all__ = ["boundary_adjacency", "spectral_bipartition", "label_sides"]
+__all__ = ["boundary_adjacency", "spectral_bipartition", "label_sides", "swap_sides",
+           "SIDE_MARGIN"]
+
+# Below this difference of hull-area shares (maternal minus fetal, out of 1) the choice of
+# the maternal side is flagged as ambiguous.  Curved caps, wraps and folds score 0.9-1.0,
+# a flat disc 0.0.
+SIDE_MARGIN = 0.2
 
 
 def boundary_adjacency(faces: np.ndarray, n: int, weighted_verts=None) -> sp.csr_matrix:
@@ -104,7 +115,9 @@ def label_sides(mesh: TetMesh, rim_width: float, gamma: float = 20.0, ring: int 
     Returns
     -------
     labels : (N,) int64.
-    info : dict with ``rim_width`` used and cluster sizes.
+    info : dict with ``rim_width`` used, cluster sizes, ``hull_area_share`` (maternal,
+        fetal), ``side_margin`` (their difference) and ``ambiguous`` (margin below
+        :data:`SIDE_MARGIN`).
     """
     faces = mesh.boundary_faces
     bv = np.unique(faces)
@@ -139,14 +152,26 @@ def label_sides(mesh: TetMesh, rim_width: float, gamma: float = 20.0, ring: int 
     maternal = cluster if score[0] >= score[1] else ~cluster
     labels = np.full(mesh.n_verts, INTERIOR, np.int64)
     labels[bv] = np.where(rim, RIM, np.where(maternal, MATERNAL, FETAL))
-    info = {"rim_width": float(width), "hull_area_share": [x / max(sum(score), 1e-300) for x in
-                                                           (score if maternal is cluster else score[::-1])],
+    share = [x / max(sum(score), 1e-300) for x in (score if maternal is cluster else score[::-1])]
+    margin = float(share[0] - share[1])
+    info = {"rim_width": float(width), "hull_area_share": share, "side_margin": margin,
+            "ambiguous": bool(margin < SIDE_MARGIN),
             "n_fetal": int((labels == FETAL).sum()),
             "n_maternal": int((labels == MATERNAL).sum()), "n_rim": int((labels == RIM).sum())}
     if info["n_fetal"] == 0 or info["n_maternal"] == 0:
         raise ValueError("side labelling found no fetal or no maternal vertices outside "
                          f"the rim (rim width {width:.3g} mm is too wide for this mesh)")
     return labels, info
+
+
+def swap_sides(labels):
+    """Labels with fetal and maternal exchanged (rim and interior kept): the placenta
+    turned over, for a side choice the user has found wrong."""
+    labels = np.asarray(labels)
+    out = labels.copy()
+    out[labels == FETAL] = MATERNAL
+    out[labels == MATERNAL] = FETAL
+    return out
 
 
 def _sides_connected(adj, rim, maternal) -> bool:
