@@ -67,3 +67,30 @@ def test_swap_sides_exchanges_fetal_and_maternal_only():
     np.testing.assert_array_equal(out, [INTERIOR, MATERNAL, FETAL, RIM, MATERNAL, FETAL])
     np.testing.assert_array_equal(swap_sides(out), lab)
     np.testing.assert_array_equal(lab, [INTERIOR, FETAL, MATERNAL, RIM, FETAL, MATERNAL])
+
+
+def test_absorb_small_islands_moves_only_stray_pieces_into_the_rim():
+    import scipy.sparse as sp
+    from torch_flatten.sides import absorb_small_islands
+    # A chain of 12 boundary vertices: side A = 0-4 and 10, side B = 5-9 and 11; no rim.
+    n = 12
+    i = np.arange(n - 1)
+    adj = sp.coo_matrix((np.ones(n - 1), (i, i + 1)), shape=(n, n)).tocsr()
+    adj = adj + adj.T
+    side = np.zeros(n, bool)
+    side[[0, 1, 2, 3, 4, 10]] = True
+    areas = np.ones(n)
+    rim, moved = absorb_small_islands(adj, np.zeros(n, bool), side, areas, share=0.5)
+    # A's piece {10} and B's piece {11} are 1/5 of their sides' main pieces: moved.
+    np.testing.assert_array_equal(np.flatnonzero(rim), [10, 11])
+    assert moved == 2
+    # A large second piece is a real second lobe: kept (the caller widens the rim).
+    areas[10] = 4.0
+    rim, moved = absorb_small_islands(adj, np.zeros(n, bool), side, areas, share=0.5)
+    np.testing.assert_array_equal(np.flatnonzero(rim), [11])
+    # Vertices already in the rim stay there; a connected side moves nothing.
+    rim0 = np.zeros(n, bool)
+    rim0[[9, 10, 11]] = True
+    rim, moved = absorb_small_islands(adj, rim0, side, areas, share=0.5)
+    np.testing.assert_array_equal(rim, rim0)
+    assert moved == 0

@@ -5,7 +5,8 @@ edges apart, the normalised Laplacian ``L = I - D^-1/2 W D^-1/2``, and the sign 
 second eigenvector.  The cluster with more boundary area on its convex hull is maternal
 (the uterine side is the convex one; the paper counts hull vertices).  The rim starts
 as the vertices with a neighbour in the other cluster and is dilated to a geodesic width
-along the boundary; it is widened until neither side falls apart into pieces.
+along the boundary; stray pieces of a side beyond it join it, and it is widened until
+neither side falls apart into larger pieces.
 
 Which cluster is maternal is a vote, and on a nearly flat or saddle-shaped placenta both
 sides reach the hull about equally: the vote's margin is reported (``side_margin``), a
@@ -24,12 +25,16 @@ from .mesh import TetMesh
 from .template import FETAL, INTERIOR, MATERNAL, RIM
 
 __all__ = ["boundary_adjacency", "spectral_bipartition", "label_sides", "swap_sides",
-           "SIDE_MARGIN"]
+           "absorb_small_islands", "SIDE_MARGIN", "ISLAND_SHARE"]
 
 # Below this difference of hull-area shares (maternal minus fetal, out of 1) the choice of
 # the maternal side is flagged as ambiguous.  Curved caps, wraps and folds score 0.9-1.0,
 # a flat disc 0.0.
 SIDE_MARGIN = 0.2
+
+# Pieces of a side (rim removed) with less than this share of the side's largest piece's
+# area are stray vertices, not a second lobe: they join the rim.
+ISLAND_SHARE = 0.05
 
 
 def boundary_adjacency(faces: np.ndarray, n: int, weighted_verts=None) -> sp.csr_matrix:
@@ -135,9 +140,13 @@ def label_sides(mesh: TetMesh, rim_width: float, gamma: float = 20.0, ring: int 
     lengths = boundary_adjacency(lf, len(bv), mesh.verts[bv])
     dist = (csgraph.dijkstra(lengths, directed=False, indices=seeds, min_only=True)
             if len(seeds) else np.full(len(bv), np.inf))
+    areas = mesh.boundary_vertex_areas()[bv]
     width = rim_width
     for _ in range(max_widen + 1):
         rim = dist <= width
+        # A stray vertex or two of one cluster beyond the rim (common on fTetWild meshes)
+        # joins the rim, rather than widening the whole rim to swallow it.
+        rim, absorbed = absorb_small_islands(adj, rim, maternal, areas, ISLAND_SHARE)
         if _sides_connected(adj, rim, maternal) or rim.all():
             break
         width += 0.5 * rim_width
@@ -145,7 +154,6 @@ def label_sides(mesh: TetMesh, rim_width: float, gamma: float = 20.0, ring: int 
     # boundary area on the convex hull, rim excluded.  Area within a tolerance of the hull
     # surface rather than a count of hull vertices: on a cylinder-like side qhull keeps
     # only the ends of the rulings, next to the rim, and the count becomes a coin toss.
-    areas = mesh.boundary_vertex_areas()[bv]
     tol = hull_tol if hull_tol is not None else rim_width / 5.0
     near = hull_distance(mesh.verts[bv], merge=0.2 * tol) <= tol
     score = [float((areas * (near & ~rim & side)).sum()) for side in (cluster, ~cluster)]
@@ -154,7 +162,8 @@ def label_sides(mesh: TetMesh, rim_width: float, gamma: float = 20.0, ring: int 
     labels[bv] = np.where(rim, RIM, np.where(maternal, MATERNAL, FETAL))
     share = [x / max(sum(score), 1e-300) for x in (score if maternal is cluster else score[::-1])]
     margin = float(share[0] - share[1])
-    info = {"rim_width": float(width), "hull_area_share": share, "side_margin": margin,
+    info = {"rim_width": float(width), "islands_to_rim": int(absorbed),
+            "hull_area_share": share, "side_margin": margin,
             "ambiguous": bool(margin < SIDE_MARGIN),
             "n_fetal": int((labels == FETAL).sum()),
             "n_maternal": int((labels == MATERNAL).sum()), "n_rim": int((labels == RIM).sum())}
@@ -172,6 +181,38 @@ def swap_sides(labels):
     out[labels == FETAL] = MATERNAL
     out[labels == MATERNAL] = FETAL
     return out
+
+
+def absorb_small_islands(adj, rim, side, areas, share):
+    """Move small disconnected pieces of either side into the rim.
+
+    Parameters
+    ----------
+    adj : (B, B) sparse boundary adjacency.
+    rim : (B,) bool, the current rim.
+    side : (B,) bool, one cluster (its complement is the other).
+    areas : (B,) boundary vertex areas.
+    share : a piece whose area is below ``share`` times its side's largest piece is moved.
+
+    Returns
+    -------
+    rim : (B,) bool, the rim with the small pieces added; n_moved : vertices moved.
+    """
+    rim = rim.copy()
+    moved = 0
+    for s in (side, ~side):
+        keep = np.flatnonzero(s & ~rim)
+        if len(keep) == 0:
+            continue
+        n, comp = csgraph.connected_components(adj[keep][:, keep], directed=False)
+        if n < 2:
+            continue
+        piece_area = np.bincount(comp, weights=areas[keep], minlength=n)
+        small = piece_area < share * piece_area.max()
+        lost = keep[small[comp]]
+        rim[lost] = True
+        moved += len(lost)
+    return rim, moved
 
 
 def _sides_connected(adj, rim, maternal) -> bool:
