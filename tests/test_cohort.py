@@ -283,3 +283,23 @@ def test_sigint_stops_cleanly(ref, tmp_path):
         if r["status"] == "ok":
             assert set(OUTPUT_FILES) <= set(os.listdir(os.path.join(out, sid)))
     assert not [n for n in os.listdir(out) if ".partial-" in n]
+
+
+def test_code_fingerprint_tracks_output_code_only(tmp_path, monkeypatch):
+    pkg = tmp_path / "pkg"
+    pkg.mkdir()
+    for name in ("optim.py", "cli.py"):
+        (pkg / name).write_text("x = 1\n")
+    (pkg / "notes.txt").write_text("a")
+    fp = lambda: cohort.code_fingerprint.__wrapped__(str(pkg))  # noqa: E731 (uncached)
+    a = fp()
+    (pkg / "cli.py").write_text("x = 2\n")          # the CLI does not shape outputs
+    (pkg / "notes.txt").write_text("b")
+    assert fp() == a
+    (pkg / "optim.py").write_text("x = 2\n")        # the solver does
+    assert fp() != a
+    # A different fingerprint is a different options hash: resume redoes the subject.
+    opts = cohort.CohortOptions()
+    h0 = opts.result_hash()
+    monkeypatch.setattr(cohort, "code_fingerprint", lambda: "another build")
+    assert opts.result_hash() != h0

@@ -37,6 +37,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import csv
+import functools
 import gzip
 import hashlib
 import io
@@ -288,6 +289,24 @@ def subject_hashes(subject) -> dict:
     return {"seg": seg, "image": img, "input": key}
 
 
+# Modules that do not change a subject's outputs: editing them keeps finished subjects.
+_NOT_OUTPUT_CODE = frozenset({"cli.py", "cohort.py", "data.py", "__main__.py"})
+
+
+@functools.lru_cache(maxsize=None)
+def code_fingerprint(package_dir=None) -> str:
+    """sha256 of the package's Python sources that shape a subject's outputs (everything
+    but the CLI, cohort and Dataset modules), so that resume redoes subjects after a
+    change of the solver, the labelling or the resampling even without a version bump."""
+    root = package_dir or os.path.dirname(os.path.abspath(__file__))
+    h = hashlib.sha256()
+    for name in sorted(os.listdir(root)):
+        if name.endswith(".py") and name not in _NOT_OUTPUT_CODE:
+            with open(os.path.join(root, name), "rb") as fh:
+                h.update(name.encode() + b"\0" + hashlib.sha256(fh.read()).digest())
+    return h.hexdigest()
+
+
 @dataclass
 class CohortOptions:
     """Per-subject flattening options shared by a cohort (as :func:`flatten_subject`)."""
@@ -308,7 +327,8 @@ class CohortOptions:
                 "label": self.label, "voxel_size": self.voxel_size, "h": self.h,
                 "solver_options": {k: self.solver_options[k]
                                    for k in sorted(self.solver_options)},
-                "preview": bool(self.preview), "torch_flatten": __version__}
+                "preview": bool(self.preview), "torch_flatten": __version__,
+                "code": code_fingerprint()}
 
     def result_hash(self) -> str:
         return hashlib.sha256(json.dumps(self.result_key(), sort_keys=True,
