@@ -28,7 +28,7 @@ __all__ = ["boundary_adjacency", "spectral_bipartition", "label_sides", "swap_si
            "absorb_small_islands", "SIDE_MARGIN", "ISLAND_SHARE"]
 
 # Below this difference of hull-area shares (maternal minus fetal, out of 1) the choice of
-# the maternal side is flagged as ambiguous.  Curved caps, wraps and folds score 0.9-1.0,
+# the maternal side is flagged as ambiguous.  Phantom caps, wraps and folds scored 0.76-1.0,
 # a flat disc 0.0.
 SIDE_MARGIN = 0.2
 
