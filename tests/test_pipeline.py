@@ -224,6 +224,23 @@ def test_rerun_on_saved_mesh_is_deterministic(run_a, tmp_path):
     np.testing.assert_array_equal(ta, z["tets"])
 
 
+def test_flat_image_has_no_background_at_the_surface(run_a, tmp_path):
+    """An image constant over the placenta and far off outside it: every flat voxel,
+    the surface ones included, gets the placenta value (the interpolation stays inside
+    the segmentation)."""
+    seg = run_a["ph"]["seg"] > 0
+    img = save_nifti(tmp_path / "const.nii.gz", np.where(seg, 1.0, -3.0).astype(np.float32),
+                     run_a["ph"]["affine"])
+    out = tmp_path / "o"
+    flatten_subject(run_a["seg"], img, out, mesh=os.path.join(run_a["dir"], "mesh.npz"),
+                    solver_options={"max_iter": 5}, preview=False)
+    fi, _ = _load(out, "flat_image.nii.gz")
+    fm, _ = _load(out, "flat_mask.nii.gz")
+    inside = fm > 0
+    assert inside.sum() > 100
+    np.testing.assert_allclose(fi[inside], 1.0, rtol=0, atol=1e-5)
+
+
 def test_output_folder_rules_and_nothing_half_written(run_a, tmp_path, monkeypatch):
     mesh = os.path.join(run_a["dir"], "mesh.npz")
     out = tmp_path / "o"

@@ -128,6 +128,31 @@ def test_known_affine_map_resamples_linear_image_exactly():
     np.testing.assert_allclose(flat4[..., 1][mask], 2 * flat_img[mask] - 7.0, atol=5e-3)
 
 
+def test_masked_forward_resampling_keeps_background_out():
+    """An image constant over the placenta and 0 outside: plain trilinear blends the
+    zeros into the flat surface voxels; with the segmentation as mask every flat voxel
+    gets exactly the placenta value, and voxels away from the edge are unchanged."""
+    res, A, t, c, image, in_aff, shape = _affine_case()
+    fm = rs.FlatMap.from_result(res, shape, in_aff, spacing=1.0)
+    src = rs.world_to_voxel(res.rest_verts, in_aff)
+    tet, _ = rs.locate_grid(src, res.tets, shape)
+    seg = (tet.numpy() >= 0).reshape(shape)          # voxel centres inside the rest mesh
+    vol = np.where(seg, 100.0, 0.0)
+    inside = fm.flat_mask().astype(bool)
+    plain = fm.to_template(vol)
+    masked = fm.to_template(vol, mask=seg)
+    assert plain[inside].min() < 90.0                # background leaked in at the surface
+    np.testing.assert_allclose(masked[inside], 100.0, rtol=0, atol=1e-4)
+    assert np.all(masked[~inside] == 0)
+    # Linear image: where all 8 neighbours are in the mask the two agree.
+    lin_plain, lin_masked = fm.to_template(image), fm.to_template(image, mask=seg)
+    deep = inside & (np.abs(plain - 100.0) < 1e-4)
+    assert deep.sum() > 0.3 * inside.sum()
+    np.testing.assert_allclose(lin_masked[deep], lin_plain[deep], atol=1e-4)
+    with pytest.raises(ValueError, match="mask grid"):
+        fm.to_template(vol, mask=seg[:-1])
+
+
 def test_coords_and_inverse_map_of_known_affine():
     res, A, t, c, image, in_aff, shape = _affine_case()
     fm = rs.FlatMap.from_result(res, shape, in_aff, spacing=1.0)

@@ -281,7 +281,10 @@ def finish_subject(prepared, result, out_dir, *, device="cpu", voxel_size=None, 
                                device=device)
     flat_mask = fmap.flat_mask()
     source = imgv.data if imgv is not None else prepared.mask.astype(np.float32)
-    flat_image = fmap.to_template(source, order=1)
+    # Interpolate the image only over the placenta (not for the mask itself: its
+    # resampled edge is the partial-volume picture of the surface).
+    flat_image = fmap.to_template(source, order=1,
+                                  mask=prepared.mask if imgv is not None else None)
     flat_labels = fmap.flat_labels()
     coords, cinfo = fmap.coords(prepared.mask)
     report_t = time.perf_counter() - t0

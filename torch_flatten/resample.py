@@ -424,22 +424,30 @@ class FlatMap:
         pts = (bary[inside][:, :, None] * src[tt]).sum(1)
         return pts, inside
 
-    def to_template(self, volume, order=1):
+    def to_template(self, volume, order=1, mask=None):
         """Resample an input-grid volume (X, Y, Z[, T]) into the template grid.
 
         ``order=1`` trilinear (intensities, all frames at once), ``0`` nearest (labels).
+        With ``mask`` (X, Y, Z bool, e.g. the segmentation) and ``order=1``, only voxels
+        inside it are interpolated (see :func:`sample_linear`): the meshed surface lies
+        up to half a voxel outside the segmentation, and plain trilinear weights there
+        blend in the background (the uterine wall, amniotic fluid).
         Voxels outside the flattened mesh are 0.  Returns a numpy array (float32 for
         ``order=1``, the input dtype for ``order=0``).
         """
         vol = np.asarray(volume)
         if vol.shape[:3] != tuple(self.input_shape):
             raise ValueError(f"volume grid {vol.shape[:3]} is not the input grid {self.input_shape}")
+        if mask is not None:
+            mask = np.asarray(mask, bool)
+            if mask.shape != tuple(self.input_shape):
+                raise ValueError(f"mask grid {mask.shape} is not the input grid {self.input_shape}")
         pts, inside = self.template_source_points()
         P = int(np.prod(self.template_shape))
         frames = vol.shape[3:]
         if order == 1:
             vt = torch.as_tensor(np.ascontiguousarray(vol, dtype=np.float32), device=self.device)
-            vals = sample_linear(vt, pts)
+            vals = sample_linear(vt, pts, mask=mask)
             out = torch.zeros((P,) + tuple(frames), dtype=torch.float32, device=self.device)
         else:
             vt = torch.as_tensor(np.ascontiguousarray(vol), device=self.device)
