@@ -170,7 +170,8 @@ def test_bound_matches_brute_force_with_degenerate_cubics():
     ref = np.array([_brute_force_root(ci) for ci in c])
     # Roots beyond 1e7 natural scales count as none (step_bound.ROOT_EPS).
     both_inf = (np.isinf(ref) | (ref > 1e6)) & np.isinf(t)
-    rel = np.abs(t - ref) / np.maximum(1.0, np.abs(ref))
+    with np.errstate(invalid="ignore"):                       # inf - inf where both have none
+        rel = np.abs(t - ref) / np.maximum(1.0, np.abs(ref))
     ok = both_inf | (rel < 1e-7)
     ok[800:1000] = np.abs(t[800:1000] - ref[800:1000]) < 1e-4   # multiple roots: cond. ~ eps^(1/m)
     assert ok.all(), np.flatnonzero(~ok)[:10]
