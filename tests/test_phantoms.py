@@ -129,6 +129,11 @@ def test_seeded_and_bitwise_reproducible(tmp_path):
     b = P.make_phantom("fold", seed=11, scale=0.5)
     c = P.make_phantom("fold", seed=12, scale=0.5)
     assert a.to_dict() == b.to_dict() != c.to_dict()
+    # One number means isotropic voxels, the same phantom as the (3,) spelling.
+    iso = P.make_phantom("fold", seed=11, scale=0.5, voxel_size=2.5)
+    assert iso.to_dict() == P.make_phantom("fold", seed=11, scale=0.5,
+                                           voxel_size=(2.5, 2.5, 2.5)).to_dict()
+    assert tuple(iso.voxel_size) == (2.5, 2.5, 2.5)
     assert P.Phantom.from_dict(a.to_dict()).to_dict() == a.to_dict()
     p1 = P.write_phantom(a, tmp_path / "one", "s", frames=3)
     p2 = P.write_phantom(b, tmp_path / "two", "s", frames=3)

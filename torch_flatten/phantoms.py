@@ -579,7 +579,7 @@ def make_phantom(shape="bowl", seed=0, *, scale=1.0, voxel_size=None, offcentre=
     seed : int; draws size (~20 x 15 cm at ``scale=1``), thickness (2-2.8 cm centre,
         0.8-1.2 cm rim), curvature, pose and texture.
     scale : lengths are scaled (``scale < 1`` gives small, fast phantoms).
-    voxel_size : (3,) mm; default 3 mm isotropic.
+    voxel_size : (3,) mm, or one number for isotropic voxels; default 3 mm isotropic.
     offcentre : True / False to force an off-centre thickness maximum; default random.
     rotate : random rotation and translation (else identity pose).
     overrides : any :class:`Phantom` field, applied last.
@@ -613,7 +613,8 @@ def make_phantom(shape="bowl", seed=0, *, scale=1.0, voxel_size=None, offcentre=
     rot = _random_rotation(rng) if rotate else np.eye(3)
     trans = rng.uniform(-25.0, 25.0, 3) if rotate else np.zeros(3)
     jitter = rng.uniform(0, 1, 3)
-    vox = np.asarray(voxel_size if voxel_size is not None else (3.0, 3.0, 3.0), float)
+    vox = np.broadcast_to(np.asarray(voxel_size if voxel_size is not None else 3.0, float),
+                          (3,)).copy()
     cot = _honeycomb(a, b, rng.uniform(28.0, 36.0) * scale, rng)
     params = dict(shape=shape, semi_axes=(float(a), float(b)), t_center=float(tc),
                   t_rim=float(tr), thick_offset=off, rotation=tuple(rot.ravel().tolist()),
