@@ -1149,6 +1149,8 @@ def _default_workers(local_world=1, device="cpu"):
 
 
 def build_parser():
+    from .optim import DIRECTIONS
+
     p = argparse.ArgumentParser(
         prog="flatten_cohort.py",
         description="Flatten a cohort of placenta segmentations (folder or CSV manifest); "
@@ -1191,7 +1193,8 @@ def build_parser():
     p.add_argument("--max-iter", type=int, default=None, metavar="N",
                    help="solver iteration cap (default: the solver's)")
     p.add_argument("--tol", type=float, default=None, help="solver gradient tolerance")
-    p.add_argument("--method", default=None, help="solver direction (preconditioned, lbfgs, gd)")
+    p.add_argument("--method", default=None, choices=sorted(DIRECTIONS),
+                   help="solver direction (default newton; gd is the paper's plain descent)")
     p.add_argument("--no-preview", action="store_true", help="no preview.png per subject")
     p.add_argument("--demo-dir", metavar="DIR", default=None,
                    help="where the demo cohort is generated (default: a temporary folder)")
