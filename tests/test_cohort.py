@@ -154,6 +154,8 @@ def test_clean_run_outputs(ref):
     assert js["cohort"]["subjects_per_minute"] > 0 and js["cohort"]["processed"] == N
     for sid, s in js["subjects"].items():
         assert s["status"] == "ok" and "solve" in s["seconds"]
+        m = json.load(open(os.path.join(out, sid, "metrics.json")))
+        assert s["warnings"] == m["warnings"]
         assert s["metrics"]["template_distance_median_vox"] is not None
     for f in ("report.png", "report.md"):
         assert os.path.getsize(os.path.join(out, f)) > 0
@@ -161,6 +163,29 @@ def test_clean_run_outputs(ref):
     # No staged leftovers, nothing from fTetWild in the cwd.
     assert not [n for n in os.listdir(out) if ".partial-" in n]
     assert not os.path.exists("__tracked_surface.stl")
+
+
+def test_subject_warnings_reach_summary_and_table(tmp_path):
+    """A subject's metrics.json warnings (e.g. ambiguous sides) appear in summary.csv,
+    summary.json, the final table and the progress line; failed subjects show errors."""
+    import io
+    ok = cohort._record(Subject("a", "a_seg.nii.gz", None), "ok",
+                        metrics={"warnings": ["sides ambiguous", "two pieces"],
+                                 "iterations": 4}, seconds={"total": 1.0}, out=str(tmp_path))
+    bad = cohort._record(Subject("b", "b_seg.nii.gz", None), "failed", error="empty mask")
+    meta = cohort.cohort_stats([ok, bad], 10.0, 2)
+    cohort.write_summary(str(tmp_path), [ok, bad], meta)
+    rows = _summary(str(tmp_path))
+    assert [r["warnings"] for r in rows] == ["sides ambiguous; two pieces", ""]
+    js = json.load(open(tmp_path / "summary.json"))
+    assert js["subjects"]["a"]["warnings"] == ["sides ambiguous", "two pieces"]
+    assert js["subjects"]["b"]["warnings"] == []
+    table = cohort.format_table([ok, bad], meta).splitlines()
+    assert "warning: sides ambiguous (+1 more)" in table[2] and "empty mask" in table[3]
+    buf = io.StringIO()
+    prog = cohort.Progress(2, stream=buf)
+    prog.update(ok)
+    assert "warning: sides ambiguous" in buf.getvalue() and "warning: two pieces" in buf.getvalue()
 
 
 def test_resume_skips_complete_subjects(ref, capsys):

@@ -283,4 +283,7 @@ def test_flat_placenta_side_choice_is_flagged_ambiguous(tmp_path):
     m = out["metrics"]
     assert m["sides"]["ambiguous"] and not m["sides"]["swapped"]
     assert abs(m["sides"]["margin"]) < 0.2
-    assert any("--swap-sides" in w and "mesh.npz" in w for w in m["warnings"])
+    hint = [w for w in m["warnings"] if "ambiguous" in w]
+    assert len(hint) == 1
+    assert f"torch-flatten {seg} --out {tmp_path / 'out'} --force --swap-sides --mesh " \
+        f"{tmp_path / 'out' / 'mesh.npz'}" in hint[0]

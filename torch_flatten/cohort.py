@@ -72,7 +72,7 @@ SUMMARY_COLUMNS = ("id", "status", "error", "template_distance_median_vox",
                    "iterations", "converged", "n_tets", "h_mm", "reused", "rank", "batch",
                    "seconds_load", "seconds_mask", "seconds_surface", "seconds_tets",
                    "seconds_labels", "seconds_solve", "seconds_resample", "seconds_write",
-                   "seconds_total", "out_dir")
+                   "seconds_total", "out_dir", "warnings")     # new columns go last
 NOT_RUN = "not run (interrupted)"
 STAGE_COLUMNS = ("load", "mask", "surface", "tets", "labels", "solve", "resample", "write")
 
@@ -517,7 +517,9 @@ class Progress:
         what = ("reused" if rec.get("reused") else
                 f"{rec['status']} {s.get('total', 0.0):.1f}s" if rec["status"] == "ok"
                 else "FAILED")
-        err = f": {rec['error'][:80]}" if rec["status"] != "ok" else ""
+        err = (f": {rec['error'][:80]}" if rec["status"] != "ok" else
+               "".join(f"\n{self.prefix}  warning: {w}" for w in rec.get("warnings") or []
+                       if not rec.get("reused")))
         print(f"{self.prefix}[{bar}] {self.done:>{len(str(self.total))}}/{self.total} "
               f"{rec['id']} {what}{err} | {self.ok} ok, {self.failed} failed | elapsed "
               f"{_fmt_s(el)}, ETA {_fmt_s(eta)}", file=self.stream, flush=True)
@@ -543,6 +545,7 @@ def _record(subject, status, *, error=None, metrics=None, seconds=None, reused=F
            "rank": rank, "batch": batch,
            "out_dir": os.path.join(out, subject.id) if (out and status == "ok") else ""}
     rec.update(_headline(metrics or {}))
+    rec["warnings"] = [str(w) for w in (metrics or {}).get("warnings") or []]
     rec["seconds"] = {k: float(v) for k, v in (seconds or {}).items()
                       if isinstance(v, (int, float))}
     return rec
@@ -869,9 +872,10 @@ def _finish(s, p, res, out, options, device, hashes, bi, member_ids, share, t_ba
         if os.path.islink(sdir):
             raise ValueError(f"{sdir}: subject folder is a symbolic link; refusing to write")
         force = os.path.isdir(sdir)
-        out_ = finish_subject(p, res, sdir, device=device, voxel_size=options.voxel_size,
-                              force=force, preview=options.preview, solve_seconds=share,
-                              extra_metrics=extra)
+        with warnings_caught():     # they are in metrics["warnings"]; Progress shows them
+            out_ = finish_subject(p, res, sdir, device=device, voxel_size=options.voxel_size,
+                                  force=force, preview=options.preview, solve_seconds=share,
+                                  extra_metrics=extra)
         return _record(s, "ok", metrics=out_["metrics"], seconds=out_["seconds"], rank=rank,
                        batch=bi, out=out)
     except Exception as exc:
@@ -905,6 +909,7 @@ def _csv_value(v):
 def _row(rec):
     s = rec.get("seconds") or {}
     row = {k: rec.get(k) for k in SUMMARY_COLUMNS}
+    row["warnings"] = "; ".join(rec.get("warnings") or [])
     for st in STAGE_COLUMNS + ("total",):
         row[f"seconds_{st}"] = s.get(st)
     return row
@@ -944,6 +949,7 @@ def write_summary(out, records, meta):
     for r in records:
         subjects[r["id"]] = {k: r[k] for k in ("status", "error", "seg", "image", "reused",
                                                "rank", "batch", "out_dir")}
+        subjects[r["id"]]["warnings"] = list(r.get("warnings") or [])
         subjects[r["id"]]["metrics"] = {k: r.get(k) for k in _headline({})}
         subjects[r["id"]]["seconds"] = r.get("seconds") or {}
     write_json(os.path.join(out, "summary.json"), {"cohort": meta, "subjects": subjects})
@@ -1040,12 +1046,17 @@ def _report_png(path, records, meta):
     plt.close(fig)
 
 
+def _first_warning(rec):
+    w = rec.get("warnings") or []
+    return f"warning: {w[0]}" + (f" (+{len(w) - 1} more)" if len(w) > 1 else "") if w else ""
+
+
 def format_table(records, meta, max_rows=30):
     """The final one-screen table (stdout)."""
     records = sorted(records, key=lambda r: r["id"])
     w = max([len(r["id"]) for r in records] + [2])
     head = (f"{'id':<{w}}  {'status':<7} {'dist med':>8} {'distort':>8} {'iters':>5} "
-            f"{'tets':>6} {'sec':>6}  error")
+            f"{'tets':>6} {'sec':>6}  error / warning")
     lines = [head, "-" * len(head)]
     shown = records
     failed_first = sorted(records, key=lambda r: r["status"] == "ok")
@@ -1058,7 +1069,7 @@ def format_table(records, meta, max_rows=30):
                      f"{f(r['distortion_above_min'], '8.4f'):>8} "
                      f"{f(r['iterations'], 'd'):>5} {f(r['n_tets'], 'd'):>6} "
                      f"{f((r['seconds'] or {}).get('total'), '6.1f'):>6}  "
-                     f"{(r['error'] or '')[:60]}")
+                     f"{(r['error'] or _first_warning(r))[:60]}")
     if len(records) > max_rows:
         lines.append(f"... {len(records) - max_rows} more rows in summary.csv")
     spm = meta.get("subjects_per_minute")

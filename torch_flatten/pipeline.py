@@ -224,6 +224,15 @@ def prepare_subject(seg, image=None, *, label=None, target_tets=6500, mesh=None,
         image_frames=(imgv.n_frames if imgv is not None else 0))
 
 
+def _swap_sides_command(prepared, out_dir):
+    """The torch-flatten command that redoes a subject on its saved mesh with fetal and
+    maternal exchanged (the ambiguous-sides hint)."""
+    out = os.path.abspath(out_dir)
+    img = f" --image {prepared.image_path}" if prepared.image_path else ""
+    return (f"torch-flatten {prepared.seg_path}{img} --out {out} --force --swap-sides "
+            f"--mesh {os.path.join(out, 'mesh.npz')}")
+
+
 def finish_subject(prepared, result, out_dir, *, device="cpu", voxel_size=None, force=False,
                    preview=True, progress=None, solve_seconds=None, extra_metrics=None,
                    _t_start=None):
@@ -253,8 +262,8 @@ def finish_subject(prepared, result, out_dir, *, device="cpu", voxel_size=None, 
     if sides.get("ambiguous") and not sides.get("swapped"):
         msg = (f"the fetal/maternal choice is ambiguous (convex-hull area share "
                f"{sides['maternal_hull_share']:.2f} maternal vs {sides['fetal_hull_share']:.2f} "
-               "fetal): check preview.png; if the placenta is upside down, rerun with "
-               f"--swap-sides --mesh {os.path.join(os.path.abspath(out_dir), 'mesh.npz')}")
+               "fetal): check preview.png; if the placenta is upside down, rerun "
+               + _swap_sides_command(prepared, out_dir))
         notes.append(msg)
         warnings.warn(f"{prepared.seg_path}: {msg}", stacklevel=2)
     vox_min = prepared.voxel_min
