@@ -94,3 +94,44 @@ def test_absorb_small_islands_moves_only_stray_pieces_into_the_rim():
     rim, moved = absorb_small_islands(adj, rim0, side, areas, share=0.5)
     np.testing.assert_array_equal(rim, rim0)
     assert moved == 0
+
+
+def test_spectral_split_of_a_sharp_edged_slab_matches_dense_eigenvector():
+    """A thin flat slab with sharp edges: its two faces are nearly disconnected in the
+    normal-affinity graph, so the 2nd eigenvalue of L lies within 1e-5 of the 1st.  The
+    split must still be the 2nd eigenvector's (compared with a dense eigendecomposition)
+    and separate the faces; ARPACK asked for the top two of S returned the 3rd here."""
+    import scipy.sparse as sp
+
+    from torch_flatten.phantoms import make_phantom, phantom_mesh
+    from torch_flatten.sides import boundary_adjacency, spectral_bipartition
+
+    ph = make_phantom("flat", seed=3, scale=0.4, offcentre=False)
+    v, t, truth = phantom_mesh(ph, spacing=4.0, layers=2)
+    mesh = TetMesh(v, t)
+    bv = np.unique(mesh.boundary_faces)
+    local = np.full(mesh.n_verts, -1)
+    local[bv] = np.arange(len(bv))
+    normals = mesh.boundary_vertex_normals()[bv]
+    adj = boundary_adjacency(local[mesh.boundary_faces], len(bv))
+    split = spectral_bipartition(normals, adj, gamma=20.0, ring=3)
+    # Dense reference: W over 3-ring pairs, L = I - D^-1/2 W D^-1/2.
+    m = len(bv)
+    step = (adj != 0).astype(float) + sp.identity(m)
+    reach = (step @ step @ step).toarray() > 0
+    np.fill_diagonal(reach, False)
+    w = np.where(reach, np.exp(20.0 * (normals @ normals.T - 1.0)), 0.0)
+    d = w.sum(1)
+    lap = np.eye(m) - w / np.sqrt(np.outer(d, d))
+    vals, vecs = np.linalg.eigh(lap)
+    assert vals[1] < 1e-4 < vals[2]                  # the near-degenerate case
+    ref = vecs[:, 1] / np.sqrt(d) > 0
+    assert min((split != ref).sum(), (split == ref).sum()) == 0
+    top, bottom = truth["labels"][bv] == 1, truth["labels"][bv] == 2
+    assert ((split[top].all() and not split[bottom].any())      # one face per cluster
+            or (split[bottom].all() and not split[top].any()))
+    labels, info = label_sides(mesh, rim_width=15.0)  # used to widen the rim until it failed
+    side = (labels == FETAL) | (labels == MATERNAL)
+    assert info["rim_width"] == 15.0 and side.sum() > 100
+    agree = (labels[side] == truth["labels"][side]).mean()
+    assert max(agree, 1.0 - agree) == 1.0             # flat: either way up, never mixed

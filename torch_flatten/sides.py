@@ -79,12 +79,21 @@ def spectral_bipartition(normals: np.ndarray, adjacency: sp.csr_matrix, gamma: f
     d = np.asarray(wmat.sum(axis=1)).ravel()
     dinv = 1.0 / np.sqrt(np.maximum(d, 1e-300))
     s = sp.diags(dinv) @ wmat @ sp.diags(dinv)
-    # The two largest eigenvalues of S are the two smallest of L = I - S.
+    # The largest eigenvalue of S (the smallest of L = I - S) is 1, with eigenvector
+    # sqrt(d).  Deflate it and take the top of what is left: the 2nd eigenvector of L.
+    # Asking ARPACK for the top two of S instead misses the 2nd when it lies within ~tol
+    # of 1, i.e. exactly when the two sides are nearly disconnected (a sharp-edged slab:
+    # 1 - 1.1e-5, returned the 3rd eigenvector, which splits the side wall off).
+    u = np.sqrt(np.maximum(d, 0.0))
+    u /= np.linalg.norm(u)
+    deflated = spla.LinearOperator((m, m), matvec=lambda x: s @ x - u * (u @ x),
+                                   dtype=np.float64)
     v0 = np.cos(np.arange(m) * 0.7) + 1.5         # deterministic start vector
+    v0 -= u * (u @ v0)
     # tol 1e-6: only the sign pattern is used; identical labels to 1e-10 on a 289k-tet
     # mesh, 2.5x faster (1e-5 already moved 0.04% of the labels).
-    vals, vecs = spla.eigsh(s, k=2, which="LA", v0=v0, tol=1e-6, maxiter=20 * m)
-    second = vecs[:, np.argsort(vals)[0]] * dinv
+    vals, vecs = spla.eigsh(deflated, k=2, which="LA", v0=v0, tol=1e-6, maxiter=20 * m)
+    second = vecs[:, np.argmax(vals)] * dinv
     return second > 0
 
 
