@@ -1150,12 +1150,12 @@ def _lock(out, rank, world):
 # ---------------------------------------------------------------------------------------
 # Command line
 # ---------------------------------------------------------------------------------------
-def _default_workers(local_world=1, device="cpu"):
-    """min(4, CPUs per rank); on CPU one core fewer, left to the main process (solve,
-    resample, write), which otherwise competes with the pool (measured on 2 cores)."""
+def _default_workers(local_world=1):
+    """min(4, CPUs per rank), on CPU too: meshing is ~80 % of the work and each worker
+    meshes on one thread, so a pool one core smaller than the machine leaves meshing
+    half-serial.  On 2 cores, 8 demo subjects: 2 workers 13.1-13.7 subjects/min, 1 worker
+    7.6-8.6, in-process 9.7 (the solve in the main process overlaps the pool fine)."""
     n = max(1, (os.cpu_count() or 1) // max(local_world, 1))
-    if not str(device).startswith("cuda"):
-        n -= 1
     return max(1, min(4, n))
 
 
@@ -1182,8 +1182,7 @@ def build_parser():
                         "cuda:LOCAL_RANK")
     p.add_argument("--workers", type=int, default=None, metavar="N",
                    help="processes for the CPU-bound stages (mask, surface, fTetWild); 0 = "
-                        "in the main process (default min(4, CPUs per rank), one fewer on "
-                        "cpu)")
+                        "in the main process (default min(4, CPUs per rank))")
     p.add_argument("--batch-size", type=int, default=None, metavar="B",
                    help="subjects per batched solve (default 1 on cpu, where batching does "
                         "not speed the solve up and a batch delays its first subject, 8 on "
@@ -1269,7 +1268,7 @@ def main(argv=None) -> int:
         return int(exc.code or 0)
     world, rank, local_rank, local_world = _dist_env()
     workers = (args.workers if args.workers is not None
-               else _default_workers(local_world, args.device))
+               else _default_workers(local_world))
     if args.batch_size is None:
         args.batch_size = 8 if str(args.device).startswith("cuda") else 1
     if workers < 0 or args.batch_size < 1:
