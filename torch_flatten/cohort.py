@@ -517,12 +517,13 @@ class Progress:
         what = ("reused" if rec.get("reused") else
                 f"{rec['status']} {s.get('total', 0.0):.1f}s" if rec["status"] == "ok"
                 else "FAILED")
-        err = (f": {rec['error'][:80]}" if rec["status"] != "ok" else
-               "".join(f"\n{self.prefix}  warning: {w}" for w in rec.get("warnings") or []
-                       if not rec.get("reused")))
+        err = f": {rec['error'][:80]}" if rec["status"] != "ok" else ""
         print(f"{self.prefix}[{bar}] {self.done:>{len(str(self.total))}}/{self.total} "
               f"{rec['id']} {what}{err} | {self.ok} ok, {self.failed} failed | elapsed "
               f"{_fmt_s(el)}, ETA {_fmt_s(eta)}", file=self.stream, flush=True)
+        if rec["status"] == "ok" and not rec.get("reused"):
+            for w in rec.get("warnings") or []:
+                print(f"{self.prefix}  {rec['id']}: warning: {w}", file=self.stream, flush=True)
 
 
 # ---------------------------------------------------------------------------------------
