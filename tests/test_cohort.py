@@ -198,6 +198,36 @@ def test_resume_skips_complete_subjects(ref, capsys):
     assert "3 reused" in capsys.readouterr().out
 
 
+def test_swap_sides_redoes_only_the_named_subject(ref, tmp_path, capsys):
+    """--swap-sides ID: that subject is solved again with fetal and maternal exchanged
+    (same cached mesh, so exactly the swapped labels), the others are reused; dropping
+    the option later redoes it the normal way; an unknown id is refused."""
+    import pyvista as pv
+
+    out = str(tmp_path / "o")
+    shutil.copytree(ref["out"], out)
+    sid = ref["ids"][1]
+    assert main([ref["in"], "--out", out, "--workers", "0", *OPTS,
+                 "--swap-sides", "nobody"]) == cohort.EXIT_USAGE
+    assert "nobody" in capsys.readouterr().err
+    assert main([ref["in"], "--out", out, "--workers", "0", *OPTS, "--swap-sides", sid]) == 0
+    rows = {r["id"]: r for r in _summary(out)}
+    assert [i for i in ref["ids"] if rows[i]["reused"] == "0"] == [sid]
+
+    def labels(d):
+        return pv.read(os.path.join(d, sid, "mesh_flat.vtu")).point_data["labels"]
+
+    from torch_flatten.sides import swap_sides
+    np.testing.assert_array_equal(labels(out), swap_sides(labels(ref["out"])))
+    m = json.load(open(os.path.join(out, sid, "metrics.json")))
+    assert m["sides"]["swapped"] and m["cohort"]["swap_sides"]
+    assert not any("ambiguous" in w for w in m["warnings"])
+    assert main([ref["in"], "--out", out, "--workers", "0", *OPTS]) == 0
+    rows = {r["id"]: r for r in _summary(out)}
+    assert [i for i in ref["ids"] if rows[i]["reused"] == "0"] == [sid]
+    np.testing.assert_array_equal(labels(out), labels(ref["out"]))
+
+
 def _arrays(d):
     return {n: nib.load(os.path.join(d, n)).get_fdata() for n in NIFTIS}
 

@@ -318,10 +318,13 @@ class CohortOptions:
     h: float | None = None
     solver_options: dict = field(default_factory=dict)
     preview: bool = True
+    # Ids whose fetal/maternal labels are exchanged (an ambiguous side vote turned over).
+    # Per subject, so it is checked per subject on resume, not part of result_key.
+    swap_sides: frozenset = frozenset()
 
     def result_key(self) -> dict:
-        """Options that change a subject's outputs (not device / workers / batch size,
-        which change results only at rounding level)."""
+        """Options that change every subject's outputs (not device / workers / batch
+        size, which change results only at rounding level; not ``swap_sides``)."""
         from . import __version__
         return {"lam": float(self.lam), "target_tets": int(self.target_tets),
                 "label": self.label, "voxel_size": self.voxel_size, "h": self.h,
@@ -343,11 +346,11 @@ def mesh_cache_path(out, hashes, options) -> str:
                         f"{hashes['seg']}-l{lab}-t{int(options.target_tets)}.npz")
 
 
-def subject_status(subject_dir, hashes, options):
+def subject_status(subject_dir, hashes, options, swap=False):
     """``(done, reason, metrics)``: is ``subject_dir`` a complete result for these inputs
     and options?  Complete: every DESIGN.md output file present and non-empty,
     metrics.json parses, its ``cohort`` record has the same input hash and options
-    hash."""
+    hash, and its sides were swapped iff ``swap``."""
     from .pipeline import OUTPUT_FILES
 
     if os.path.islink(subject_dir):
@@ -371,6 +374,8 @@ def subject_status(subject_dir, hashes, options):
         return False, "inputs changed", None
     if rec.get("options_sha256") != options.result_hash():
         return False, "options changed", None
+    if bool(rec.get("swap_sides", False)) != bool(swap):
+        return False, "side swap changed", None
     return True, "done", metrics
 
 
@@ -741,7 +746,8 @@ def run_cohort(subjects, out, options=None, *, device="cpu", workers=0, batch_si
             continue
         sdir = os.path.join(out, s.id)
         _clean_partials(out, s.id)
-        done, why, metrics = subject_status(sdir, h, options) if resume else (False, "", None)
+        done, why, metrics = (subject_status(sdir, h, options, s.id in options.swap_sides)
+                              if resume else (False, "", None))
         if done:
             records[s.id] = _record(s, "ok", metrics=metrics, seconds=metrics.get("seconds"),
                                     reused=True, rank=rank,
@@ -841,7 +847,7 @@ def _solve(got, options, solver_opts, device, flatten_batch):
     mesh fails alone).  Returns (results list, errors by id, seconds)."""
     t0 = time.perf_counter()
     errors = {}
-    inputs = [p.solver_input() for _, p in got]
+    inputs = [{**p.solver_input(), "swap_sides": s.id in options.swap_sides} for s, p in got]
     try:
         results = flatten_batch(inputs, lam=options.lam, device=device, **solver_opts)
     except Exception:
@@ -867,6 +873,7 @@ def _finish(s, p, res, out, options, device, hashes, bi, member_ids, share, t_ba
                         "seg_sha256": hashes["seg"], "image_sha256": hashes["image"],
                         "options": options.result_key(),
                         "options_sha256": options.result_hash(),
+                        "swap_sides": s.id in options.swap_sides,
                         "batch": {"index": bi, "members": member_ids,
                                   "solve_seconds": t_batch}}}
     try:
@@ -876,7 +883,8 @@ def _finish(s, p, res, out, options, device, hashes, bi, member_ids, share, t_ba
         with warnings_caught():     # they are in metrics["warnings"]; Progress shows them
             out_ = finish_subject(p, res, sdir, device=device, voxel_size=options.voxel_size,
                                   force=force, preview=options.preview, solve_seconds=share,
-                                  extra_metrics=extra)
+                                  extra_metrics=extra,
+                                  swap_hint=f"rerun the cohort with --swap-sides {s.id}")
         return _record(s, "ok", metrics=out_["metrics"], seconds=out_["seconds"], rank=rank,
                        batch=bi, out=out)
     except Exception as exc:
@@ -1207,6 +1215,9 @@ def build_parser():
     p.add_argument("--method", default=None, choices=sorted(DIRECTIONS),
                    help="solver direction (default newton; gd is the paper's plain descent)")
     p.add_argument("--no-preview", action="store_true", help="no preview.png per subject")
+    p.add_argument("--swap-sides", metavar="IDS", action="append", default=[],
+                   help="comma-separated subject ids whose fetal/maternal labels are "
+                        "exchanged (for a side vote flagged ambiguous; repeatable)")
     p.add_argument("--demo-dir", metavar="DIR", default=None,
                    help="where the demo cohort is generated (default: a temporary folder)")
     p.add_argument("--demo-size", default="demo", help=argparse.SUPPRESS)
@@ -1229,9 +1240,10 @@ def _options(args):
         solver["tol"] = float(args.tol)
     if args.method is not None:
         solver["method"] = args.method
+    swaps = frozenset(i.strip() for a in args.swap_sides for i in a.split(",") if i.strip())
     return CohortOptions(lam=args.lam, target_tets=args.tets, label=args.label,
                          voxel_size=args.voxel_size, h=args.h, solver_options=solver,
-                         preview=not args.no_preview)
+                         preview=not args.no_preview, swap_sides=swaps)
 
 
 def _resolve_device(device, local_rank, world):
@@ -1316,6 +1328,10 @@ def _main(args, dist, workers, out):
         subjects = discover(args.input)
     check_layout(subjects, out)
     options = _options(args)
+    unknown = sorted(options.swap_sides - {s.id for s in subjects})
+    if unknown:
+        raise ListingError(f"--swap-sides names subjects that are not in {input_desc}: "
+                           f"{', '.join(unknown)}")
     if world > 1:      # ranks of a node share its cores
         torch.set_num_threads(max(1, (os.cpu_count() or 1) // max(dist.local_world, 1)))
     rank_file = _rank_file(out, rank, world)

@@ -235,7 +235,7 @@ def _swap_sides_command(prepared, out_dir):
 
 def finish_subject(prepared, result, out_dir, *, device="cpu", voxel_size=None, force=False,
                    preview=True, progress=None, solve_seconds=None, extra_metrics=None,
-                   _t_start=None):
+                   swap_hint=None, _t_start=None):
     """Resample and write one solved subject (the last stages of :func:`flatten_subject`).
 
     Parameters
@@ -247,6 +247,8 @@ def finish_subject(prepared, result, out_dir, *, device="cpu", voxel_size=None, 
     solve_seconds : seconds of labels + solve charged to this subject (default: the
         solver's own total; in a batch pass this subject's share).
     extra_metrics : dict merged into metrics.json (e.g. a cohort's bookkeeping).
+    swap_hint : what the ambiguous-sides warning tells the user to do (default: the
+        ``torch-flatten ... --swap-sides --mesh`` command for this subject).
 
     Returns
     -------
@@ -262,8 +264,8 @@ def finish_subject(prepared, result, out_dir, *, device="cpu", voxel_size=None, 
     if sides.get("ambiguous") and not sides.get("swapped"):
         msg = (f"the fetal/maternal choice is ambiguous (convex-hull area share "
                f"{sides['maternal_hull_share']:.2f} maternal vs {sides['fetal_hull_share']:.2f} "
-               "fetal): check preview.png; if the placenta is upside down, rerun "
-               + _swap_sides_command(prepared, out_dir))
+               "fetal): check preview.png; if the placenta is upside down, "
+               + (swap_hint or "rerun " + _swap_sides_command(prepared, out_dir)))
         notes.append(msg)
         warnings.warn(f"{prepared.seg_path}: {msg}", stacklevel=2)
     vox_min = prepared.voxel_min
