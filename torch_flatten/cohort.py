@@ -918,7 +918,7 @@ def _csv_value(v):
 def _row(rec):
     s = rec.get("seconds") or {}
     row = {k: rec.get(k) for k in SUMMARY_COLUMNS}
-    row["warnings"] = "; ".join(rec.get("warnings") or [])
+    row["warnings"] = "; ".join(rec["warnings"])
     for st in STAGE_COLUMNS + ("total",):
         row[f"seconds_{st}"] = s.get(st)
     return row
@@ -956,9 +956,8 @@ def write_summary(out, records, meta):
             fh.write(buf.getvalue())
     subjects = {}
     for r in records:
-        subjects[r["id"]] = {k: r[k] for k in ("status", "error", "seg", "image", "reused",
-                                               "rank", "batch", "out_dir")}
-        subjects[r["id"]]["warnings"] = list(r.get("warnings") or [])
+        subjects[r["id"]] = {k: r[k] for k in ("status", "error", "warnings", "seg", "image",
+                                               "reused", "rank", "batch", "out_dir")}
         subjects[r["id"]]["metrics"] = {k: r.get(k) for k in _headline({})}
         subjects[r["id"]]["seconds"] = r.get("seconds") or {}
     write_json(os.path.join(out, "summary.json"), {"cohort": meta, "subjects": subjects})
