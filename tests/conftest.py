@@ -123,3 +123,9 @@ def save_nifti(path, data, affine):
 
 # Small meshes keep the tests fast (fTetWild and the solver dominate).
 TEST_TETS = int(os.environ.get("TORCH_FLATTEN_TEST_TETS", "1500"))
+
+
+def pytest_configure(config):
+    config.addinivalue_line(
+        "markers", "slow: seconds-to-minutes tests (meshing, subprocess cohorts, signals, "
+                   "long plain descents); the quick suite is pytest -m 'not slow'")

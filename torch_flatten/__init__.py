@@ -8,16 +8,16 @@ pull in nibabel, pyvista and matplotlib).
 from . import ops
 from ._ext import backend
 from .flatten import FlattenResult, RelaxResult, flatten_batch, flatten_mesh, relax
-from .mesh import MeshError, TetMesh
+from .errors import ArgumentError, InputError, MeshError, OutputDirError
+from .mesh import TetMesh
 from .optim import FlipFreeGD
 
 __all__ = ["ops", "backend", "TetMesh", "MeshError", "FlattenResult", "RelaxResult",
            "flatten_batch", "flatten_mesh", "relax", "FlipFreeGD", "flatten_subject",
-           "map_to_original", "FlatMap", "InputError"]
+           "map_to_original", "FlatMap", "InputError", "ArgumentError", "OutputDirError"]
 __version__ = "0.1.0"
 
-_LAZY = {"flatten_subject": "pipeline", "map_to_original": "resample", "FlatMap": "resample",
-         "InputError": "imaging"}
+_LAZY = {"flatten_subject": "pipeline", "map_to_original": "resample", "FlatMap": "resample"}
 
 
 def __getattr__(name):

@@ -19,6 +19,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.ndimage as ndi
 
+from .errors import InputError
+
 __all__ = ["InputError", "Volume", "load_nifti", "load_segmentation", "load_image",
            "select_label", "preprocess_mask", "PreparedMask", "extract_surface",
            "clean_surface", "tetrahedralize", "load_mesh", "save_mesh",
@@ -31,18 +33,6 @@ SIMILAR_PIECES_RATIO = 0.5
 MIN_MASK_VOXELS = 64
 MIN_MASK_DEPTH_VOX = 1.5
 MIN_TETS = 50
-
-
-class InputError(ValueError):
-    """A user's input file that cannot be used; ``path`` names it, ``problem`` says why.
-
-    ``str(err)`` is ``"<path>: <problem>"``.
-    """
-
-    def __init__(self, path, problem: str):
-        self.path = str(path)
-        self.problem = problem
-        super().__init__(f"{self.path}: {problem}")
 
 
 @dataclass

@@ -13,12 +13,11 @@ import scipy.sparse as sp
 import scipy.sparse.csgraph as csgraph
 import torch
 
+from .errors import MeshError
+
 __all__ = ["MeshError", "TetMesh", "tet_signed_volumes", "boundary_faces",
            "triangle_areas_normals"]
 
-
-class MeshError(ValueError):
-    """A tetrahedral mesh that cannot be flattened (the message says why)."""
 
 
 def tet_signed_volumes(verts: np.ndarray, tets: np.ndarray) -> np.ndarray:

@@ -16,14 +16,11 @@ import tempfile
 
 import numpy as np
 
-from .imaging import InputError
+from .errors import InputError, OutputDirError  # noqa: F401 (re-exported)
 
 __all__ = ["atomic_path", "write_nifti", "write_json", "write_vtu", "write_preview",
            "staged_output_dir", "check_output_dir", "OutputDirError"]
 
-
-class OutputDirError(InputError):
-    """The output folder cannot be used (not empty without force, a file, ...)."""
 
 
 @contextlib.contextmanager
