@@ -81,3 +81,38 @@ def test_flatten_transform_caches(ref, tmp_path):
         assert torch.equal(s1[k], s2[k])
     with pytest.raises(FileNotFoundError, match="does not exist"):
         t(str(tmp_path / "missing_seg.nii.gz"))
+
+
+def _one_subject(ref, root, sid_as=None):
+    sid = ref["ids"][0]
+    shutil.copytree(os.path.join(ref["out"], sid), os.path.join(root, sid_as or sid))
+    return sid_as or sid
+
+
+def test_truncated_output_names_subject_and_file(ref, tmp_path):
+    """A truncated flat_image.nii.gz raises an InputError naming the subject and the file,
+    directly and from a DataLoader worker (not a bare EOFError)."""
+    from torch_flatten.errors import InputError
+
+    sid = _one_subject(ref, tmp_path)
+    path = tmp_path / sid / "flat_image.nii.gz"
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    ds = FlattenedCohort(tmp_path, ids=[sid])
+    with pytest.raises(InputError, match=f"'{sid}'.*flat_image.nii.gz") as e:
+        ds[0]
+    assert e.value.path == str(path)
+    loader = torch.utils.data.DataLoader(ds, batch_size=1, num_workers=1)
+    with pytest.raises(InputError, match="flat_image.nii.gz"):
+        next(iter(loader))
+
+
+def test_escaped_ids_of_summary_are_served_raw(ref, tmp_path):
+    """summary.csv escapes an id such as -2-3 ('-2-3, a spreadsheet-safe cell); the
+    Dataset serves the real id and folder."""
+    sid = _one_subject(ref, tmp_path, "-2-3")
+    rec = cohort._record(cohort.Subject(sid, "x"), "ok", out=str(tmp_path))
+    cohort.write_summary(str(tmp_path), [rec], cohort.cohort_stats([rec], 1.0, 1))
+    assert (tmp_path / "summary.csv").read_text().splitlines()[1].startswith("'-2-3,")
+    ds = FlattenedCohort(tmp_path)
+    assert ds.ids == ["-2-3"] and ds[0]["id"] == "-2-3"

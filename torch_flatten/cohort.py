@@ -4,8 +4,8 @@ Command line (``scripts/flatten_cohort.py``, see :func:`build_parser` and docs/c
 
     python scripts/flatten_cohort.py [INPUT] [--out DIR] [--device cpu|cuda] [--workers N]
         [--batch-size B] [--no-resume] [--lam L] [--tets N] [--label N] [--voxel-size MM]
-        [--h MM] [--max-iter N] [--tol T] [--method M] [--no-preview] [--demo-dir DIR]
-        [--quiet]
+        [--h MM] [--threshold T] [--max-iter N] [--tol T] [--method M] [--no-preview]
+        [--swap-sides IDS] [--demo-dir DIR] [--dist-timeout S] [--quiet]
 
 INPUT is a folder or a CSV manifest (:func:`discover`); without INPUT a small demo cohort
 of phantoms is generated and flattened.  Under ``torchrun`` the sorted subject list is
@@ -25,7 +25,7 @@ How the work is laid out (one rank)
   (:func:`torch_flatten.pipeline.finish_subject`, staged folder renamed into place).
   Batches are fixed by position so that a resumed run solves exactly the same batches as
   an uninterrupted one (a batched solve differs from a single one at rounding level).
-* Resume: a subject folder counts as done when every DESIGN.md output is present, its
+* Resume: a subject folder counts as done when every output of docs/outputs.md is present, its
   metrics.json parses and its ``cohort`` record matches the inputs' content hash and the
   result-affecting options; anything else is redone.
 
@@ -52,11 +52,14 @@ import time
 import traceback
 from dataclasses import dataclass, field
 
+from .errors import InputError
+
 __all__ = ["Subject", "ListingError", "discover", "discover_folder", "read_manifest",
            "sanitize_id", "shard", "content_sha256", "subject_hashes", "CohortOptions",
            "subject_status", "run_cohort", "write_summary", "write_report", "build_parser",
            "main", "EXIT_OK", "EXIT_FAILED", "EXIT_USAGE", "EXIT_INTERRUPTED",
-           "SUMMARY_COLUMNS"]
+           "SUMMARY_COLUMNS", "reconcile", "clean_stale_staging", "csv_escape",
+           "csv_unescape"]
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 PROG = "flatten_cohort"
@@ -318,6 +321,8 @@ class CohortOptions:
     h: float | None = None
     solver_options: dict = field(default_factory=dict)
     preview: bool = True
+    # A probability-map segmentation is binarised at this value (None: a label map).
+    threshold: float | None = None
     # Ids whose fetal/maternal labels are exchanged (an ambiguous side vote turned over).
     # Per subject, so it is checked per subject on resume, not part of result_key.
     swap_sides: frozenset = frozenset()
@@ -331,7 +336,10 @@ class CohortOptions:
                 "solver_options": {k: self.solver_options[k]
                                    for k in sorted(self.solver_options)},
                 "preview": bool(self.preview), "torch_flatten": __version__,
-                "code": code_fingerprint()}
+                "code": code_fingerprint(),
+                # Only when set, so results made without a threshold stay valid.
+                **({"threshold": float(self.threshold)} if self.threshold is not None
+                   else {})}
 
     def result_hash(self) -> str:
         return hashlib.sha256(json.dumps(self.result_key(), sort_keys=True,
@@ -339,16 +347,18 @@ class CohortOptions:
 
 
 def mesh_cache_path(out, hashes, options) -> str:
-    """``<out>/.mesh_cache/<seg sha256>-l<label>-t<tets>.npz``: the mesh depends on the
-    segmentation's content, the label and the tet target only."""
+    """``<out>/.mesh_cache/<seg sha256>-l<label>-t<tets>[-p<threshold>].npz``: the mesh
+    depends on the segmentation's content, the label, the tet target and the threshold
+    that binarises a probability map only."""
     lab = "any" if options.label is None else str(int(options.label))
+    thr = "" if options.threshold is None else f"-p{float(options.threshold)!r}"
     return os.path.join(out, MESH_CACHE,
-                        f"{hashes['seg']}-l{lab}-t{int(options.target_tets)}.npz")
+                        f"{hashes['seg']}-l{lab}-t{int(options.target_tets)}{thr}.npz")
 
 
 def subject_status(subject_dir, hashes, options, swap=False):
     """``(done, reason, metrics)``: is ``subject_dir`` a complete result for these inputs
-    and options?  Complete: every DESIGN.md output file present and non-empty,
+    and options?  Complete: every output file (docs/outputs.md) present and non-empty,
     metrics.json parses, its ``cohort`` record has the same input hash and options
     hash, and its sides were swapped iff ``swap``."""
     from .pipeline import OUTPUT_FILES
@@ -410,21 +420,46 @@ def _die_with_parent():
 
 
 def _load_cached_mesh(path):
+    """``(verts, tets, info)`` of a ``.mesh_cache`` entry, checked to be a usable tet
+    mesh; raises ``ValueError`` saying what is wrong (the caller meshes again)."""
     import numpy as np
     with np.load(path, allow_pickle=False) as z:
-        verts, tets = np.asarray(z["verts"], np.float64), np.asarray(z["tets"], np.int64)
+        if "verts" not in z.files or "tets" not in z.files:
+            raise ValueError(f"no 'verts' / 'tets' arrays (has {sorted(z.files)})")
+        verts, tets = np.asarray(z["verts"]), np.asarray(z["tets"])
         info = json.loads(str(z["info"])) if "info" in z.files else {}
+    if verts.ndim != 2 or verts.shape[1] != 3 or tets.ndim != 2 or tets.shape[1] != 4:
+        raise ValueError(f"arrays of shapes verts {verts.shape}, tets {tets.shape}; "
+                         "expected (N, 3) and (K, 4)")
+    if not len(tets) or not np.issubdtype(tets.dtype, np.integer):
+        raise ValueError(f"{len(tets)} tets of type {tets.dtype}")
+    verts, tets = verts.astype(np.float64), tets.astype(np.int64)
+    if not np.isfinite(verts).all():
+        raise ValueError("non-finite vertex coordinates")
+    if tets.min() < 0 or tets.max() >= len(verts):
+        raise ValueError(f"tet vertex indices {tets.min()}..{tets.max()} outside 0.."
+                         f"{len(verts) - 1}")
+    e = verts[tets[:, 1:]] - verts[tets[:, :1]]
+    if not (np.abs(np.linalg.det(e)) > 0).all():
+        raise ValueError("degenerate (zero-volume) tets")
+    if not isinstance(info, dict):
+        info = {}
     return verts, tets, info
 
 
 def prepare_task(task):
     """Prepare one subject (load .. tets), with the mesh cache.  Never raises: returns
-    ``{"id", "ok", "prepared" | "error", "mesh_cache", "seconds"}``."""
+    ``{"id", "ok", "prepared" | "error", "notes", "seconds"}``.
+
+    A cache entry that cannot be read or used (a bad mesh, one that does not lie on the
+    segmentation) counts as a miss: the subject is meshed again, the entry replaced, and
+    a note naming the cache file is returned (the runner prints it)."""
     from . import imaging
     from .pipeline import prepare_subject
 
     sid, seg, image, opts, cache, fallback_mesh, mesh_options = task
     t0 = time.perf_counter()
+    notes = []
     try:
         mesh = None
         info = None
@@ -433,15 +468,32 @@ def prepare_task(task):
             try:
                 verts, tets, info = _load_cached_mesh(cache)
                 mesh, src = (verts, tets), "cache"
-            except Exception:
-                mesh = None                 # unreadable cache entry: mesh again
+            except Exception as exc:
+                notes.append(f"{cache}: unusable cached mesh ({_describe(exc)}); meshing "
+                             "again and replacing it")
+                mesh = None
         if mesh is None and fallback_mesh and os.path.isfile(fallback_mesh):
             verts, tets = imaging.load_mesh(fallback_mesh)
             mesh, info, src = (verts, tets), {"source": "subject mesh.npz"}, "subject"
-        with warnings_caught() as notes:
-            prep = prepare_subject(seg, image, label=opts.label, target_tets=opts.target_tets,
-                                   mesh=mesh, h=opts.h, mesh_options=mesh_options,
-                                   keep_image=False)
+        kw = {"threshold": opts.threshold} if opts.threshold is not None else {}
+
+        def prepare(m):
+            with warnings_caught():
+                return prepare_subject(seg, image, label=opts.label,
+                                       target_tets=opts.target_tets, mesh=m, h=opts.h,
+                                       mesh_options=mesh_options, keep_image=False, **kw)
+        try:
+            prep = prepare(mesh)
+        except Exception as exc:
+            if src != "cache":
+                raise
+            # The segmentation may be at fault rather than the entry: mesh again, and
+            # blame the entry only if that works.
+            first = _describe(exc)
+            mesh, src = None, None
+            prep = prepare(None)
+            notes.append(f"{cache}: cached mesh does not fit this subject ({first}); "
+                         "meshed again and replaced it")
         if mesh is None:
             info = dict(prep.mesh_info)
             if cache:
@@ -452,10 +504,10 @@ def prepare_task(task):
             src = "new"
         prep.mesh_info = {**(info or {}), "cache": src,
                           "cache_file": os.path.basename(cache) if cache else None}
-        del notes
-        return {"id": sid, "ok": True, "prepared": prep, "seconds": time.perf_counter() - t0}
+        return {"id": sid, "ok": True, "prepared": prep, "notes": notes,
+                "seconds": time.perf_counter() - t0}
     except Exception as exc:  # one bad subject never stops the cohort
-        return {"id": sid, "ok": False, "error": _describe(exc),
+        return {"id": sid, "ok": False, "error": _describe(exc), "notes": notes,
                 "traceback": traceback.format_exc(limit=6),
                 "seconds": time.perf_counter() - t0}
 
@@ -745,7 +797,6 @@ def run_cohort(subjects, out, options=None, *, device="cpu", workers=0, batch_si
             state[s.id] = "failed"
             continue
         sdir = os.path.join(out, s.id)
-        _clean_partials(out, s.id)
         done, why, metrics = (subject_status(sdir, h, options, s.id in options.swap_sides)
                               if resume else (False, "", None))
         if done:
@@ -796,6 +847,9 @@ def run_cohort(subjects, out, options=None, *, device="cpu", workers=0, batch_si
             got = []
             for s in members:
                 r = prep.get(task_of[s.id])
+                for note in r.get("notes") or []:
+                    print(f"{getattr(prog, 'prefix', '')}{PROG}: {s.id}: warning: {note}",
+                          file=getattr(prog, "stream", sys.stderr), flush=True)
                 if r["ok"]:
                     got.append((s, r["prepared"]))
                 elif state[s.id] == "todo":
@@ -835,6 +889,8 @@ def run_cohort(subjects, out, options=None, *, device="cpu", workers=0, batch_si
         if s.id not in records:            # only after a stop request
             records[s.id] = _record(s, "failed", error=NOT_RUN, rank=rank)
             interrupted = True
+        h = hashed[s.id][0]
+        records[s.id]["input_sha256"] = h["input"] if h else None     # for reconcile()
     return {"records": [records[s.id] for s in mine],
             "wall_seconds": time.perf_counter() - t_start,
             "processed": sum(1 for r in records.values() if not r["reused"]
@@ -892,19 +948,27 @@ def _finish(s, p, res, out, options, device, hashes, bi, member_ids, share, t_ba
                        seconds=p.seconds)
 
 
-def _clean_partials(out, sid):
-    """Remove staged folders a killed run left behind for this subject."""
-    import shutil
-    if not os.path.isdir(out):
-        return
-    for name in os.listdir(out):
-        if name.startswith(f".{sid}.partial-") or name.startswith(f".{sid}.old-"):
-            shutil.rmtree(os.path.join(out, name), ignore_errors=True)
-
-
 # ---------------------------------------------------------------------------------------
 # Summary and report
 # ---------------------------------------------------------------------------------------
+# A spreadsheet reads a cell starting with one of these as a formula (CSV injection).
+_FORMULA_START = ("=", "+", "-", "@", "\t", "\r")
+
+
+def csv_escape(text) -> str:
+    """``text`` made safe as a spreadsheet cell: a leading ``= + - @``, tab or carriage
+    return gets a ``'`` in front (the usual defence, shown by spreadsheets as text).
+    :func:`csv_unescape` undoes it."""
+    text = str(text)
+    return "'" + text if text.startswith(_FORMULA_START) else text
+
+
+def csv_unescape(text) -> str:
+    """Undo :func:`csv_escape` (for readers of summary.csv)."""
+    text = "" if text is None else str(text)
+    return text[1:] if text.startswith("'") and text[1:].startswith(_FORMULA_START) else text
+
+
 def _csv_value(v):
     if v is None:
         return ""
@@ -912,7 +976,11 @@ def _csv_value(v):
         return "1" if v else "0"
     if isinstance(v, float):
         return f"{v:.6g}" if math.isfinite(v) else ""
-    return str(v)
+    if isinstance(v, int):
+        return str(v)           # a number we wrote, negative or not, stays a number
+    # A bare CR would end the row for readers (lines end in LF, so the csv module does
+    # not quote it); as LF the cell is quoted and the file keeps one row per subject.
+    return csv_escape(v).replace("\r\n", "\n").replace("\r", "\n")
 
 
 def _row(rec):
@@ -925,7 +993,11 @@ def _row(rec):
 
 
 def cohort_stats(records, wall_seconds, processed):
-    """Counts, subjects per minute and the share of time per stage."""
+    """Counts, throughput and the share of time per stage.
+
+    ``processed`` is how many subjects this run attempted (failed ones included);
+    ``flattened`` counts those it flattened successfully, and only they make
+    ``subjects_per_minute`` (failed and reused subjects would inflate it)."""
     ok = [r for r in records if r["status"] == "ok"]
     fresh = [r for r in ok if not r["reused"]]
     stage = {st: sum((r["seconds"] or {}).get(st, 0.0) for r in fresh) for st in STAGE_COLUMNS}
@@ -933,8 +1005,9 @@ def cohort_stats(records, wall_seconds, processed):
     return {"n_subjects": len(records), "ok": len(ok),
             "failed": sum(r["status"] != "ok" for r in records),
             "reused": sum(bool(r["reused"]) for r in records),
-            "processed": processed, "wall_seconds": wall_seconds,
-            "subjects_per_minute": (60.0 * processed / wall_seconds) if wall_seconds > 0 else None,
+            "processed": processed, "flattened": len(fresh), "wall_seconds": wall_seconds,
+            "subjects_per_minute": (60.0 * len(fresh) / wall_seconds)
+            if wall_seconds > 0 and fresh else None,
             "stage_seconds": stage,
             "stage_share": {k: v / tot for k, v in stage.items()}}
 
@@ -942,7 +1015,10 @@ def cohort_stats(records, wall_seconds, processed):
 def write_summary(out, records, meta):
     """Write ``summary.csv`` (columns :data:`SUMMARY_COLUMNS`, one row per subject sorted
     by id) and ``summary.json`` (``cohort``: run statistics and options; ``subjects``: per
-    id status, error, headline metrics, seconds per stage) atomically."""
+    id status, error, headline metrics, seconds per stage) atomically.
+
+    Text cells of the CSV that a spreadsheet would run as a formula are escaped
+    (:func:`csv_escape`; ids such as ``-2-3`` too); summary.json keeps the raw values."""
     from .outputs import atomic_path, write_json
 
     records = sorted(records, key=lambda r: r["id"])
@@ -963,27 +1039,36 @@ def write_summary(out, records, meta):
     write_json(os.path.join(out, "summary.json"), {"cohort": meta, "subjects": subjects})
 
 
+def _stats_line(meta):
+    """``"3 ok, 1 failed, 2 reused (*) of 4; 1 flattened in 30.0 s = 2.00 subjects/minute
+    (failed and reused subjects not counted)"``."""
+    spm = meta.get("subjects_per_minute")
+    flat = meta.get("flattened", meta.get("processed"))
+    return (f"{meta['ok']} ok, {meta['failed']} failed, {meta['reused']} reused (*) of "
+            f"{meta['n_subjects']}; {flat} flattened in {meta['wall_seconds']:.1f} s"
+            + (f" = {spm:.2f} subjects/minute" if spm else "")
+            + (" (failed and reused subjects not counted)"
+               if spm and (meta["failed"] or meta["reused"]) else ""))
+
+
 def _md_num(v, fmt):
     return "" if v is None else format(v, fmt)
 
 
 def write_report(out, records, meta):
     """``report.md`` (Markdown table + run statistics) and ``report.png`` (template
-    distance, distortion, iterations and seconds per stage for every subject)."""
+    distance, distortion, iterations and seconds per stage: per subject up to
+    :data:`REPORT_BARS_MAX` subjects, as distributions beyond)."""
     from .outputs import atomic_path
 
     records = sorted(records, key=lambda r: r["id"])
     st = meta
     lines = [f"# Cohort report: {meta.get('input') or 'demo'}", "",
-             f"{st['ok']} ok, {st['failed']} failed ({st['reused']} reused from an earlier "
-             f"run) of {st['n_subjects']} subjects; {st['processed']} processed in "
-             f"{st['wall_seconds']:.1f} s"
-             + (f" = {st['subjects_per_minute']:.2f} subjects/minute" if st.get(
-                 "subjects_per_minute") else "")
+             _stats_line(st)
              + f"; {meta.get('world_size', 1)} rank(s), {meta.get('workers')} worker "
                f"process(es) per rank, batch size {meta.get('batch_size')}, device "
                f"{meta.get('device')}.", ""]
-    if st.get("processed"):
+    if st.get("flattened"):
         share = ", ".join(f"{k} {100 * v:.0f}%" for k, v in st["stage_share"].items()
                           if v >= 0.005)
         lines += [f"Time per stage (summed over processed subjects): {share}.", ""]
@@ -1007,27 +1092,53 @@ def write_report(out, records, meta):
     _report_png(os.path.join(out, "report.png"), records, meta)
 
 
+# Up to this many subjects report.png draws one bar per subject; beyond, aggregates.
+REPORT_BARS_MAX = 40
+_REPORT_PANELS = (("template_distance_median_vox", "template distance, median (voxels)"),
+                  ("distortion_above_min", "distortion above minimum"),
+                  ("iterations", "solver iterations"))
+
+
 def _report_png(path, records, meta):
+    """report.png: per-subject bars for a small cohort, histograms, box plots and status
+    counts beyond :data:`REPORT_BARS_MAX` subjects, so the figure size and the time to
+    draw it stay bounded at any cohort size."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
 
     from .outputs import atomic_path
+
+    if len(records) <= REPORT_BARS_MAX:
+        fig = _report_bars(plt, records)
+    else:
+        fig = _report_aggregate(plt, records)
+    spm = meta.get("subjects_per_minute")
+    fig.suptitle(f"{meta['ok']} ok, {meta['failed']} failed (red) of {meta['n_subjects']}"
+                 + (f"; {spm:.2f} subjects/min" if spm else ""), fontsize=10)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=80, format="png")
+    plt.close(fig)
+
+
+def _values(records, key):
+    import numpy as np
+    return np.array([np.nan if r.get(key) is None else float(r[key]) for r in records])
+
+
+def _report_bars(plt, records):
+    import numpy as np
 
     ids = [r["id"] for r in records]
     x = np.arange(len(ids))
     ok = np.array([r["status"] == "ok" for r in records], bool)
-    val = lambda k: np.array([np.nan if r.get(k) is None else float(r[k]) for r in records])  # noqa: E731
     fig, axes = plt.subplots(2, 2, figsize=(max(8, 0.45 * len(ids) + 4), 7.5))
-    panels = [("template_distance_median_vox", "template distance, median (voxels)"),
-              ("distortion_above_min", "distortion above minimum"),
-              ("iterations", "solver iterations")]
-    for ax, (key, title) in zip(axes.flat[:3], panels):
-        v = val(key)
+    for ax, (key, title) in zip(axes.flat[:3], _REPORT_PANELS):
+        v = _values(records, key)
         ax.bar(x[ok], np.nan_to_num(v[ok]), color="tab:blue")
         if key == "template_distance_median_vox":
-            p95 = val("template_distance_p95_vox")
+            p95 = _values(records, "template_distance_p95_vox")
             ax.plot(x[ok], p95[ok], "k_", markersize=12, label="p95")
             ax.legend(loc="upper right", fontsize=7)
         for xi in x[~ok]:
@@ -1045,13 +1156,49 @@ def _report_png(path, records, meta):
     for a in axes.flat:
         a.set_xticks(x)
         a.set_xticklabels(ids, rotation=60, ha="right", fontsize=6)
-    spm = meta.get("subjects_per_minute")
-    fig.suptitle(f"{meta['ok']} ok, {meta['failed']} failed (red) of {meta['n_subjects']}"
-                 + (f"; {spm:.2f} subjects/min" if spm else ""), fontsize=10)
-    fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=80, format="png")
-    plt.close(fig)
+    return fig
+
+
+def _report_aggregate(plt, records):
+    import numpy as np
+
+    ok = [r for r in records if r["status"] == "ok"]
+    fig, axes = plt.subplots(2, 3, figsize=(15, 8))
+    for ax, (key, title) in zip(axes.flat[:3], _REPORT_PANELS):
+        v = _values(ok, key)
+        v = v[np.isfinite(v)]
+        if v.size:
+            ax.hist(v, bins=min(50, max(5, int(np.sqrt(v.size)))), color="tab:blue")
+            ax.axvline(np.median(v), color="k", lw=1, label=f"median {np.median(v):.3g}")
+            ax.legend(loc="upper right", fontsize=7)
+        ax.set_title(f"{title}: {v.size} ok subjects", fontsize=9)
+        ax.set_ylabel("subjects")
+    ax = axes.flat[3]
+    p95 = _values(ok, "template_distance_p95_vox")
+    p95 = p95[np.isfinite(p95)]
+    if p95.size:
+        ax.hist(p95, bins=min(50, max(5, int(np.sqrt(p95.size)))), color="tab:gray")
+    ax.set_title("template distance, p95 (voxels)", fontsize=9)
+    ax.set_ylabel("subjects")
+    ax = axes.flat[4]
+    fresh = [r for r in ok if not r["reused"]]
+    data = [[(r["seconds"] or {}).get(st, 0.0) for r in fresh] for st in STAGE_COLUMNS]
+    if fresh:
+        ax.boxplot(data, showfliers=False)
+        ax.set_xticks(range(1, len(STAGE_COLUMNS) + 1))
+        ax.set_xticklabels(STAGE_COLUMNS, rotation=45, ha="right", fontsize=7)
+    ax.set_title(f"seconds per stage, {len(fresh)} subjects flattened now", fontsize=9)
+    ax = axes.flat[5]
+    counts = {"ok": len(ok) - sum(bool(r["reused"]) for r in ok),
+              "ok (reused)": sum(bool(r["reused"]) for r in ok),
+              "failed": sum(r["status"] != "ok" for r in records)}
+    bars = ax.bar(list(counts), list(counts.values()),
+                  color=["tab:blue", "tab:cyan", "tab:red"])
+    for b_, n in zip(bars, counts.values()):
+        ax.annotate(str(n), (b_.get_x() + b_.get_width() / 2, b_.get_height()),
+                    ha="center", va="bottom", fontsize=8)
+    ax.set_title("subjects by status (failed ones: summary.csv, report.md)", fontsize=9)
+    return fig
 
 
 def _first_warning(rec):
@@ -1080,12 +1227,8 @@ def format_table(records, meta, max_rows=30):
                      f"{(r['error'] or _first_warning(r))[:60]}")
     if len(records) > max_rows:
         lines.append(f"... {len(records) - max_rows} more rows in summary.csv")
-    spm = meta.get("subjects_per_minute")
-    lines.append(f"{meta['ok']} ok, {meta['failed']} failed, {meta['reused']} reused (*) of "
-                 f"{meta['n_subjects']}; {meta['processed']} processed in "
-                 f"{meta['wall_seconds']:.1f} s"
-                 + (f" = {spm:.2f} subjects/minute" if spm else ""))
-    if meta.get("processed"):
+    lines.append(_stats_line(meta))
+    if meta.get("flattened"):
         lines.append("time per stage: " + ", ".join(
             f"{k} {100 * v:.0f}%" for k, v in meta["stage_share"].items() if v >= 0.005))
     return "\n".join(lines)
@@ -1138,21 +1281,148 @@ def _rank_file(out, rank, world):
     return os.path.join(out, STATE_DIR, f"rank{rank:04d}-of-{world:04d}.json")
 
 
+LOCK_FILE = ".lock"
+
+
+def _holder_text(fh):
+    with contextlib.suppress(OSError, ValueError):
+        os.lseek(fh, 0, os.SEEK_SET)
+        info = json.loads(os.read(fh, 4096).decode("utf-8", "replace") or "{}")
+        if isinstance(info, dict) and info:
+            return (f"pid {info.get('pid')} on host {info.get('host')}, "
+                    f"{info.get('world_size', 1)} rank(s), started {info.get('started')}")
+    return "holder unknown"
+
+
 @contextlib.contextmanager
-def _lock(out, rank, world):
-    """Refuse a second run on the same output folder (and rank) at the same time."""
+def _out_lock(out, dist=None):
+    """Hold ``<out>/.lock`` for the whole run: one lock per output folder, whatever the
+    world size, so a plain run and a torchrun job (or two jobs) never share ``out``.
+
+    Rank 0 takes an exclusive ``flock`` (it dies with the process, so a killed run
+    leaves nothing held) and writes a holder record with a random job token.  Every rank
+    then learns through one broadcast whether rank 0 got it (no rank waits on a rank
+    that gave up) and the other ranks check that the lock file names their job's token.
+    Raises :class:`InputError` naming the folder and the holder.
+    """
     import fcntl
-    d = os.path.join(out, STATE_DIR)
-    os.makedirs(d, exist_ok=True)
-    fh = open(os.path.join(d, f"lock-rank{rank:04d}-of-{world:04d}"), "w")
+    import socket
+
+    world = dist.world if dist is not None else 1
+    rank = dist.rank if dist is not None else 0
+    path = os.path.join(out, LOCK_FILE)
+    fh = None
+    problem, token = None, None
     try:
-        try:
-            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            raise ListingError(f"{out}: another cohort run is using this output folder") from None
+        if rank == 0:
+            fh = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)   # no truncation: the holder
+            try:                                                # record stays readable
+                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                problem = (f"another cohort run is using this output folder "
+                           f"({_holder_text(fh)}); wait for it to end or choose another "
+                           "--out")
+            else:
+                token = os.urandom(8).hex()
+                rec = json.dumps({"pid": os.getpid(), "host": socket.gethostname(),
+                                  "world_size": world, "token": token,
+                                  "started": time.strftime("%Y-%m-%d %H:%M:%S")})
+                os.ftruncate(fh, 0)
+                os.pwrite(fh, rec.encode(), 0)
+        if world > 1 and dist is not None and dist.on:
+            import torch.distributed as tdist
+            box = [problem, token]
+            tdist.broadcast_object_list(box, src=0)
+            problem, token = box
+            if rank != 0 and problem is None:
+                problem = _check_job_lock(path, token)
+            # Every rank must agree before any of them starts work.
+            seen = [None] * world
+            tdist.all_gather_object(seen, problem)
+            problem = problem or next((p for p in seen if p), None)
+        if problem is not None:
+            raise InputError(out, problem)
         yield
     finally:
-        fh.close()
+        if fh is not None:
+            os.close(fh)         # releases the flock
+
+
+def _check_job_lock(path, token):
+    """A non-zero rank: is ``path`` the lock rank 0 of this job holds?"""
+    try:
+        with open(path) as f:
+            info = json.load(f)
+    except (OSError, ValueError) as exc:
+        return f"cannot read the lock file {path} ({exc}); is --out on a shared file system?"
+    if not isinstance(info, dict) or info.get("token") != token:
+        return (f"the lock file {path} is not held by this job's rank 0; is --out the same "
+                "shared folder on every node?")
+    return None
+
+
+# Staged folders of outputs.staged_output_dir: ".<id>.partial-XXXXXXXX" (tempfile.mkdtemp
+# adds 8 characters) and ".<id>.old-XXXXXXXX" (the previous result during the swap).
+_STAGE_RE = re.compile(r"^\.(?P<id>[A-Za-z0-9._-]+)\.(?P<kind>partial|old)-[a-z0-9_]{8}$")
+
+
+def _owned_by_live_process_here(folder):
+    """True when ``folder`` carries the owner file of ``outputs.staged_output_dir`` and it
+    names a live process of this host (a writer outside the cohort lock, such as a
+    ``torch-flatten`` run into ``<out>/<id>``)."""
+    import socket
+
+    from . import outputs
+    owner = getattr(outputs, "OWNER_FILE", None)
+    gone = getattr(outputs, "_owner_gone", None)
+    if owner is None or gone is None:
+        return False
+    try:
+        with open(os.path.join(folder, owner)) as fh:
+            host = json.load(fh).get("host")
+    except (OSError, ValueError, AttributeError):
+        return False
+    return host == socket.gethostname() and not gone(folder)
+
+
+def clean_stale_staging(out):
+    """Remove staging folders that killed runs left in ``out``; call with ``out``'s lock
+    held: then no cohort run can be writing, so only a folder whose owner file names a
+    live process of this host is kept.  Only folders directly in ``out`` and named by
+    :data:`_STAGE_RE` are touched (never links, files, or anything deeper).  An ``.old-``
+    folder whose subject folder is missing (killed between the two renames of the swap)
+    holds the previous complete result: it is put back instead.  Returns the names
+    removed or put back."""
+    import shutil
+
+    from . import outputs
+    owner = getattr(outputs, "OWNER_FILE", None)
+    done = []
+    try:
+        names = sorted(os.listdir(out))
+    except OSError:
+        return done
+    for name in names:
+        m = _STAGE_RE.match(name)
+        path = os.path.join(out, name)
+        if m is None or os.path.islink(path) or not os.path.isdir(path) \
+                or _owned_by_live_process_here(path):
+            continue
+        dest = os.path.join(out, m["id"])
+        if m["kind"] == "old" and not os.path.lexists(dest):
+            try:
+                if owner:
+                    with contextlib.suppress(FileNotFoundError):
+                        os.unlink(os.path.join(path, owner))
+                os.replace(path, dest)
+                done.append(name)
+                continue
+            except OSError:
+                pass
+        shutil.rmtree(path, ignore_errors=True)
+        if not os.path.lexists(path):
+            done.append(name)
+    return done
 
 
 # ---------------------------------------------------------------------------------------
@@ -1167,14 +1437,33 @@ def _default_workers(local_world=1):
     return max(1, min(4, n))
 
 
+def _number(kind, low=None, low_open=False, what=""):
+    """An argparse ``type`` that accepts a finite ``kind`` (int / float) at or above
+    ``low`` (above it with ``low_open``); argparse names the option in its error."""
+    def parse(text):
+        try:
+            v = kind(text)
+        except (TypeError, ValueError):
+            raise argparse.ArgumentTypeError(f"{text!r} is not {what or kind.__name__}") \
+                from None
+        if not math.isfinite(v) or (low is not None and (v <= low if low_open else v < low)):
+            raise argparse.ArgumentTypeError(
+                f"{text!r}: must be {what or 'a finite number'}")
+        return v
+    return parse
+
+
 def build_parser():
     from .optim import DIRECTIONS
+
+    pos_float = _number(float, 0.0, True, "a finite number > 0")
 
     p = argparse.ArgumentParser(
         prog="flatten_cohort.py",
         description="Flatten a cohort of placenta segmentations (folder or CSV manifest); "
                     "without INPUT, a small demo cohort of phantoms is generated and "
-                    "flattened. Writes one DESIGN.md folder per subject plus summary.csv, "
+                    "flattened. Writes one folder per subject (the layout of docs/outputs.md) "
+                    "plus summary.csv, "
                     "summary.json, report.md and report.png. Exit status: 0 all ok, 1 some "
                     "failed, 2 bad usage or input listing, 130 interrupted.",
         epilog="Folder naming rule: <id>_seg.nii.gz (+ optional <id>_image.nii.gz; .nii "
@@ -1188,10 +1477,12 @@ def build_parser():
     p.add_argument("--device", default="cpu",
                    help="cpu or cuda[:n] (default cpu); 'cuda' under torchrun means "
                         "cuda:LOCAL_RANK")
-    p.add_argument("--workers", type=int, default=None, metavar="N",
+    p.add_argument("--workers", type=_number(int, 0, what="an integer >= 0"), default=None,
+                   metavar="N",
                    help="processes for the CPU-bound stages (mask, surface, fTetWild); 0 = "
                         "in the main process (default min(4, CPUs per rank))")
-    p.add_argument("--batch-size", type=int, default=None, metavar="B",
+    p.add_argument("--batch-size", type=_number(int, 1, what="an integer >= 1"), default=None,
+                   metavar="B",
                    help="subjects per batched solve (default 1 on cpu, where batching does "
                         "not speed the solve up and a batch delays its first subject, 8 on "
                         "cuda)")
@@ -1199,18 +1490,26 @@ def build_parser():
                    help="skip subjects whose outputs are complete and match (default)")
     p.add_argument("--no-resume", dest="resume", action="store_false",
                    help="redo every subject (the mesh cache is still used)")
-    p.add_argument("--lam", type=float, default=1.0, help="distortion weight (default 1)")
-    p.add_argument("--tets", type=int, default=6500, metavar="N",
+    p.add_argument("--lam", type=pos_float, default=1.0,
+                   help="distortion weight, > 0 (default 1)")
+    p.add_argument("--tets", type=_number(int, 100, what="an integer >= 100"), default=6500,
+                   metavar="N",
                    help="target tets per subject for fTetWild (default 6500)")
     p.add_argument("--label", type=int, default=None, metavar="N",
                    help="placenta label value (default: any non-zero voxel)")
-    p.add_argument("--voxel-size", type=float, default=None, metavar="MM",
+    p.add_argument("--threshold", type=pos_float, default=None, metavar="T",
+                   help="binarise a probability-map segmentation at T > 0 (voxels >= T; "
+                        "default: the segmentation is a label map; not with --label); part "
+                        "of the options resume checks")
+    p.add_argument("--voxel-size", type=pos_float, default=None, metavar="MM",
                    help="template voxel size (default: smallest input voxel size)")
-    p.add_argument("--h", type=float, default=None, metavar="MM",
+    p.add_argument("--h", type=pos_float, default=None, metavar="MM",
                    help="template half height for every subject (default: per subject)")
-    p.add_argument("--max-iter", type=int, default=None, metavar="N",
+    p.add_argument("--max-iter", type=_number(int, 1, what="an integer >= 1"), default=None,
+                   metavar="N",
                    help="solver iteration cap (default: the solver's)")
-    p.add_argument("--tol", type=float, default=None, help="solver gradient tolerance")
+    p.add_argument("--tol", type=pos_float, default=None,
+                   help="solver gradient tolerance, > 0 (default: the solver's)")
     p.add_argument("--method", default=None, choices=sorted(DIRECTIONS),
                    help="solver direction (default newton; gd is the paper's plain descent)")
     p.add_argument("--no-preview", action="store_true", help="no preview.png per subject")
@@ -1221,7 +1520,7 @@ def build_parser():
                    help="where the demo cohort is generated (default: a temporary folder)")
     p.add_argument("--demo-size", default="demo", help=argparse.SUPPRESS)
     p.add_argument("--demo-n", type=int, default=None, help=argparse.SUPPRESS)
-    p.add_argument("--dist-timeout", type=float, default=24 * 3600.0, metavar="S",
+    p.add_argument("--dist-timeout", type=pos_float, default=24 * 3600.0, metavar="S",
                    help="seconds a rank waits for the others at the final barrier")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     return p
@@ -1242,7 +1541,8 @@ def _options(args):
     swaps = frozenset(i.strip() for a in args.swap_sides for i in a.split(",") if i.strip())
     return CohortOptions(lam=args.lam, target_tets=args.tets, label=args.label,
                          voxel_size=args.voxel_size, h=args.h, solver_options=solver,
-                         preview=not args.no_preview, swap_sides=swaps)
+                         preview=not args.no_preview, swap_sides=swaps,
+                         threshold=args.threshold)
 
 
 def _resolve_device(device, local_rank, world):
@@ -1276,6 +1576,9 @@ def main(argv=None) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
+        if args.label is not None and args.threshold is not None:
+            parser.error("give either --label (one label of an integer labelmap) or "
+                         "--threshold (a probability map), not both")
     except SystemExit as exc:          # argparse: 2 on bad usage, 0 on --help
         return int(exc.code or 0)
     world, rank, local_rank, local_world = _dist_env()
@@ -1283,9 +1586,6 @@ def main(argv=None) -> int:
                else _default_workers(local_world))
     if args.batch_size is None:
         args.batch_size = 8 if str(args.device).startswith("cuda") else 1
-    if workers < 0 or args.batch_size < 1:
-        _err("--workers must be >= 0 and --batch-size >= 1")
-        return EXIT_USAGE
     out = os.path.abspath(args.out)
     if os.path.exists(out) and not os.path.isdir(out):
         _err(f"{out}: output path exists and is not a folder")
@@ -1293,7 +1593,7 @@ def main(argv=None) -> int:
     try:
         with _Dist(args.dist_timeout) as dist:
             return _main(args, dist, workers, out)
-    except ListingError as exc:
+    except (ListingError, InputError) as exc:
         _err(str(exc))
         return EXIT_USAGE
     except KeyboardInterrupt:
@@ -1302,11 +1602,22 @@ def main(argv=None) -> int:
 
 
 def _main(args, dist, workers, out):
+    os.makedirs(out, exist_ok=True)
+    device = _resolve_device(args.device, dist.local_rank, dist.world)
+    with _out_lock(out, dist):
+        return _run_locked(args, dist, workers, out, device)
+
+
+def _run_locked(args, dist, workers, out, device):
     import torch
     world, rank = dist.world, dist.rank
     t0 = time.perf_counter()
-    os.makedirs(out, exist_ok=True)
-    device = _resolve_device(args.device, dist.local_rank, world)
+    if rank == 0:
+        removed = clean_stale_staging(out)
+        if removed and not args.quiet:
+            print(f"{PROG}: cleaned up {len(removed)} staging folder(s) left in {out} by a "
+                  f"run that was killed: {', '.join(removed[:5])}"
+                  + (" ..." if len(removed) > 5 else ""), file=sys.stderr, flush=True)
     # ---- inputs -----------------------------------------------------------------------
     input_desc = args.input
     if args.input is None:
@@ -1334,17 +1645,17 @@ def _main(args, dist, workers, out):
     if world > 1:      # ranks of a node share its cores
         torch.set_num_threads(max(1, (os.cpu_count() or 1) // max(dist.local_world, 1)))
     rank_file = _rank_file(out, rank, world)
-    with _lock(out, rank, world):
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(rank_file)
-        dist.barrier()                   # no rank reads a stale file of another
-        res = run_cohort(subjects, out, options, device=device, workers=workers,
-                         batch_size=args.batch_size, resume=args.resume, rank=rank,
-                         world_size=world, quiet=args.quiet)
-        from .outputs import write_json
-        write_json(rank_file, {"records": res["records"], "wall_seconds": res["wall_seconds"],
-                               "processed": res["processed"],
-                               "interrupted": res["interrupted"]})
+    os.makedirs(os.path.dirname(rank_file), exist_ok=True)
+    with contextlib.suppress(FileNotFoundError):
+        os.unlink(rank_file)
+    dist.barrier()                   # no rank reads a stale file of another
+    res = run_cohort(subjects, out, options, device=device, workers=workers,
+                     batch_size=args.batch_size, resume=args.resume, rank=rank,
+                     world_size=world, quiet=args.quiet)
+    from .outputs import write_json
+    write_json(rank_file, {"records": res["records"], "wall_seconds": res["wall_seconds"],
+                           "processed": res["processed"],
+                           "interrupted": res["interrupted"]})
     dist.barrier()
     if rank != 0:
         # Wait until rank 0 has written the summary: torchrun stops the other ranks as
@@ -1355,6 +1666,41 @@ def _main(args, dist, workers, out):
         return _merge(args, out, world, subjects, input_desc, options, workers, t0)
     finally:
         dist.barrier()
+
+
+def reconcile(records, out, options):
+    """The records as the subject folders now are: every ``ok`` record is checked against
+    ``<out>/<id>`` (:func:`subject_status` with the record's input hash) and its headline
+    metrics, warnings, seconds and batch are read back from the folder's metrics.json, so
+    the summary says what is on disk even if something rewrote a folder during the run.
+    A folder that no longer holds this run's result turns its record ``failed``, with
+    the reason.  Failed records are kept as they are."""
+    fixed = []
+    for r in records:
+        if r["status"] != "ok":
+            fixed.append(r)
+            continue
+        sdir = os.path.join(out, r["id"])
+        done, why, metrics = subject_status(sdir, {"input": r.get("input_sha256")}, options,
+                                            r["id"] in options.swap_sides)
+        r = dict(r)
+        if not done:
+            r.update(_headline({}))
+            r.update(status="failed", out_dir="", warnings=[], reused=False,
+                     error=f"{sdir}: the folder no longer holds this run's result "
+                           f"({why}); was another run writing to this output folder? "
+                           "Rerun the cohort")
+        else:
+            r.update(_headline(metrics))
+            r["warnings"] = [str(w) for w in metrics.get("warnings") or []]
+            sec = metrics.get("seconds")
+            if isinstance(sec, dict):
+                r["seconds"] = {k: float(v) for k, v in sec.items()
+                                if isinstance(v, (int, float))}
+            r["batch"] = ((metrics.get("cohort") or {}).get("batch") or {}).get("index",
+                                                                               r["batch"])
+        fixed.append(r)
+    return fixed
 
 
 def _merge(args, out, world, subjects, input_desc, options, workers, t0):
@@ -1371,6 +1717,7 @@ def _merge(args, out, world, subjects, input_desc, options, workers, t0):
     if sorted(ids) != sorted(s.id for s in subjects) or len(set(ids)) != len(ids):
         raise RuntimeError("internal error: the ranks' subjects do not cover the cohort "
                            "exactly once")
+    records = reconcile(records, out, options)
     wall = time.perf_counter() - t0
     meta = cohort_stats(records, wall, processed)
     meta.update({"input": input_desc, "out": out, "world_size": world, "workers": workers,

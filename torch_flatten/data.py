@@ -26,11 +26,15 @@ import csv
 import hashlib
 import json
 import os
+import zlib
 
 import numpy as np
 import torch
 
-__all__ = ["FlattenedCohort", "FlattenTransform", "load_sample", "crop_or_pad"]
+from .errors import InputError
+
+__all__ = ["FlattenedCohort", "FlattenTransform", "load_sample", "crop_or_pad",
+           "SampleReadError"]
 
 _NEEDED = ("flat_image.nii.gz", "flat_mask.nii.gz", "flat_labels.nii.gz", "metrics.json")
 
@@ -62,20 +66,56 @@ def _shifted_affine(affine, offset):
     return np.asarray(affine, np.float64) @ t
 
 
+class SampleReadError(InputError):
+    """A file of a flattened subject that cannot be read (truncated, corrupt); ``path``
+    names the file, the message the subject.
+
+    It can be rebuilt from its message alone, so a DataLoader worker's copy of it is
+    raised as this class in the main process (not as a bare ``RuntimeError``)."""
+
+    def __init__(self, path, problem=None):
+        if problem is None:       # rebuilt from str(err), as torch's ExceptionWrapper does
+            ValueError.__init__(self, path)
+            self.path, self.problem = str(path), str(path)
+        else:
+            super().__init__(path, problem)
+
+    def __reduce__(self):
+        return type(self), (self.path, self.problem)
+
+
 def load_sample(subject_dir, sid=None, *, coords=False, shape=None, coords_shape=None,
                 image=True):
-    """Read one subject folder (DESIGN.md layout) as the sample dict (module docstring)."""
+    """Read one subject folder (layout of docs/outputs.md) as the sample dict (module
+    docstring).
+
+    Raises
+    ------
+    SampleReadError : a file that is missing, truncated or corrupt (an
+        :class:`~torch_flatten.errors.InputError` naming the subject and the file).
+    """
     import nibabel as nib
 
+    sid = sid if sid is not None else os.path.basename(os.path.normpath(subject_dir))
+
     def read(name):
-        img = nib.load(os.path.join(subject_dir, name))
-        return np.asarray(img.dataobj), np.asarray(img.affine, np.float64)
+        path = os.path.join(subject_dir, name)
+        try:
+            img = nib.load(path)
+            # Read the voxels here: a truncated .nii.gz only fails when its data is read.
+            return np.asarray(img.dataobj), np.asarray(img.affine, np.float64)
+        except (OSError, EOFError, ValueError, zlib.error,
+                nib.filebasedimages.ImageFileError) as exc:
+            raise SampleReadError(path, f"subject {sid!r}: cannot read {name} "
+                                        f"({type(exc).__name__}: {exc}); the file is "
+                                        "truncated or corrupt: rerun the cohort on this "
+                                        "subject") from None
 
     mask, affine = read("flat_mask.nii.gz")
     labels, _ = read("flat_labels.nii.gz")
     mask = mask.astype(bool)[None]
     labels = labels.astype(np.int64)[None]
-    sample = {"id": sid if sid is not None else os.path.basename(os.path.normpath(subject_dir))}
+    sample = {"id": sid}
     if image:
         img, _ = read("flat_image.nii.gz")
         img = img.astype(np.float32)
@@ -130,10 +170,12 @@ class FlattenedCohort(torch.utils.data.Dataset):
         if not os.path.isdir(self.root):
             raise FileNotFoundError(f"{self.root}: no such cohort folder")
         if ids is None:
+            from .cohort import csv_unescape
             summary = os.path.join(self.root, "summary.csv")
             if os.path.isfile(summary):
-                with open(summary, newline="") as fh:
-                    ids = [r["id"] for r in csv.DictReader(fh) if r.get("status") == "ok"]
+                with open(summary, newline="") as fh:    # ids such as -2-3 are escaped
+                    ids = [csv_unescape(r["id"]) for r in csv.DictReader(fh)
+                           if r.get("status") == "ok"]
             else:
                 ids = [n for n in os.listdir(self.root) if not n.startswith(".")
                        and os.path.isdir(os.path.join(self.root, n))]
@@ -158,8 +200,13 @@ class FlattenedCohort(torch.utils.data.Dataset):
 
     def metrics(self, i):
         """The subject's metrics.json as a dict."""
-        with open(os.path.join(self.root, self.ids[i], "metrics.json")) as fh:
-            return json.load(fh)
+        path = os.path.join(self.root, self.ids[i], "metrics.json")
+        try:
+            with open(path) as fh:
+                return json.load(fh)
+        except (OSError, ValueError) as exc:
+            raise SampleReadError(path, f"subject {self.ids[i]!r}: cannot read metrics.json "
+                                        f"({exc})") from None
 
 
 class FlattenTransform:
@@ -177,6 +224,8 @@ class FlattenTransform:
     cache_dir : folder for cached results.
     label, lam, target_tets, voxel_size, h, solver_options, preview : as
         :func:`torch_flatten.pipeline.flatten_subject`.
+    threshold : binarise a probability-map segmentation at this value (as the cohort
+        runner's ``--threshold``).
     device : solver / resampling device.
     coords, shape, coords_shape, image : as :class:`FlattenedCohort`.
 
@@ -185,14 +234,14 @@ class FlattenTransform:
 
     def __init__(self, cache_dir, *, label=None, lam=1.0, target_tets=6500, voxel_size=None,
                  h=None, solver_options=None, preview=False, device="cpu", coords=False,
-                 shape=None, coords_shape=None, image=True):
+                 shape=None, coords_shape=None, image=True, threshold=None):
         from .cohort import CohortOptions
 
         self.cache_dir = os.path.abspath(os.fspath(cache_dir))
         self.options = CohortOptions(lam=lam, target_tets=target_tets, label=label,
                                      voxel_size=voxel_size, h=h,
                                      solver_options=dict(solver_options or {}),
-                                     preview=preview)
+                                     preview=preview, threshold=threshold)
         self.device = device
         self.load_kw = {"coords": coords, "shape": shape, "coords_shape": coords_shape,
                         "image": image}
