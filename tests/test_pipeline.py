@@ -1,4 +1,5 @@
-"""End to end: synthetic curved placenta NIfTI -> flatten_subject -> DESIGN.md outputs.
+"""End to end: synthetic curved placenta NIfTI -> flatten_subject -> the outputs of
+docs/outputs.md.
 
 One module-scoped run (4D image on an oblique, anisotropic grid) is shared by most tests;
 a second run writes the same phantom on permuted and mirrored voxel axes (det < 0).
@@ -12,6 +13,7 @@ import pytest
 import torch
 
 from conftest import TEST_TETS, make_phantom, save_nifti
+import torch_flatten
 from torch_flatten import pipeline, resample
 from torch_flatten.pipeline import flatten_subject
 
@@ -60,6 +62,9 @@ def test_outputs_and_metrics(run_a):
     d = run_a["dir"]
     assert sorted(os.listdir(d)) == sorted(pipeline.OUTPUT_FILES)
     m = json.load(open(os.path.join(d, "metrics.json")))
+    # The marker that lets --force recognise a previous result.
+    assert m["torch_flatten"] == {"version": torch_flatten.__version__, "kind": "subject"}
+    assert m["inputs"]["threshold"] is None
     for key in ("template_distance_vox", "distortion_above_min", "log2_detJ", "log2_edge_ratio",
                 "flipped_tets", "iterations", "converged", "grad_norm", "h_mm", "n_verts",
                 "n_tets", "backend", "seconds"):
@@ -241,6 +246,7 @@ def test_flat_image_has_no_background_at_the_surface(run_a, tmp_path):
     np.testing.assert_allclose(fi[inside], 1.0, rtol=0, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_output_folder_rules_and_nothing_half_written(run_a, tmp_path, monkeypatch):
     mesh = os.path.join(run_a["dir"], "mesh.npz")
     out = tmp_path / "o"
@@ -249,7 +255,19 @@ def test_output_folder_rules_and_nothing_half_written(run_a, tmp_path, monkeypat
     from torch_flatten.outputs import OutputDirError
     with pytest.raises(OutputDirError, match="not empty"):
         flatten_subject(run_a["seg"], None, out, mesh=mesh, solver_options={"max_iter": 5})
-    # A failure while writing leaves the old folder as it was and no partial folder.
+    # force does not replace a folder that is not a previous result.
+    with pytest.raises(OutputDirError, match=r"not torch_flatten outputs \(old.txt\)"):
+        flatten_subject(run_a["seg"], None, out, mesh=mesh, force=True,
+                        solver_options={"max_iter": 5})
+    assert os.listdir(out) == ["old.txt"]
+    (out / "old.txt").unlink()
+    # No image: the cleaned mask is resampled as flat_image.
+    res = flatten_subject(run_a["seg"], None, out, mesh=mesh, solver_options={"max_iter": 5})
+    fi, _ = _load(out, "flat_image.nii.gz")
+    assert fi.ndim == 3 and 0.0 <= fi.min() and fi.max() <= 1.0 + 1e-6
+    assert res["metrics"]["inputs"]["image"] is None
+    before = {n: os.path.getmtime(out / n) for n in os.listdir(out)}
+    # A failure while writing leaves the old result as it was and no partial folder.
     import torch_flatten.pipeline as pl
 
     def boom(*a, **k):
@@ -258,17 +276,35 @@ def test_output_folder_rules_and_nothing_half_written(run_a, tmp_path, monkeypat
     with pytest.raises(RuntimeError, match="disk full"):
         flatten_subject(run_a["seg"], None, out, mesh=mesh, force=True,
                         solver_options={"max_iter": 5})
-    assert os.listdir(out) == ["old.txt"]
+    assert {n: os.path.getmtime(out / n) for n in os.listdir(out)} == before
     assert sorted(os.listdir(tmp_path)) == ["o"]
     monkeypatch.undo()
-    # With force it is replaced; no image: the cleaned mask is resampled as flat_image.
-    res = flatten_subject(run_a["seg"], None, out, mesh=mesh, force=True,
-                          solver_options={"max_iter": 5})
-    assert "old.txt" not in os.listdir(out) and "metrics.json" in os.listdir(out)
-    fi, _ = _load(out, "flat_image.nii.gz")
-    assert fi.ndim == 3 and 0.0 <= fi.min() and fi.max() <= 1.0 + 1e-6
-    assert res["metrics"]["inputs"]["image"] is None
+    # With force a previous result is replaced.
+    flatten_subject(run_a["seg"], run_a["img"], out, mesh=mesh, force=True,
+                    solver_options={"max_iter": 5}, preview=False)
+    assert sorted(os.listdir(out)) == sorted(f for f in pipeline.OUTPUT_FILES
+                                             if f != "preview.png")
     assert sorted(os.listdir(tmp_path)) == ["o"]
+    # finish_subject applies the same rules: never over the folder of an input.
+    prep = pipeline.prepare_subject(run_a["seg"], None, mesh=os.path.join(out, "mesh.npz"))
+    res = torch_flatten.flatten_mesh(**{k: v for k, v in prep.solver_input().items()},
+                                     max_iter=2)
+    with pytest.raises(OutputDirError, match="it holds the input mesh"):
+        pipeline.finish_subject(prep, res, out, force=True)
+    assert "mesh.npz" in os.listdir(out)
+
+
+def test_progress_start_events_and_the_old_callback(run_a, tmp_path):
+    """A callback with an ``event`` keyword hears each stage start and end, in order; a
+    3-argument callback still hears only the ends (run_a's)."""
+    events = []
+    flatten_subject(run_a["seg"], None, tmp_path / "o", mesh=os.path.join(run_a["dir"], "mesh.npz"),
+                    solver_options={"max_iter": 2}, preview=False,
+                    progress=lambda s, t, m, event="end": events.append((event, s)))
+    assert events == [("start", "load"), ("end", "load"), ("start", "mask"), ("end", "mask"),
+                      ("start", "tets"), ("end", "tets"), ("start", "solve"),
+                      ("end", "labels"), ("end", "solve"), ("start", "resample"),
+                      ("end", "resample"), ("start", "write"), ("end", "write")]
 
 
 def test_flat_placenta_side_choice_is_flagged_ambiguous(tmp_path):
@@ -285,5 +321,20 @@ def test_flat_placenta_side_choice_is_flagged_ambiguous(tmp_path):
     assert abs(m["sides"]["margin"]) < 0.2
     hint = [w for w in m["warnings"] if "ambiguous" in w]
     assert len(hint) == 1
-    assert f"torch-flatten {seg} --out {tmp_path / 'out'} --force --swap-sides --mesh " \
+    assert f"torch-flatten {seg} --out {tmp_path / 'out'}_swapped --swap-sides --mesh " \
         f"{tmp_path / 'out' / 'mesh.npz'}" in hint[0]
+
+
+def test_threshold_selects_a_probability_map(run_a, tmp_path):
+    """``threshold`` reaches imaging.select_label: a probability map cut at T."""
+    from torch_flatten.errors import InputError
+
+    seg = run_a["ph"]["seg"] > 0
+    prob = np.where(seg, 0.8, 0.1).astype(np.float32)
+    prob[tuple(np.argwhere(seg)[:40].T)] = 0.3          # a few low-probability voxels
+    path = save_nifti(tmp_path / "prob.nii.gz", prob, run_a["ph"]["affine"])
+    mesh = os.path.join(run_a["dir"], "mesh.npz")
+    prep = pipeline.prepare_subject(path, mesh=mesh, threshold=0.5)
+    assert prep.threshold == 0.5 and prep.raw_voxels == int((prob >= 0.5).sum())
+    with pytest.raises(InputError, match="--threshold"):
+        pipeline.prepare_subject(path, mesh=mesh)

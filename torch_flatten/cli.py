@@ -2,22 +2,29 @@
 
 Flatten one subject::
 
-    torch-flatten SEG [--image IMG] --out DIR [--label N] [--device cpu|cuda] [--lam L]
-                  [--tets N] [--voxel-size MM] [--mesh PATH] [--h MM] [--max-iter N]
-                  [--force] [--no-preview] [--quiet]
+    torch-flatten SEG [--image IMG] --out DIR [--label N | --threshold T]
+                  [--device cpu|cuda] [--lam L] [--tets N] [--voxel-size MM] [--mesh PATH]
+                  [--h MM] [--max-iter N] [--swap-sides] [--force] [--no-preview] [--quiet]
 
 Map a template-space volume (labels, a drawn landmark, a statistic map) back onto the
 original grid of a flattened subject::
 
     torch-flatten unflatten RESULT_DIR VOLUME --out OUT.nii.gz [--order 0|1]
 
-One progress line per stage goes to stderr, a one-screen summary at the end to stdout.
-Exit status: 0 success, 2 bad input (``torch-flatten: error: <file>: <problem>``), 1
-any other failure (meshing, solver, ...).
+The output files are described in docs/outputs.md.  A line goes to stderr when each stage
+starts (``torch-flatten: tets ...``) and when it ends (with its seconds), a one-screen
+summary at the end to stdout.
+
+Exit status: 0 success; 2 bad input, a bad option value or an output folder that cannot
+be used (``torch-flatten: error: <file or option>: <problem>``), checked before any work;
+1 any other failure: meshing, the solver, or writing the outputs (``torch-flatten: error:
+<file>: could not write: <reason> (<ERRNO>); ...``: disk full, file too large, ...; the
+output folder is left as it was); 130 interrupted.
 """
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 import warnings
@@ -25,46 +32,90 @@ import warnings
 __all__ = ["main", "build_parser", "build_unflatten_parser"]
 
 PROG = "torch-flatten"
+# Python argument names (ArgumentError.name) -> the option a user typed.
+_OPTION = {"device": "--device", "lam": "--lam", "target_tets": "--tets",
+           "voxel_size": "--voxel-size", "h": "--h", "max_iter": "--max-iter",
+           "label": "--label", "threshold": "--threshold", "out_dir": "--out",
+           "swap_sides": "--swap-sides"}
 
 
 def _err(msg):
     print(f"{PROG}: error: {msg}", file=sys.stderr)
 
 
+def _number(text):
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+
+
+def _positive(text):
+    v = _number(text)
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0 (got {text})")
+    return v
+
+
+def _int_at_least(low):
+    def parse(text):
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+        if v < low:
+            raise argparse.ArgumentTypeError(f"must be an integer >= {low} (got {text})")
+        return v
+    return parse
+
+
 def build_parser():
+    from . import __version__
+
     p = argparse.ArgumentParser(
         prog=PROG,
         description="Flatten a placenta segmentation (and its image) onto the two-plane "
-                    "template. Outputs (DESIGN.md): flat_image/flat_mask/flat_labels/coords "
-                    ".nii.gz, mesh_original/mesh_flat .vtu, mesh.npz, metrics.json, "
-                    "preview.png. Also: 'torch-flatten unflatten RESULT_DIR VOLUME --out "
-                    "OUT' maps a template-space volume back to the original grid.")
-    p.add_argument("seg", metavar="SEG", help="segmentation NIfTI (labelmap)")
+                    "template. Outputs (see docs/outputs.md): flat_image/flat_mask/"
+                    "flat_labels/coords .nii.gz, mesh_original/mesh_flat .vtu, mesh.npz, "
+                    "metrics.json, preview.png. Also: 'torch-flatten unflatten RESULT_DIR "
+                    "VOLUME --out OUT' maps a template-space volume back to the original "
+                    "grid. Exit status 2: bad input or option; 1: any other failure.")
+    p.add_argument("seg", metavar="SEG",
+                   help="segmentation NIfTI (labelmap, or a probability map with --threshold)")
     p.add_argument("--image", metavar="IMG", help="image NIfTI on the same grid (3D or 4D)")
-    p.add_argument("--out", metavar="DIR", required=True, help="output folder (absent or empty)")
+    p.add_argument("--out", metavar="DIR", required=True,
+                   help="output folder: absent or empty (with --force: a previous "
+                        "torch-flatten result)")
     p.add_argument("--label", type=int, default=None, metavar="N",
                    help="placenta label value in SEG (default: any non-zero voxel)")
+    p.add_argument("--threshold", type=_positive, default=None, metavar="T",
+                   help="SEG is a probability map: voxels >= T are placenta")
     p.add_argument("--device", default="cpu", help="cpu or cuda[:n] (default cpu)")
-    p.add_argument("--lam", type=float, default=1.0, help="distortion weight (default 1)")
-    p.add_argument("--tets", type=int, default=6500, metavar="N",
-                   help="target number of tets for fTetWild (default 6500)")
-    p.add_argument("--voxel-size", type=float, default=None, metavar="MM",
+    p.add_argument("--lam", type=_positive, default=1.0, metavar="L",
+                   help="distortion weight, > 0 (default 1)")
+    p.add_argument("--tets", type=_int_at_least(100), default=6500, metavar="N",
+                   help="target number of tets (default 6500)")
+    p.add_argument("--voxel-size", type=_positive, default=None, metavar="MM",
                    help="template voxel size (default: smallest input voxel size)")
     p.add_argument("--mesh", metavar="PATH",
                    help="use this mesh (mesh.npz of an earlier run, or .vtu) instead of "
                         "meshing: reproducible reruns")
-    p.add_argument("--h", type=float, default=None, metavar="MM",
-                   help="template half height (default: 95th percentile of the mask's "
-                        "distance transform)")
-    p.add_argument("--max-iter", type=int, default=None, metavar="N",
+    p.add_argument("--h", type=_positive, default=None, metavar="MM",
+                   help="fix the template half height (mm); by default h is solved for "
+                        "jointly with the map, and the 95th percentile of the mask's "
+                        "distance transform only starts that fit")
+    p.add_argument("--max-iter", type=_int_at_least(1), default=None, metavar="N",
                    help="solver iteration cap (default: the solver's)")
     p.add_argument("--swap-sides", action="store_true",
                    help="exchange the fetal and maternal sides of the automatic labelling "
                         "(for a placenta that came out upside down; pair it with --mesh "
-                        "OUT/mesh.npz to keep the same mesh)")
-    p.add_argument("--force", action="store_true", help="replace a non-empty output folder")
+                        "OLD_OUT/mesh.npz and a new --out to keep the same mesh)")
+    p.add_argument("--force", action="store_true",
+                   help="replace an output folder that holds a previous torch-flatten "
+                        "result (and nothing else)")
     p.add_argument("--no-preview", action="store_true", help="do not write preview.png")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.add_argument("--version", action="version", version=f"{PROG} {__version__}")
     return p
 
 
@@ -158,12 +209,16 @@ def main(argv=None) -> int:
         return _unflatten(argv[1:])
     args = build_parser().parse_args(argv)
 
-    from .imaging import InputError
-    from .mesh import MeshError
-    from .outputs import OutputDirError
+    from .errors import ArgumentError, InputError, MeshError
+    from .outputs import OutputWriteError
 
-    def progress(stage, seconds, msg):
-        if not args.quiet:
+    def progress(stage, seconds, msg, event="end"):
+        if args.quiet:
+            return
+        if event == "start":
+            print(f"{PROG}: {stage} ..." + (f"  {msg}" if msg else ""), file=sys.stderr,
+                  flush=True)
+        else:
             print(f"{PROG}: {stage:<9s}{seconds:8.2f} s  {msg}", file=sys.stderr, flush=True)
 
     def show(message, category, filename, lineno, file=None, line=None):
@@ -181,21 +236,22 @@ def main(argv=None) -> int:
             from .pipeline import flatten_subject
 
             out = flatten_subject(args.seg, args.image, args.out, label=args.label,
-                                  device=args.device, lam=args.lam, target_tets=args.tets,
-                                  voxel_size=args.voxel_size, force=args.force,
-                                  mesh=args.mesh, h=args.h, progress=progress,
-                                  solver_options=opts, preview=not args.no_preview)
-        except (InputError, OutputDirError) as exc:
+                                  threshold=args.threshold, device=args.device, lam=args.lam,
+                                  target_tets=args.tets, voxel_size=args.voxel_size,
+                                  force=args.force, mesh=args.mesh, h=args.h,
+                                  progress=progress, solver_options=opts,
+                                  preview=not args.no_preview)
+        except InputError as exc:           # OutputDirError included
             _err(str(exc))
             return 2
+        except ArgumentError as exc:
+            _err(f"{_OPTION.get(exc.name, exc.name)}: {exc.problem}")
+            return 2
+        except OutputWriteError as exc:
+            _err(str(exc))
+            return 1
         except MeshError as exc:
             _err(f"{args.mesh or args.seg}: could not flatten the mesh: {exc}")
-            return 1
-        except ValueError as exc:
-            if "device" in str(exc) or "CUDA" in str(exc):
-                _err(f"--device {args.device}: {exc}")
-                return 2
-            _err(f"{args.seg}: {type(exc).__name__}: {exc}")
             return 1
         except KeyboardInterrupt:
             _err("interrupted; nothing written")

@@ -6,13 +6,17 @@ holes, smoothing, h from the distance transform), ``surface`` (marching cubes in
 mm), ``tets`` (fTetWild), ``labels`` and ``solve`` (:func:`torch_flatten.flatten_mesh`),
 ``resample`` (template image, mask, labels; coordinates back on the input grid),
 ``write``.  ``mesh`` is ``mask + surface + tets`` (the contract's name), ``total`` all.
+The output files are described in docs/outputs.md.
 
 Reproducibility: fTetWild is not reproducible run to run, so the mesh used is always
 written as ``mesh.npz``; passing it back (``mesh=`` / ``--mesh``) skips surface and
 meshing and everything after that is deterministic.
 
-The subject is written into a temporary sibling folder and renamed into place at the
-end: a failure leaves nothing half-written.
+The output folder is checked before any work (it must be creatable, or empty, or with
+``force`` hold a previous torch_flatten result and nothing else; never an input's folder
+or the working directory).  The subject is written into a temporary sibling folder and
+renamed into place at the end: a failure leaves nothing half-written, and a failed write
+raises :class:`~torch_flatten.outputs.OutputWriteError` naming the file and the cause.
 
 For cohorts the work is split in stages that can run in different places:
 :func:`prepare_subject` (load .. tets: CPU-bound, returns a picklable
@@ -23,6 +27,7 @@ For cohorts the work is split in stages that can run in different places:
 """
 from __future__ import annotations
 
+import inspect
 import os
 import time
 import warnings
@@ -32,8 +37,9 @@ import numpy as np
 import torch
 
 from . import imaging
-from .imaging import InputError
-from .outputs import (staged_output_dir, check_output_dir, write_json, write_nifti,
+from .errors import ArgumentError, InputError
+from .outputs import (OUTPUT_FILES, RESULT_KEY, check_output_dir, remove_stale_stages,
+                      result_marker, staged_output_dir, write_json, write_nifti,
                       write_preview, write_vtu)
 from .resample import FlatMap
 
@@ -41,18 +47,56 @@ __all__ = ["flatten_subject", "prepare_subject", "finish_subject", "PreparedSubj
            "STAGES", "OUTPUT_FILES"]
 
 STAGES = ("load", "mask", "surface", "tets", "labels", "solve", "resample", "write")
-OUTPUT_FILES = ("flat_image.nii.gz", "flat_mask.nii.gz", "flat_labels.nii.gz",
-                "coords.nii.gz", "mesh_original.vtu", "mesh_flat.vtu", "mesh.npz",
-                "metrics.json", "preview.png")
-# flat_labels voxel values (DESIGN.md); the solver's vertex labels are 0..3.
+# flat_labels voxel values (docs/outputs.md); the solver's vertex labels are 0..3.
 VOXEL_LABELS = {"fetal": 1, "maternal": 2, "rim": 3, "interior": 4}
 
 
 def _check_device(device):
-    dev = torch.device(device)
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError, ValueError) as exc:
+        raise ArgumentError("device", f"{device!r} is not a device (expected cpu or "
+                                      f"cuda[:n]): {exc}") from None
     if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"device {device!r} requested but CUDA is not available here")
+        raise ArgumentError("device", f"{device!r} requested but CUDA is not available here")
     return str(dev)
+
+
+class _Progress:
+    """Calls a ``progress`` callback: ``(stage, seconds, message)`` when a stage ends and,
+    when the callback takes an ``event`` keyword, ``(stage, 0.0, message, event="start")``
+    when it starts (``event="end"`` on the end calls)."""
+
+    def __init__(self, callback):
+        self.callback = callback
+        self.events = callback is not None and _takes_event(callback)
+
+    def start(self, stage, msg=""):
+        if self.events:
+            self.callback(stage, 0.0, msg, event="start")
+
+    def end(self, stage, seconds, msg=""):
+        if self.callback is None:
+            return
+        if self.events:
+            self.callback(stage, seconds, msg, event="end")
+        else:
+            self.callback(stage, seconds, msg)
+
+
+def _takes_event(callback):
+    try:
+        params = inspect.signature(callback).parameters.values()
+    except (TypeError, ValueError):
+        return False
+    return any((p.name == "event" and p.kind != p.POSITIONAL_ONLY) or p.kind == p.VAR_KEYWORD
+               for p in params)
+
+
+def _inputs(seg, image, mesh):
+    """The input files an output folder must never replace."""
+    files = {"segmentation": seg, "image": image, "mesh": mesh}
+    return {k: os.fspath(v) for k, v in files.items() if isinstance(v, (str, os.PathLike))}
 
 
 def _mesh_input(mesh, mask_world_lo, mask_world_hi, seg_path):
@@ -97,6 +141,7 @@ class PreparedSubject:
     ----------
     seg_path, image_path : the input files (``image_path`` None without an image).
     label : the placenta label used (None: any non-zero voxel).
+    threshold : the probability-map cut used (None: a labelmap).
     shape3 : input grid shape; affine : (4, 4) voxel -> world mm; header : the
         segmentation's nibabel header (copied into ``coords.nii.gz``).
     mask : (X, Y, Z) bool, the cleaned placenta mask.
@@ -131,6 +176,7 @@ class PreparedSubject:
     notes: list = field(default_factory=list)
     image: object = None
     image_frames: int = 0
+    threshold: object = None
 
     @property
     def zooms(self) -> np.ndarray:
@@ -139,6 +185,12 @@ class PreparedSubject:
     @property
     def voxel_min(self) -> float:
         return float(self.zooms.min())
+
+    def input_files(self) -> dict:
+        """``{what: path}`` of the input files (segmentation, image, mesh file)."""
+        src = str(self.mesh_info.get("source", ""))
+        mesh = src[len("file:"):] if src.startswith("file:") else None
+        return _inputs(self.seg_path, self.image_path, mesh)
 
     def solver_input(self) -> dict:
         """The mesh entry for :func:`torch_flatten.flatten_batch` (``verts``, ``tets``,
@@ -150,8 +202,8 @@ class PreparedSubject:
                 "voxel_size": self.voxel_min}
 
 
-def prepare_subject(seg, image=None, *, label=None, target_tets=6500, mesh=None, h=None,
-                    progress=None, mesh_options=None, keep_image=True):
+def prepare_subject(seg, image=None, *, label=None, threshold=None, target_tets=6500,
+                    mesh=None, h=None, progress=None, mesh_options=None, keep_image=True):
     """Load, validate, clean the mask and mesh one subject (the CPU-bound stages).
 
     Parameters are those of :func:`flatten_subject` (``mesh_options`` goes to
@@ -168,13 +220,15 @@ def prepare_subject(seg, image=None, *, label=None, target_tets=6500, mesh=None,
     """
     seconds = {}
     notes = []
+    prog = _Progress(progress)
 
     def report(stage, t0, msg=""):
         seconds[stage] = time.perf_counter() - t0
-        if progress is not None:
-            progress(stage, seconds[stage], msg)
+        prog.end(stage, seconds[stage], msg)
 
     # ---- load --------------------------------------------------------------------
+    prog.start("load", f"reading {os.fspath(seg)}"
+               + (f" and {os.fspath(image)}" if image is not None else ""))
     t0 = time.perf_counter()
     segv = imaging.load_segmentation(seg)
     imgv = imaging.load_image(image, segv) if image is not None else None
@@ -183,22 +237,25 @@ def prepare_subject(seg, image=None, *, label=None, target_tets=6500, mesh=None,
     report("load", t0, f"{segv.shape3} voxels of {np.round(zooms, 3).tolist()} mm"
            + (f", image with {imgv.n_frames} frame(s)" if imgv is not None else ", no image"))
     # ---- mask --------------------------------------------------------------------
+    prog.start("mask", "label choice, clean-up, h from the distance transform")
     t0 = time.perf_counter()
-    raw = imaging.select_label(segv, label)
+    raw = imaging.select_label(segv, label, threshold=threshold, notes=notes)
     prep = imaging.preprocess_mask(raw, zooms, segv.path)
-    for w in prep.warnings:
-        notes.append(w)
+    for w in notes + list(prep.warnings):       # select_label's notes, then the clean-up's
         warnings.warn(f"{segv.path}: {w}", stacklevel=2)
+    notes.extend(prep.warnings)
     h_source = "given" if h is not None else "edt_p95"
     h_mm = float(h) if h is not None else imaging.half_height_from_mask(prep.mask, zooms)
     report("mask", t0, f"{int(prep.mask.sum())} voxels, {prep.n_components} piece(s), "
                        f"h = {h_mm:.2f} mm")
     # ---- surface + tets ----------------------------------------------------------
     if mesh is None:
+        prog.start("surface", "marching cubes")
         t0 = time.perf_counter()
         sv, sf = imaging.extract_surface(prep.field, segv.affine)
         sv, sf = imaging.clean_surface(sv, sf, segv.path)
         report("surface", t0, f"{len(sv)} vertices, {len(sf)} triangles")
+        prog.start("tets", f"meshing, about {int(target_tets)} tets")
         t0 = time.perf_counter()
         verts, tets, tinfo = imaging.tetrahedralize(sv, sf, target_tets, path=segv.path,
                                                     **dict(mesh_options or {}))
@@ -207,6 +264,7 @@ def prepare_subject(seg, image=None, *, label=None, target_tets=6500, mesh=None,
         report("tets", t0, f"{len(tets)} tets, {len(verts)} vertices (edge "
                            f"{tinfo['edge_length_mm']:.2f} mm)")
     else:
+        prog.start("tets", "reading the given mesh")
         t0 = time.perf_counter()
         lo, hi = _mask_world_box(prep.mask, segv.affine)
         verts, tets, src = _mesh_input(mesh, lo - 2 * vox_min, hi + 2 * vox_min, segv.path)
@@ -221,15 +279,16 @@ def prepare_subject(seg, image=None, *, label=None, target_tets=6500, mesh=None,
         h=h_mm, h_source=h_source, verts=np.asarray(verts, np.float64),
         tets=np.asarray(tets, np.int64), mesh_info=mesh_info, seconds=seconds, notes=notes,
         image=imgv if keep_image else None,
-        image_frames=(imgv.n_frames if imgv is not None else 0))
+        image_frames=(imgv.n_frames if imgv is not None else 0), threshold=threshold)
 
 
 def _swap_sides_command(prepared, out_dir):
     """The torch-flatten command that redoes a subject on its saved mesh with fetal and
-    maternal exchanged (the ambiguous-sides hint)."""
+    maternal exchanged (the ambiguous-sides hint).  It writes a new folder beside
+    ``out_dir``: a folder holding the input mesh is never replaced."""
     out = os.path.abspath(out_dir)
     img = f" --image {prepared.image_path}" if prepared.image_path else ""
-    return (f"torch-flatten {prepared.seg_path}{img} --out {out} --force --swap-sides "
+    return (f"torch-flatten {prepared.seg_path}{img} --out {out}_swapped --swap-sides "
             f"--mesh {os.path.join(out, 'mesh.npz')}")
 
 
@@ -256,7 +315,10 @@ def finish_subject(prepared, result, out_dir, *, device="cpu", voxel_size=None, 
     """
     t_fin = time.perf_counter()
     device = _check_device(device)
-    check_output_dir(out_dir, force)
+    inputs = prepared.input_files()
+    remove_stale_stages(out_dir)
+    check_output_dir(out_dir, force, inputs)
+    prog = _Progress(progress)
     res = result
     seconds = dict(prepared.seconds)
     notes = list(prepared.notes)
@@ -275,12 +337,13 @@ def finish_subject(prepared, result, out_dir, *, device="cpu", voxel_size=None, 
     seconds["solve"] = max(t_flat - seconds["labels"], 0.0)
     if progress is not None:
         counts = np.bincount(np.asarray(res.labels), minlength=4)
-        progress("labels", seconds["labels"], f"{counts[1]} fetal, {counts[2]} maternal, "
+        prog.end("labels", seconds["labels"], f"{counts[1]} fetal, {counts[2]} maternal, "
                                               f"{counts[3]} rim vertices")
-        progress("solve", seconds["solve"], f"{res.iterations} iterations, "
+        prog.end("solve", seconds["solve"], f"{res.iterations} iterations, "
                  f"{'converged' if res.converged else 'NOT converged'} "
                  f"({res.metrics.get('stop_reason', '')}), |grad| {res.grad_norm:.2g}")
     # ---- resample ------------------------------------------------------------------
+    prog.start("resample", "template image, mask and labels; coordinates on the input grid")
     t0 = time.perf_counter()
     imgv = prepared.image
     if imgv is None and prepared.image_path is not None:
@@ -301,19 +364,21 @@ def finish_subject(prepared, result, out_dir, *, device="cpu", voxel_size=None, 
     report_t = time.perf_counter() - t0
     seconds["resample"] = report_t
     if progress is not None:
-        progress("resample", report_t, f"template {fmap.template_shape} at {spacing:g} mm, "
+        prog.end("resample", report_t, f"template {fmap.template_shape} at {spacing:g} mm, "
                                        f"{int(flat_mask.sum())} voxels inside; "
                                        f"{cinfo['extrapolated_voxels']} of {cinfo['voxels']} "
                                        "input voxels extrapolated")
     # ---- write ---------------------------------------------------------------------
+    prog.start("write", f"to {out_dir}")
     t0 = time.perf_counter()
-    metrics = dict(res.metrics)
+    metrics = {RESULT_KEY: result_marker("subject"), **res.metrics}
     metrics["solver_seconds"] = s_solver
     zooms = prepared.zooms
     metrics.update({
         "inputs": {"segmentation": os.path.abspath(prepared.seg_path),
                    "image": os.path.abspath(imgv.path) if imgv is not None else None,
-                   "label": prepared.label, "shape": list(prepared.shape3),
+                   "label": prepared.label, "threshold": prepared.threshold,
+                   "shape": list(prepared.shape3),
                    "voxel_size_mm": zooms.tolist(), "affine": prepared.affine.tolist(),
                    "frames": imgv.n_frames if imgv is not None else 0},
         "mask": {"voxels": int(prepared.mask.sum()), "raw_voxels": prepared.raw_voxels,
@@ -334,7 +399,7 @@ def finish_subject(prepared, result, out_dir, *, device="cpu", voxel_size=None, 
     if imgv is not None and imgv.data.ndim == 4:
         z = imgv.header.get_zooms()
         tr = float(z[3]) if len(z) > 3 else None
-    with staged_output_dir(out_dir, force) as stage:
+    with staged_output_dir(out_dir, force, inputs) as stage:
         p = lambda name: os.path.join(stage, name)  # noqa: E731
         write_nifti(p("flat_image.nii.gz"), flat_image, fmap.template_affine, tr=tr)
         write_nifti(p("flat_mask.nii.gz"), flat_mask, fmap.template_affine, dtype=np.uint8)
@@ -356,7 +421,7 @@ def finish_subject(prepared, result, out_dir, *, device="cpu", voxel_size=None, 
                      f"{metrics['template_distance_vox']['p95']:.2f} vox")
             write_preview(p("preview.png"), flat_image, flat_mask, flat_labels,
                           fmap.template_affine, res.h, res.per_tet_distortion,
-                          res.log2_detJ, title=title)
+                          res.log2_detJ, title=title, mask_only=imgv is None)
         seconds["write"] = time.perf_counter() - t0
         seconds["mesh"] = seconds["mask"] + seconds.get("surface", 0.0) + seconds["tets"]
         if _t_start is not None:
@@ -367,17 +432,18 @@ def finish_subject(prepared, result, out_dir, *, device="cpu", voxel_size=None, 
         metrics["seconds"] = {k: float(seconds.get(k, 0.0)) for k in
                               STAGES + ("mesh", "total")}
         write_json(p("metrics.json"), metrics)
-        files = sorted(os.listdir(stage))
-    if progress is not None:
-        progress("write", seconds["write"], f"{len(files)} files in {out_dir}")
+        files = sorted(f for f in os.listdir(stage) if f in OUTPUT_FILES)
+    prog.end("write", seconds["write"], f"{len(files)} files in {out_dir}")
     return {"out_dir": os.path.abspath(out_dir), "files": files, "metrics": metrics,
             "seconds": metrics["seconds"], "warnings": notes, "result": res, "map": fmap}
 
 
-def flatten_subject(seg, image=None, out_dir=None, *, label=None, device="cpu", lam=1.0,
-                    target_tets=6500, voxel_size=None, force=False, mesh=None, h=None,
-                    progress=None, solver_options=None, mesh_options=None, preview=True):
-    """Flatten one subject: segmentation (+ image) NIfTI in, DESIGN.md outputs in ``out_dir``.
+def flatten_subject(seg, image=None, out_dir=None, *, label=None, threshold=None,
+                    device="cpu", lam=1.0, target_tets=6500, voxel_size=None, force=False,
+                    mesh=None, h=None, progress=None, solver_options=None, mesh_options=None,
+                    preview=True):
+    """Flatten one subject: segmentation (+ image) NIfTI in, the outputs of
+    docs/outputs.md in ``out_dir``.
 
     ``prepare_subject`` + :func:`torch_flatten.flatten_mesh` + ``finish_subject``.
 
@@ -386,18 +452,26 @@ def flatten_subject(seg, image=None, out_dir=None, *, label=None, device="cpu", 
     seg : path of the segmentation NIfTI (labelmap, 3D).
     image : optional path of the image on the same grid (3D or 4D); without it the
         (cleaned) placenta mask itself is resampled as ``flat_image``.
-    out_dir : output folder; must be absent or empty unless ``force``.
+    out_dir : output folder; absent (its parent is created) or empty, or with ``force``
+        a previous torch_flatten result (its ``metrics.json`` carries the
+        ``"torch_flatten"`` marker and it holds only :data:`OUTPUT_FILES`).  A folder that
+        is, holds or lies above an input, or holds the working directory, is never
+        replaced.  Checked before any work.
     label : placenta label value in ``seg`` (default: any non-zero voxel).
+    threshold : for a probability-map ``seg``: voxels ``>= threshold`` are placenta
+        (:func:`torch_flatten.imaging.select_label`).
     device : ``"cpu"`` or ``"cuda"[:n]`` for the solver and the resampling.
     lam : weight of the distortion term.
     target_tets : about how many tets fTetWild should make (paper: ~6,500).
     voxel_size : template grid spacing (mm); default the smallest input voxel size.
-    force : replace a non-empty ``out_dir``.
+    force : replace a previous result in ``out_dir`` (see ``out_dir``).
     mesh : a precomputed mesh in world mm (path of a ``mesh.npz`` written by an earlier
         run, a ``.vtu``, a ``(verts, tets)`` pair or a dict): skips surface and meshing.
-    h : template half height (mm); default the 95th percentile of the mask's distance
-        transform.
-    progress : ``progress(stage, seconds, message)`` called after each stage.
+    h : template half height (mm), fixed; by default h is solved for jointly with the
+        vertices, starting from the 95th percentile of the mask's distance transform.
+    progress : ``progress(stage, seconds, message)`` called after each stage; a callback
+        that takes an ``event`` keyword is also called as ``progress(stage, 0.0, message,
+        event="start")`` when a stage starts (and with ``event="end"`` after it).
     solver_options : extra keyword arguments for :func:`torch_flatten.flatten_mesh`
         (``max_iter``, ``tol``, ``method``, ...).
     mesh_options : extra keyword arguments for :func:`torch_flatten.imaging.tetrahedralize`
@@ -411,20 +485,26 @@ def flatten_subject(seg, image=None, out_dir=None, *, label=None, device="cpu", 
 
     Raises
     ------
-    InputError : a problem with an input file (names the file), including a non-empty
-        output folder (``OutputDirError``, also a ``ValueError``).
+    InputError : a problem with an input file (names the file), including an output
+        folder that cannot be used (``OutputDirError``, also a ``ValueError``).
+    ArgumentError : a bad argument value (``device``, ...).
+    OutputWriteError : writing an output file failed (an ``OSError``: disk full, ...);
+        nothing was written.
     MeshError / RuntimeError : meshing or solving failed.
     """
     from .flatten import flatten_mesh
 
     if out_dir is None:
-        raise ValueError("out_dir is required")
+        raise ArgumentError("out_dir", "an output folder is required")
     t_start = time.perf_counter()
     device = _check_device(device)
-    check_output_dir(out_dir, force)             # fail fast, before any work
-    prepared = prepare_subject(seg, image, label=label, target_tets=target_tets, mesh=mesh,
-                               h=h, progress=progress, mesh_options=mesh_options,
-                               keep_image=True)
+    remove_stale_stages(out_dir)
+    check_output_dir(out_dir, force, _inputs(seg, image, mesh))   # fail fast, before any work
+    prepared = prepare_subject(seg, image, label=label, threshold=threshold,
+                               target_tets=target_tets, mesh=mesh, h=h, progress=progress,
+                               mesh_options=mesh_options, keep_image=True)
+    _Progress(progress).start("solve", f"labels and solve, {len(prepared.tets)} tets on "
+                                       f"{device}")
     t0 = time.perf_counter()
     inp = prepared.solver_input()
     res = flatten_mesh(inp["verts"], inp["tets"], labels=None, h=inp.get("h"),
