@@ -147,3 +147,127 @@ def test_tetrahedralize_in_private_cwd(tmp_path, monkeypatch):
     np.savez(tmp_path / "bad.npz", points=v2)
     with pytest.raises(im.InputError, match="verts"):
         im.load_mesh(tmp_path / "bad.npz")
+
+
+# ---- label choice: probability maps, thresholds, merged labels ---------------------------
+def _prob_volume():
+    data = np.zeros((8, 8, 8), np.float32)
+    data[2:6, 2:6, 2:6] = 0.3
+    data[3:5, 3:5, 3:5] = 0.9
+    return im.Volume(data, np.eye(4), None, "prob.nii.gz")
+
+
+def test_probability_map_needs_a_threshold():
+    vol = _prob_volume()
+    with pytest.raises(im.InputError, match=r"not all integers \(e\.g\. 0\.3, range \[0, 0\.9\]\): "
+                                            r"it looks like a probability map; pass --threshold T") as e:
+        im.select_label(vol)
+    assert e.value.path == "prob.nii.gz"
+    with pytest.raises(im.InputError, match="probability map"):
+        im.select_label(vol, 1)
+    assert im.select_label(vol, threshold=0.5).sum() == 8
+    assert im.select_label(vol, threshold=0.3).sum() == 64          # voxels >= T
+    with pytest.raises(im.InputError, match=r"empty mask: .*>= 0\.95"):
+        im.select_label(vol, threshold=0.95)
+    # A float labelmap of whole numbers is still a labelmap.
+    whole = im.Volume(np.round(vol.data * 2), np.eye(4), None, "f.nii")
+    assert im.select_label(whole, 2).sum() == 8
+
+
+def test_threshold_arguments():
+    from torch_flatten.errors import ArgumentError
+    vol = _prob_volume()
+    with pytest.raises(ArgumentError, match="not both") as e:
+        im.select_label(vol, 1, threshold=0.5)
+    assert e.value.name == "threshold"
+    for bad in (0, -0.5, float("nan"), float("inf"), "x", True):
+        with pytest.raises(ArgumentError, match=r"finite number > 0"):
+            im.select_label(vol, threshold=bad)
+
+
+def test_merged_labels_are_noted():
+    data = np.zeros((8, 8, 8), np.int16)
+    data[2:4, 2:4, 2:4] = 3
+    data[5:7, 5:7, 5:7] = 1
+    data[0, 0, 0] = 2
+    vol = im.Volume(data, np.eye(4), None, "seg.nii")
+    notes = []
+    assert im.select_label(vol, notes=notes).sum() == 17
+    assert notes == ["merged labels [1, 2, 3] (no --label given)"]
+    notes = []
+    im.select_label(vol, 3, notes=notes)
+    im.select_label(im.Volume((data == 3).astype(np.uint8), np.eye(4), None, "b.nii"), notes=notes)
+    assert notes == []                              # one label chosen / only one present
+    im.select_label(vol)                            # notes are optional
+
+
+# ---- formats: every volume nibabel reads ------------------------------------------------
+def test_mgz_and_analyze_are_read(tmp_path):
+    import nibabel as nib
+    aff = np.array([[0, 0, 2.0, -10], [-1.5, 0, 0, 5], [0, 3.0, 0, 1], [0, 0, 0, 1]])
+    data = _slab_mask().astype(np.int32) * 2
+    path = str(tmp_path / "seg.mgz")
+    nib.save(nib.MGHImage(data, aff), path)
+    vol = im.load_segmentation(path)
+    np.testing.assert_array_equal(vol.data, data)
+    np.testing.assert_allclose(vol.affine, aff, atol=1e-5)
+    np.testing.assert_allclose(vol.zooms, [1.5, 3.0, 2.0], atol=1e-5)
+    img = str(tmp_path / "bold.mgz")
+    nib.save(nib.MGHImage(np.random.rand(*data.shape, 2).astype(np.float32), aff), img)
+    assert im.load_image(img, vol).n_frames == 2
+    ana = str(tmp_path / "seg.img")
+    nib.save(nib.AnalyzeImage(data.astype(np.int16), np.diag([2.0, 2.0, 3.0, 1.0])), ana)
+    assert im.load_segmentation(ana).data.sum() == data.sum()
+
+
+def test_non_volume_files_refused(tmp_path):
+    import nibabel as nib
+    gii = str(tmp_path / "surf.gii")
+    arr = nib.gifti.GiftiDataArray(np.zeros((4, 3), np.float32), intent="NIFTI_INTENT_POINTSET")
+    nib.save(nib.GiftiImage(darrays=[arr]), gii)
+    with pytest.raises(im.InputError, match=r"not a volume image: nibabel read it as GiftiImage"):
+        im.load_segmentation(gii)
+    junk = tmp_path / "seg.mgz"
+    junk.write_bytes(b"\x00\x01garbage" * 10)
+    with pytest.raises(im.InputError, match=r"not a readable NIfTI/MGH/Analyze image file"):
+        im.load_segmentation(junk)
+
+
+# ---- meshes through meshio --------------------------------------------------------------
+def test_load_mesh_vtu_without_pyvista(tmp_path, monkeypatch):
+    import sys
+
+    import meshio
+    from torch_flatten.phantoms import curved_slab_mesh
+    v, t, _ = curved_slab_mesh(shape="flat", semi_axes=(15.0, 10.0), spacing=5.0, layers=1)
+    path = str(tmp_path / "m.vtu")
+    meshio.write(path, meshio.Mesh(v, [("triangle", t[:3, :3]), ("tetra", t[:5]),
+                                       ("tetra", t[5:])]))
+    monkeypatch.setitem(sys.modules, "pyvista", None)     # not needed (import fails)
+    v2, t2 = im.load_mesh(path)
+    np.testing.assert_allclose(v2, v)
+    np.testing.assert_array_equal(t2, t)
+    assert t2.dtype == np.int64
+    tri = str(tmp_path / "surface.vtu")
+    meshio.write(tri, meshio.Mesh(v, [("triangle", t[:, :3])]))
+    with pytest.raises(im.InputError, match=r"holds no tetrahedra \(cells: \['triangle'\]\)"):
+        im.load_mesh(tri)
+    junk = tmp_path / "junk.vtu"
+    junk.write_bytes(b"<VTKFile nonsense")
+    with pytest.raises(im.InputError, match="could not read the mesh"):
+        im.load_mesh(junk)
+
+
+def test_load_mesh_npz_refuses_fractional_indices(tmp_path):
+    from torch_flatten.phantoms import curved_slab_mesh
+    v, t, _ = curved_slab_mesh(shape="flat", semi_axes=(15.0, 10.0), spacing=5.0, layers=1)
+    np.savez(tmp_path / "frac.npz", verts=v, tets=t + 0.5)
+    with pytest.raises(im.InputError, match="tet indices are not integers"):
+        im.load_mesh(tmp_path / "frac.npz")
+    np.savez(tmp_path / "whole.npz", verts=v, tets=t.astype(np.float64))
+    np.testing.assert_array_equal(im.load_mesh(tmp_path / "whole.npz")[1], t)
+    bad = v.copy()
+    bad[2, 1] = np.nan
+    np.savez(tmp_path / "nan.npz", verts=bad, tets=t)
+    with pytest.raises(im.InputError, match="1 mesh vertices have NaN/inf"):
+        im.load_mesh(tmp_path / "nan.npz")

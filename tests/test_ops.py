@@ -213,3 +213,76 @@ def test_cuda_kernel_lookup_matches_build():
     built = bool(torch.ops.torch_flatten_C.cuda_built())
     assert _ext.has_kernel(torch.device("cuda")) == built
     assert torch_flatten.backend("cuda") == ("cuda" if built else "torch")
+
+
+# ---- argument checks: the same on both backends ------------------------------------------
+def _bad_inputs():
+    """(call, message) pairs: each call is refused with exactly that message."""
+    x, tets, rinv, _ = random_mesh(k=6)
+    n = len(x)
+    w = torch.rand(len(tets), dtype=x.dtype)
+    from torch_flatten.symmetric_dirichlet import sd_projected_hessian_frames
+    frames = sd_projected_hessian_frames(x, tets, rinv, w)
+    neg, big = tets.clone(), tets.clone()
+    neg[2, 3] = -1                                 # would wrap to the last vertex in torch
+    big[4, 0] = n
+    out = f"outside [0, {n})"
+    return [
+        (lambda: ops.sd_density(x, neg, rinv), f"sd_density: tets[2] has a vertex index {out}"),
+        (lambda: ops.sd_density(x, big, rinv), f"sd_density: tets[4] has a vertex index {out}"),
+        (lambda: ops.sd_density_backward(w, x, neg, rinv),
+         f"sd_density_backward: tets[2] has a vertex index {out}"),
+        (lambda: ops.sd_energy_fused(x, neg, rinv, w),
+         f"sd_energy_fused: tets[2] has a vertex index {out}"),
+        (lambda: ops.sd_energy_and_grad(x, big, rinv, w),
+         f"sd_energy_and_grad: tets[4] has a vertex index {out}"),
+        (lambda: ops.flip_free_step(x, x, neg), f"flip_free_step: tets[2] has a vertex index {out}"),
+        (lambda: ops.sd_hessian_vector(x, neg, *frames),
+         f"sd_hessian_vector: tets[2] has a vertex index {out}"),
+        (lambda: ops.sd_density(x, tets.int(), rinv), "sd_density: tets must be int64"),
+        (lambda: ops.sd_density(x, tets, rinv.float()), "sd_density: rest_inv dtype must match verts"),
+        (lambda: ops.sd_density(x, tets, rinv[:-1]), "sd_density: rest_inv must be (K, 3, 3)"),
+        (lambda: ops.sd_density(x[:, :2], tets, rinv), "sd_density: verts must be (N, 3)"),
+        (lambda: ops.sd_density(x.half(), tets, rinv.half()),
+         "sd_density: verts must be float32 or float64"),
+        (lambda: ops.sd_density_backward(w[:-1], x, tets, rinv),
+         "sd_density_backward: grad_density must be (K,)"),
+        (lambda: ops.sd_energy_fused(x, tets, rinv, w.float()),
+         "sd_energy_fused: weights dtype must match verts"),
+        (lambda: ops.flip_free_step(x, x[:-1], tets), "flip_free_step: direction must have verts' shape"),
+        (lambda: ops.sd_hessian_vector(x, tets, frames[0][:-1], *frames[1:]),
+         "sd_hessian_vector: u must be (K, 3, 3)"),
+    ]
+
+
+@pytest.mark.parametrize("backend", ["cpp", "torch"])
+def test_bad_arguments_same_error_on_both_backends(backend, monkeypatch):
+    from torch_flatten import _ext
+    if backend == "cpp":
+        if not _ext.extension_loaded():
+            pytest.skip("torch_flatten._C not built (or TORCH_FLATTEN_NO_EXT)")
+        assert ops._kernel("sd_density", torch.device("cpu")) is not None
+    else:
+        monkeypatch.setattr(ops, "_kernel", lambda name, device: None)
+    for call, msg in _bad_inputs():
+        with pytest.raises(RuntimeError) as info:
+            call()
+        assert str(info.value).startswith(msg), (str(info.value), msg)
+
+
+@pytest.mark.parametrize("backend", ["cpp", "torch"])
+def test_index_check_skipped_for_fake_tensors(backend, monkeypatch):
+    # Tracing sees no values: the data-dependent check must not break compilation, and
+    # the compiled call still checks the real tensors.
+    from torch_flatten import _ext
+    if backend == "cpp" and not _ext.extension_loaded():
+        pytest.skip("torch_flatten._C not built (or TORCH_FLATTEN_NO_EXT)")
+    if backend == "torch":
+        monkeypatch.setattr(ops, "_kernel", lambda name, device: None)
+    x, tets, rinv, _ = random_mesh(k=6)
+    traced = torch.compile(ops.sd_density, fullgraph=True, backend="eager")
+    torch.testing.assert_close(traced(x, tets, rinv), ops.sd_density(x, tets, rinv))
+    bad = tets.clone()
+    bad[1, 1] = -1
+    with pytest.raises(RuntimeError, match=r"tets\[1\] has a vertex index outside"):
+        traced(x, bad, rinv)

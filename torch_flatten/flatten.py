@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import logging
+import math
+import numbers
 import time
 from dataclasses import dataclass, field
 
@@ -11,17 +13,182 @@ import torch
 from . import _ext
 from .align import template_frame
 from .energy import FlattenEnergy, per_mesh_sum
+from .errors import ArgumentError
 from .mesh import MeshError, TetMesh
 from .metrics import count_flipped, map_metrics
-from .optim import FlipFreeGD, make_direction
+from .optim import DIRECTIONS, FlipFreeGD, make_direction
 from .sides import label_sides, swap_sides as _swap_sides
-from .template import FETAL, MATERNAL, half_height_from_mesh, template_targets
+from .template import FETAL, INTERIOR, MATERNAL, RIM, half_height_from_mesh, template_targets
 
-__all__ = ["FlattenResult", "flatten_mesh", "flatten_batch", "relax", "RelaxResult"]
+__all__ = ["FlattenResult", "flatten_mesh", "flatten_batch", "relax", "RelaxResult",
+           "check_positive", "check_nonnegative", "check_max_iter", "check_method",
+           "check_dtype", "check_device", "check_labels", "check_solver_args"]
 
 log = logging.getLogger("torch_flatten")
 
 DEFAULT_MAX_ITER = {"gd": 10000}
+
+
+# ---- argument checks (shared with the command lines and the cohort) ---------------------
+def _real(name, value):
+    """``value`` as a float, or :class:`ArgumentError` if it is not a real number."""
+    if isinstance(value, bool) or not isinstance(value, (numbers.Real, np.generic, torch.Tensor)):
+        raise ArgumentError(name, f"must be a real number, got {value!r}")
+    try:
+        return float(value)
+    except (TypeError, ValueError, RuntimeError):
+        raise ArgumentError(name, f"must be a real number, got {value!r}") from None
+
+
+def check_positive(name, value, *, optional=False):
+    """``value`` as a finite float > 0 (None passes when ``optional``)."""
+    if value is None and optional:
+        return None
+    v = _real(name, value)
+    if not (math.isfinite(v) and v > 0):
+        raise ArgumentError(name, f"must be a finite number > 0, got {value!r}")
+    return v
+
+
+def check_nonnegative(name, value):
+    """``value`` as a finite float >= 0."""
+    v = _real(name, value)
+    if not (math.isfinite(v) and v >= 0):
+        raise ArgumentError(name, f"must be a finite number >= 0, got {value!r}")
+    return v
+
+
+def check_max_iter(value, name="max_iter"):
+    """``value`` as an int >= 1 (None passes: the method's default)."""
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (numbers.Integral, np.integer)):
+        raise ArgumentError(name, f"must be an integer >= 1, got {value!r}")
+    if int(value) < 1:
+        raise ArgumentError(name, f"must be an integer >= 1, got {value!r}")
+    return int(value)
+
+
+def check_method(method, name="method"):
+    """A direction name in :data:`~torch_flatten.optim.DIRECTIONS`, or a direction object
+    (``setup``, ``update``, ``reset`` and ``__call__``)."""
+    if isinstance(method, str):
+        if method not in DIRECTIONS:
+            raise ArgumentError(name, f"unknown method {method!r}; choose one of "
+                                      f"{sorted(DIRECTIONS)}")
+        return method
+    if not (callable(method) and all(callable(getattr(method, a, None))
+                                     for a in ("setup", "update", "reset"))):
+        raise ArgumentError(name, f"must be one of {sorted(DIRECTIONS)} or a direction object "
+                                  f"(setup/update/reset/__call__), got {method!r}")
+    return method
+
+
+def check_dtype(dtype, name="dtype"):
+    """``torch.float32`` or ``torch.float64``."""
+    if dtype not in (torch.float32, torch.float64):
+        raise ArgumentError(name, f"must be torch.float32 or torch.float64, got {dtype!r}")
+    return dtype
+
+
+def check_device(device, name="device"):
+    """A ``torch.device`` the solver can run on: the CPU, or a CUDA device that exists."""
+    if device is None:
+        return torch.device("cpu")
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError, ValueError):
+        raise ArgumentError(name, f"not a device: {device!r}; use 'cpu' or 'cuda[:n]'") from None
+    if dev.type == "cpu":
+        return dev
+    if dev.type != "cuda":
+        raise ArgumentError(name, f"{str(dev)!r} is not supported; use 'cpu' or 'cuda[:n]'")
+    if not torch.cuda.is_available():
+        raise ArgumentError(name, f"{str(dev)!r} requested but CUDA is not available here; "
+                                  "use 'cpu'")
+    n = torch.cuda.device_count()
+    if dev.index is not None and not 0 <= dev.index < n:
+        raise ArgumentError(name, f"{str(dev)!r} does not exist: {n} CUDA device(s), "
+                                  f"cuda:0 .. cuda:{n - 1}")
+    return dev
+
+
+def check_labels(labels, mesh: TetMesh, name="labels"):
+    """Validate vertex labels given per input vertex; return them per mesh vertex.
+
+    ``labels`` must have shape ``(N_input,)`` (one per input vertex, unused ones
+    included), integer values in {0 interior, 1 fetal, 2 maternal, 3 rim}, at least one
+    fetal and one maternal vertex, and fetal / maternal / rim only on boundary vertices:
+    the template term weighs a vertex by its boundary area, so a side label inside the
+    volume would be ignored by the solver yet counted by the metrics.
+    """
+    arr = labels.detach().cpu().numpy() if isinstance(labels, torch.Tensor) else labels
+    try:
+        arr = np.asarray(arr)
+    except Exception:
+        raise ArgumentError(name, f"must be an array of vertex labels, got {type(labels).__name__}") from None
+    n_in = len(mesh.vertex_map)
+    if arr.shape != (n_in,):
+        raise ArgumentError(name, f"must have shape ({n_in},), one label per input vertex, "
+                                  f"got shape {arr.shape}")
+    if arr.dtype == bool or not np.issubdtype(arr.dtype, np.number) or np.iscomplexobj(arr):
+        raise ArgumentError(name, f"must hold integers in {{0, 1, 2, 3}}, got dtype {arr.dtype}")
+    allowed = (INTERIOR, FETAL, MATERNAL, RIM)
+    bad = ~np.isin(arr, allowed)
+    if bad.any():
+        vals = np.unique(arr[bad])[:5].tolist()
+        raise ArgumentError(name, f"values must be 0 (interior), 1 (fetal), 2 (maternal) or "
+                                  f"3 (rim); {int(bad.sum())} vertices have others "
+                                  f"(e.g. {vals})")
+    lab = arr[mesh.vertex_map >= 0].astype(np.int64)
+    inside = np.ones(mesh.n_verts, bool)
+    inside[mesh.boundary_vertices] = False
+    wrong = inside & (lab != INTERIOR)
+    if wrong.any():
+        raise ArgumentError(name, f"{int(wrong.sum())} interior (non-boundary) vertices are "
+                                  "labelled fetal, maternal or rim; only boundary vertices "
+                                  f"may be (first: {np.flatnonzero(wrong)[:10].tolist()}, "
+                                  "mesh vertex indices)")
+    for side, what in ((FETAL, "fetal (1)"), (MATERNAL, "maternal (2)")):
+        if not (lab == side).any():
+            raise ArgumentError(name, f"no {what} vertex: at least one fetal (1) and one "
+                                      "maternal (2) boundary vertex are needed")
+    return lab
+
+
+def check_solver_args(*, lam=1.0, voxel_size=1.0, h=None, h_init=None, tol=0.0, rtol=0.0,
+                      max_iter=None, rim_voxels=5.0, method="newton", dtype=torch.float64,
+                      device=None):
+    """Validate the solver arguments of :func:`flatten_batch`; return them normalised.
+
+    Raises :class:`~torch_flatten.errors.ArgumentError` naming the argument and the
+    allowed range: ``lam``, ``voxel_size``, ``rim_voxels`` finite > 0; ``h``, ``h_init``
+    finite > 0 when given; ``tol``, ``rtol`` finite >= 0; ``max_iter`` int >= 1 (or None);
+    ``method`` known; ``dtype`` float32/float64; ``device`` available.
+    """
+    return {"lam": check_positive("lam", lam),
+            "voxel_size": check_positive("voxel_size", voxel_size),
+            "h": check_positive("h", h, optional=True),
+            "h_init": check_positive("h_init", h_init, optional=True),
+            "tol": check_nonnegative("tol", tol), "rtol": check_nonnegative("rtol", rtol),
+            "max_iter": check_max_iter(max_iter),
+            "rim_voxels": check_positive("rim_voxels", rim_voxels),
+            "method": check_method(method), "dtype": check_dtype(dtype),
+            "device": check_device(device)}
+
+
+_OVERRIDES = ("labels", "h", "h_init", "voxel_size", "lam", "swap_sides")
+
+
+def _check_item(item, i):
+    """Per-mesh overrides of a :func:`flatten_batch` dict entry (named ``meshes[i][key]``)."""
+    for key in ("lam", "voxel_size"):
+        if key in item:
+            item[key] = check_positive(f"meshes[{i}][{key!r}]", item[key])
+    for key in ("h", "h_init"):
+        if key in item:
+            item[key] = check_positive(f"meshes[{i}][{key!r}]", item[key], optional=True)
+    return item
 
 
 @dataclass
@@ -66,7 +233,10 @@ class FlattenResult:
 
 def _unpack(item):
     if isinstance(item, dict):
-        return item
+        if "verts" not in item or "tets" not in item:
+            raise ArgumentError("meshes", f"a mesh dict needs 'verts' and 'tets', got keys "
+                                          f"{sorted(item)}")
+        return dict(item)
     if isinstance(item, TetMesh):
         return {"verts": item.verts, "tets": item.tets}
     verts, tets = item[:2]
@@ -74,15 +244,11 @@ def _unpack(item):
 
 
 def _prepare(item, *, labels, h, lam, voxel_size, dtype, rim_voxels, h_init=None, fit_h=None,
-             swap_sides=False):
+             swap_sides=False, labels_name="labels"):
     t0 = time.perf_counter()
     mesh = TetMesh(item["verts"], item["tets"], dtype=dtype)
     if labels is not None:
-        labels = np.asarray(labels.cpu() if isinstance(labels, torch.Tensor) else labels)
-        if labels.shape != (len(mesh.vertex_map),):
-            raise MeshError(f"labels must have one entry per input vertex "
-                            f"({len(mesh.vertex_map)}), got shape {labels.shape}")
-        labels = labels[mesh.vertex_map >= 0].astype(np.int64)
+        labels = check_labels(labels, mesh, labels_name)
         label_info = {"given": True}
     else:
         labels, label_info = label_sides(mesh, rim_width=rim_voxels * voxel_size)
@@ -95,14 +261,15 @@ def _prepare(item, *, labels, h, lam, voxel_size, dtype, rim_voxels, h_init=None
         h = h_init if h_init is not None else half_height_from_mesh(mesh.verts, mesh.tets,
                                                                     mesh.boundary_faces)
     h = float(h)
-    if not (np.isfinite(h) and h > 0):
-        raise MeshError(f"half height h must be positive and finite, got {h}")
+    if not (np.isfinite(h) and h > 0):        # only the estimate from the mesh gets here
+        raise MeshError(f"half height h estimated from the mesh is not positive and finite "
+                        f"({h}); pass h=")
     center, rot = template_frame(mesh, labels)
     rest = (mesh.verts - center) @ rot.T / voxel_size
     target, weight = template_targets(labels, mesh.normalized_boundary_areas(), h / voxel_size)
     return {"mesh": mesh, "labels": labels, "h": h, "center": center, "rotation": rot,
             "voxel_size": float(voxel_size), "label_info": label_info,
-            "t_labels": t_labels, "rest": rest, "tets": mesh.tets,
+            "t_labels": t_labels, "rest": rest, "tets": mesh.tets, "lam": float(lam),
             "tet_weight": lam * mesh.normalized_volumes(), "target": target,
             "vert_weight": weight, "fit_h": fit, "h0": h / voxel_size,
             "side_sign": np.where(labels == FETAL, 1.0, np.where(labels == MATERNAL, -1.0, 0.0))}
@@ -186,18 +353,32 @@ def flatten_batch(meshes, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
     Returns
     -------
     list of :class:`FlattenResult`, in input order.
+
+    Raises
+    ------
+    ArgumentError
+        A bad argument (see :func:`check_solver_args` and :func:`check_labels`); a bad
+        per-mesh override is named ``meshes[i]['key']``.
+    MeshError
+        A mesh that cannot be flattened (see :class:`~torch_flatten.mesh.TetMesh`).
     """
+    args = check_solver_args(lam=lam, voxel_size=voxel_size, h=h, h_init=h_init, tol=tol,
+                             rtol=rtol, max_iter=max_iter, rim_voxels=rim_voxels,
+                             method=method, dtype=dtype, device=device)
+    lam, voxel_size, h, h_init = args["lam"], args["voxel_size"], args["h"], args["h_init"]
+    tol, rtol, max_iter, rim_voxels = args["tol"], args["rtol"], args["max_iter"], args["rim_voxels"]
+    device = args["device"]
     if len(meshes) == 0:
         return []
     t0 = time.perf_counter()
-    device = torch.device(device) if device is not None else torch.device("cpu")
     method_name = method if isinstance(method, str) else getattr(method, "name", "custom")
     if max_iter is None:
         max_iter = DEFAULT_MAX_ITER.get(method_name, 500)
     parts = []
-    for item in meshes:
-        item = _unpack(item)
+    for i, item in enumerate(meshes):
+        item = _check_item(_unpack(item), i)
         parts.append(_prepare(item, labels=item.get("labels", labels), h=item.get("h", h),
+                              labels_name=f"meshes[{i}]['labels']" if "labels" in item else "labels",
                               lam=item.get("lam", lam), voxel_size=item.get("voxel_size", voxel_size),
                               dtype=dtype, rim_voxels=rim_voxels,
                               h_init=item.get("h_init", h_init),
@@ -225,7 +406,8 @@ def flatten_batch(meshes, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
             raise RuntimeError(f"solver returned {metrics['flipped_tets']} inverted tets")
         metrics.update(iterations=int(opt.iterations[b]), converged=bool(opt.converged[b]),
                        stop_reason=opt.stop_reason[b], grad_norm=float(gnorm[b]),
-                       energy=float(final[b]), method=method_name, lam=float(lam),
+                       energy=float(final[b]), method=method_name, lam=part["lam"],
+                       mesh_reoriented=bool(mesh.reoriented),
                        h_fitted=bool(part["fit_h"]), h_start_mm=float(part["h0"] * vs),
                        backend=_ext.backend(device), sides=_side_metrics(part["label_info"]),
                        seconds={"labels": part["t_labels"], "prepare": t_prep,
@@ -280,6 +462,19 @@ def flatten_mesh(verts, tets, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
     Returns
     -------
     FlattenResult
+        ``metrics["mesh_reoriented"]`` is True when every input tet was negatively
+        oriented (a mirrored mesh) and the mesh was turned over as a whole.
+
+    Raises
+    ------
+    ArgumentError
+        A bad argument value: ``lam``, ``voxel_size``, ``rim_voxels`` must be finite and
+        > 0, ``h`` / ``h_init`` finite and > 0 when given, ``tol`` and ``rtol`` finite and
+        >= 0, ``max_iter`` an integer >= 1, ``method`` a known name, ``dtype`` float32 or
+        float64, ``device`` one that exists; ``labels`` as :func:`check_labels` says.
+    MeshError
+        A mesh that cannot be flattened: tets of both orientations (a tangled mesh),
+        degenerate tets, several pieces, ... (see :class:`~torch_flatten.mesh.TetMesh`).
     """
     return flatten_batch([{"verts": verts, "tets": tets}], labels=labels, h=h, lam=lam,
                          voxel_size=voxel_size, method=method, tol=tol, rtol=rtol,
@@ -312,8 +507,9 @@ def relax(init_verts, tets, rest_verts, *, fixed=None, tol=1e-8, max_iter=1000,
     init_verts : (N, 3) injective start (every tet positively oriented relative to rest).
     tets : (K, 4) int.
     rest_verts : (N, 3) rest shape.
-    fixed : indices of vertices that stay put.
-    tol : stop at gradient norm below ``tol``.
+    fixed : indices of vertices that stay put (in ``[0, N)``).
+    tol : stop at gradient norm below ``tol`` (finite, >= 0).
+    max_iter : iteration cap (an integer >= 1).
     target_energy : stop once the energy (normalised so its minimum is 6) is at or below.
     method : direction (``"lbfgs"`` default: fastest from twisted starts, see
         ``scripts/benchmark.py slim``; ``"newton"``, ``"preconditioned"``, ``"gd"``).
@@ -321,11 +517,42 @@ def relax(init_verts, tets, rest_verts, *, fixed=None, tol=1e-8, max_iter=1000,
     Returns
     -------
     RelaxResult
+
+    Raises
+    ------
+    ArgumentError
+        ``tol`` < 0 or not finite, ``max_iter`` < 1, an unknown ``method``, a ``dtype``
+        other than float32/float64, an unavailable ``device``, a non-finite
+        ``target_energy`` or ``fixed`` indices out of range.
+    MeshError
+        An unusable rest mesh or a start that is not injective.
     """
     t0 = time.perf_counter()
-    device = torch.device(device) if device is not None else torch.device("cpu")
+    tol = check_nonnegative("tol", tol)
+    max_iter = check_max_iter(max_iter)
+    if max_iter is None:
+        max_iter = DEFAULT_MAX_ITER.get(method if isinstance(method, str) else "", 1000)
+    check_method(method)
+    dtype = check_dtype(dtype)
+    device = check_device(device)
+    if target_energy is not None:
+        te = np.asarray(target_energy.detach().cpu() if isinstance(target_energy, torch.Tensor)
+                        else target_energy, dtype=np.float64)
+        if te.size != 1 or not np.isfinite(te).all():
+            raise ArgumentError("target_energy", f"must be one finite number (the normalised "
+                                                 f"energy, minimum 6), got {target_energy!r}")
+        target_energy = float(te.reshape(()))
     rest = TetMesh(rest_verts, tets, allow_disconnected=True)
-    if rest.n_unused or rest.n_flipped_input:
+    if fixed is not None:
+        fx = np.asarray(fixed.detach().cpu() if isinstance(fixed, torch.Tensor) else fixed)
+        if fx.ndim != 1 or not (fx.size == 0 or np.issubdtype(fx.dtype, np.integer)):
+            raise ArgumentError("fixed", f"must be a 1D array of integer vertex indices, got "
+                                         f"shape {fx.shape}, dtype {fx.dtype}")
+        if fx.size and (fx.min() < 0 or fx.max() >= rest.n_verts):
+            raise ArgumentError("fixed", f"vertex indices must lie in [0, {rest.n_verts}), got "
+                                         f"[{fx.min()}, {fx.max()}]")
+        fixed = fx.astype(np.int64)
+    if rest.n_unused or rest.reoriented:
         raise MeshError("relax needs a rest mesh with positively oriented tets and no unused "
                         "vertices")
     init = np.asarray(init_verts.detach().cpu() if isinstance(init_verts, torch.Tensor) else init_verts,

@@ -22,7 +22,7 @@ import scipy.ndimage as ndi
 from .errors import InputError
 
 __all__ = ["InputError", "Volume", "load_nifti", "load_segmentation", "load_image",
-           "select_label", "preprocess_mask", "PreparedMask", "extract_surface",
+           "select_label", "preprocess_mask", "PreparedMask", "fov_cut", "MAX_CUT_SHARE", "extract_surface",
            "clean_surface", "tetrahedralize", "load_mesh", "save_mesh",
            "half_height_from_mask", "voxel_sizes", "check_same_grid"]
 
@@ -33,6 +33,11 @@ SIMILAR_PIECES_RATIO = 0.5
 MIN_MASK_VOXELS = 64
 MIN_MASK_DEPTH_VOX = 1.5
 MIN_TETS = 50
+# Largest share of the placenta's surface that the field of view may cut off.  A disc
+# four times as wide as it is thick, cut through its centre, loses 13 %; at 30 % only an
+# edge strip narrower than the placenta is thick is left, which cannot be flattened
+# meaningfully.
+MAX_CUT_SHARE = 0.3
 
 
 @dataclass
@@ -70,43 +75,74 @@ def voxel_sizes(affine) -> np.ndarray:
     return np.linalg.norm(np.asarray(affine, dtype=np.float64)[:3, :3], axis=0)
 
 
-def load_nifti(path, what: str = "image") -> Volume:
-    """Load a NIfTI-1/2 file (``.nii`` or ``.nii.gz``) and check its geometry.
+# Formats :func:`load_nifti` names in its messages (it takes any volume nibabel reads).
+_FORMATS = "NIfTI-1/2 (.nii, .nii.gz), MGH/MGZ (.mgh, .mgz), Analyze (.hdr/.img), MINC, ..."
+# Larger grids are refused before their voxels are read (no MRI volume comes near).
+MAX_VOXELS = 2 ** 31
+# Voxel sizes (mm) outside this range come from a broken affine, not a scanner.
+VOXEL_SIZE_RANGE = (1e-6, 1e6)
 
-    Raises :class:`InputError` for a missing or unreadable file, a file that is not
-    NIfTI, fewer than three dimensions (or a singleton spatial axis), more than four, or
-    a singular / non-finite affine.
+
+def load_nifti(path, what: str = "image") -> Volume:
+    """Load a volume image and check its geometry.
+
+    Any format nibabel reads into a spatial image with a voxel -> world affine is taken:
+    NIfTI-1/2 (``.nii``, ``.nii.gz``), FreeSurfer MGH/MGZ, Analyze, MINC, ...  Raises
+    :class:`InputError` for a missing or unreadable file, a file that is not such an image
+    (e.g. GIFTI or CIFTI, or no image at all), fewer than three dimensions (or a singleton
+    spatial axis), more than four, more than :data:`MAX_VOXELS` voxels, a singular /
+    non-finite affine or voxel sizes outside :data:`VOXEL_SIZE_RANGE`, or voxel data that
+    cannot be read (e.g. a truncated file).
     """
     import nibabel as nib
+    from nibabel.spatialimages import SpatialImage
 
     path = os.fspath(path)
     if not os.path.exists(path):
         raise InputError(path, f"{what} file does not exist")
     if os.path.isdir(path):
-        raise InputError(path, f"{what} path is a folder, not a NIfTI file")
+        raise InputError(path, f"{what} path is a folder, not an image file")
     if not os.access(path, os.R_OK):
         raise InputError(path, f"{what} file is not readable (permissions)")
     try:
         img = nib.load(path)
     except Exception as exc:  # nibabel raises ImageFileError, gzip/EOF errors, ...
-        raise InputError(path, f"not a readable NIfTI file ({type(exc).__name__}: {exc})") from None
-    if not isinstance(img, (nib.Nifti1Image, nib.Nifti2Image)):
-        raise InputError(path, f"not a NIfTI file (read as {type(img).__name__}); "
-                               "convert it to .nii/.nii.gz")
-    shape = img.shape
+        raise InputError(path, f"not a readable NIfTI/MGH/Analyze image file "
+                               f"({type(exc).__name__}: {exc}); readable formats: {_FORMATS}") from None
+    if not isinstance(img, SpatialImage) or getattr(img, "affine", None) is None:
+        raise InputError(path, f"not a volume image: nibabel read it as {type(img).__name__}, "
+                               f"which has no voxel grid with an affine; a 3D/4D volume is "
+                               f"needed ({_FORMATS})")
+    try:
+        shape = tuple(int(s) for s in img.shape)
+        affine = np.asarray(img.affine, dtype=np.float64)
+    except Exception as exc:
+        raise InputError(path, f"unusable image header ({type(exc).__name__}: {exc})") from None
     if len(shape) < 3 or min(shape[:3]) < 2:
-        raise InputError(path, f"{what} is {len(shape)}D with shape {tuple(shape)}; a 3D "
+        raise InputError(path, f"{what} is {len(shape)}D with shape {shape}; a 3D "
                                "volume (or 4D time series) is needed, not a 2D slice")
     if len(shape) > 4 and not all(s == 1 for s in shape[4:]):
-        raise InputError(path, f"{what} has {len(shape)} dimensions {tuple(shape)}; at most "
+        raise InputError(path, f"{what} has {len(shape)} dimensions {shape}; at most "
                                "4 (X, Y, Z, time) are supported")
-    affine = np.asarray(img.affine, dtype=np.float64)
-    if not np.isfinite(affine).all() or abs(np.linalg.det(affine[:3, :3])) < 1e-12:
-        raise InputError(path, "the NIfTI affine (voxel -> world) is singular or not finite")
+    if float(np.prod(shape, dtype=np.float64)) > MAX_VOXELS:
+        raise InputError(path, f"{what} grid {shape} has more than {MAX_VOXELS} voxels; the "
+                               "header is probably corrupt")
+    if affine.shape != (4, 4) or not np.isfinite(affine).all():
+        raise InputError(path, "the affine (voxel -> world) is singular or not finite")
+    zooms = voxel_sizes(affine)
+    lo, hi = VOXEL_SIZE_RANGE
+    if not (np.all(zooms >= lo) and np.all(zooms <= hi)):
+        raise InputError(path, f"the affine (voxel -> world) is singular or its voxel sizes "
+                               f"{np.round(zooms, 6).tolist()} mm lie outside [{lo:g}, {hi:g}] mm")
+    # Column-normalised, so the test is about the axes' independence, not the scale.
+    if abs(np.linalg.det(affine[:3, :3] / zooms)) < 1e-6:
+        raise InputError(path, "the affine (voxel -> world) is singular or not finite")
     try:
         data = np.asanyarray(img.dataobj)
     except Exception as exc:
         raise InputError(path, f"could not read the voxel data ({type(exc).__name__}: {exc})") from None
+    if data.shape != shape:
+        raise InputError(path, f"voxel data has shape {data.shape}, the header says {shape}")
     if data.ndim > 4:
         data = data.reshape(data.shape[:4])
     return Volume(np.asarray(data), affine, img.header, path)
@@ -120,6 +156,10 @@ def load_segmentation(path) -> Volume:
             raise InputError(path, f"segmentation is 4D with {vol.data.shape[3]} frames; a "
                                    "3D labelmap is needed")
         vol.data = vol.data[..., 0]
+    dt = vol.data.dtype
+    if not (dt == bool or np.issubdtype(dt, np.integer) or np.issubdtype(dt, np.floating)):
+        raise InputError(path, f"segmentation voxels have unsupported type {dt} (RGB, complex, "
+                               "...); a labelmap of integers is needed")
     if not np.isfinite(vol.data).all():
         raise InputError(path, "segmentation contains NaN/inf values")
     return vol
@@ -150,7 +190,8 @@ def load_image(path, seg: Volume) -> Volume:
     vol = load_nifti(path, "image")
     check_same_grid(vol, seg)
     data = vol.data
-    if not np.issubdtype(data.dtype, np.number) or np.iscomplexobj(data):
+    if not (data.dtype == bool or np.issubdtype(data.dtype, np.integer)
+            or np.issubdtype(data.dtype, np.floating)):
         raise InputError(path, f"image voxels have unsupported type {data.dtype}")
     data = data.astype(np.float32, copy=False)
     bad = ~np.isfinite(data)
@@ -160,20 +201,80 @@ def load_image(path, seg: Volume) -> Volume:
     return vol
 
 
-def select_label(seg: Volume, label=None) -> np.ndarray:
-    """Boolean mask of the placenta: ``seg == label``, or any non-zero voxel by default."""
+def select_label(seg: Volume, label=None, *, threshold=None, notes=None) -> np.ndarray:
+    """Boolean mask of the placenta.
+
+    Parameters
+    ----------
+    seg : the segmentation.
+    label : take ``seg == label``; by default every non-zero voxel (all labels merged).
+    threshold : take ``seg >= threshold`` (a finite number > 0): for a probability map.
+        A labelmap whose values are not all integers is refused without it (it looks like
+        a probability map, and "non-zero" would take every voxel the network touched).
+        ``label`` and ``threshold`` select in different ways and are not combined: giving
+        both is an :class:`~torch_flatten.errors.ArgumentError`.
+    notes : a list; when ``label`` is None and several non-zero labels are merged, a
+        message naming them is appended (e.g. ``"merged labels [1, 2, 3] (no --label
+        given)"``).
+
+    Raises
+    ------
+    InputError : non-integer values without ``threshold``, or an empty mask.
+    ArgumentError : a bad ``threshold``, or ``label`` and ``threshold`` together.
+    """
+    from .errors import ArgumentError
+
     data = seg.data
-    if label is None:
-        mask = data != 0
-        what = "non-zero voxels"
+    if threshold is not None:
+        if label is not None:
+            raise ArgumentError("threshold", "give either a label (--label: one label of an "
+                                             "integer labelmap) or a threshold (--threshold: "
+                                             "binarise a probability map), not both")
+        if isinstance(threshold, bool):
+            raise ArgumentError("threshold", f"must be a finite number > 0, got {threshold!r}")
+        try:
+            t = float(threshold)
+        except (TypeError, ValueError):
+            raise ArgumentError("threshold", f"must be a finite number > 0, got {threshold!r}") from None
+        if not (np.isfinite(t) and t > 0):
+            raise ArgumentError("threshold", f"must be a finite number > 0 (voxels >= T are "
+                                             f"placenta), got {threshold!r}")
+        mask = data >= t
+        what = f"voxels >= {t:g} (threshold; values range [{_fmt(data.min())}, {_fmt(data.max())}])"
     else:
-        mask = data == label
-        what = f"voxels with label {label}"
+        if np.issubdtype(data.dtype, np.floating):
+            frac = data != np.round(data)
+            if frac.any():
+                example = float(data[frac].flat[0])
+                raise InputError(seg.path, f"segmentation values are not all integers (e.g. "
+                                           f"{example:.4g}, range [{_fmt(data.min())}, "
+                                           f"{_fmt(data.max())}]): it looks like a probability "
+                                           "map; pass --threshold T (voxels >= T are placenta)")
+        if label is None:
+            mask = data != 0
+            what = "non-zero voxels"
+            present = np.unique(data[mask]) if mask.any() else np.zeros(0)
+            if len(present) > 1 and notes is not None:
+                shown = [_label_value(x) for x in present[:10]]
+                more = f" and {len(present) - 10} more" if len(present) > 10 else ""
+                notes.append(f"merged labels {shown}{more} (no --label given)")
+        else:
+            mask = data == label
+            what = f"voxels with label {label}"
     if not mask.any():
         present = np.unique(data[data != 0])[:10].tolist() if data.size else []
         hint = f" (labels present: {present})" if label is not None and present else ""
         raise InputError(seg.path, f"empty mask: the segmentation has no {what}{hint}")
     return mask
+
+
+def _fmt(x) -> str:
+    return f"{float(x):.4g}"
+
+
+def _label_value(x):
+    """A label as a plain int when it is one (labels of float maps print as 1, not 1.0)."""
+    return int(x) if float(x).is_integer() else float(x)
 
 
 @dataclass
@@ -187,6 +288,7 @@ class PreparedMask:
     n_components : number of 26-connected pieces in the raw mask.
     dropped_voxels : voxels of the pieces that were dropped.
     warnings : list of str (pieces dropped, ...).
+    cut : the field-of-view cut (:func:`fov_cut`): ``voxels``, ``area_mm2``, ``share``.
     """
 
     mask: np.ndarray
@@ -194,6 +296,39 @@ class PreparedMask:
     n_components: int
     dropped_voxels: int
     warnings: list = field(default_factory=list)
+    cut: dict = field(default_factory=dict)
+
+
+def fov_cut(mask: np.ndarray, zooms) -> dict:
+    """How much of the mask's surface the volume border cuts off.
+
+    Parameters
+    ----------
+    mask : (X, Y, Z) bool.
+    zooms : (3,) voxel sizes (mm).
+
+    Returns
+    -------
+    dict with ``voxels`` (mask voxels on the outermost slices), ``area_mm2`` (their voxel
+    faces on the border) and ``share`` (that area over the whole voxel-face surface of the
+    mask, the border counted as outside).
+    """
+    mask = np.asarray(mask, bool)
+    zooms = np.asarray(zooms, np.float64)
+    face = np.array([zooms[1] * zooms[2], zooms[0] * zooms[2], zooms[0] * zooms[1]])
+    cut_area = total = 0.0
+    border = np.zeros_like(mask)
+    for a in range(3):
+        lo, hi = np.take(mask, 0, axis=a), np.take(mask, -1, axis=a)
+        cut_area += face[a] * (lo.sum() + hi.sum())
+        total += face[a] * np.count_nonzero(np.diff(np.pad(mask, [(1, 1) if b == a else (0, 0)
+                                                                   for b in range(3)]).astype(np.int8),
+                                                    axis=a))
+        idx = [slice(None)] * 3
+        idx[a] = [0, -1]
+        border[tuple(idx)] = True
+    return {"voxels": int((mask & border).sum()), "area_mm2": float(cut_area),
+            "share": float(cut_area / total) if total > 0 else 0.0}
 
 
 def preprocess_mask(mask: np.ndarray, zooms, path="segmentation", *, sigma_mm=None) -> PreparedMask:
@@ -210,8 +345,12 @@ def preprocess_mask(mask: np.ndarray, zooms, path="segmentation", *, sigma_mm=No
     thresholded at 0.5 keeps the surface where the mask boundary is (halfway between
     inside and outside voxel centres) on flat parts and only rounds edges and corners.
 
-    Raises :class:`InputError` for similar-sized pieces, a kept piece touching the volume
-    border (the placenta is cut off), or a mask too small / thin to mesh.
+    A placenta cut by the field of view (touching the volume border) is kept, with a
+    warning and the cut in ``PreparedMask.cut``: outside the volume counts as outside the
+    placenta, so its surface closes along the border, and the cut faces become rim.
+
+    Raises :class:`InputError` for similar-sized pieces, a cut off more than
+    ``MAX_CUT_SHARE`` of the surface, or a mask too small / thin to mesh.
     """
     zooms = np.asarray(zooms, dtype=np.float64)
     mask = np.asarray(mask, bool)
@@ -231,13 +370,18 @@ def preprocess_mask(mask: np.ndarray, zooms, path="segmentation", *, sigma_mm=No
                                    "select one with --label or fix the segmentation")
         notes.append(msg + f"; kept the largest ({sizes[order[0]]} voxels), dropped {dropped}")
     mask = lab == keep
-    border = np.zeros_like(mask)
-    border[[0, -1]] = border[:, [0, -1]] = border[:, :, [0, -1]] = True
-    n_border = int((mask & border).sum())
-    if n_border:
-        raise InputError(path, f"mask touches the volume border ({n_border} voxels on the "
-                               "outermost slices): the placenta is cut off; pad the volume "
-                               "or fix the segmentation")
+    cut = fov_cut(mask, zooms)
+    if cut["voxels"]:
+        if cut["share"] > MAX_CUT_SHARE:
+            raise InputError(path, f"the placenta is cut off by the field of view: "
+                                   f"{cut['area_mm2']:.0f} mm^2 of its surface "
+                                   f"({100 * cut['share']:.0f} %) lies on the volume border "
+                                   f"(more than {100 * MAX_CUT_SHARE:.0f} %), too little is "
+                                   "left to flatten")
+        notes.append(f"the placenta is cut by the field of view: {cut['voxels']} voxels on "
+                     f"the outermost slices, {cut['area_mm2']:.0f} mm^2 "
+                     f"({100 * cut['share']:.1f} % of its surface); the cut faces are "
+                     "treated as rim")
     mask = ndi.binary_fill_holes(mask)
     nvox = int(mask.sum())
     depth = ndi.distance_transform_edt(np.pad(mask, 1)).max()
@@ -252,7 +396,7 @@ def preprocess_mask(mask: np.ndarray, zooms, path="segmentation", *, sigma_mm=No
     if field_.max() <= 0.5:
         raise InputError(path, f"mask too small to mesh: it vanishes after smoothing "
                                f"(sigma {sigma_mm:.2g} mm); {nvox} voxels")
-    return PreparedMask(mask, field_.astype(np.float32), int(n), dropped, notes)
+    return PreparedMask(mask, field_.astype(np.float32), int(n), dropped, notes, cut)
 
 
 def extract_surface(field_: np.ndarray, affine, level: float = 0.5):
@@ -401,31 +545,65 @@ def save_mesh(path, verts, tets, **extra):
                                 tets=np.asarray(tets, np.int64), **extra)
 
 
+def _meshio_read(path):
+    """``meshio.read`` without its failure mode: on a file it cannot parse, meshio prints
+    the error and calls ``sys.exit(1)``; here the format's reader raises instead."""
+    import pathlib
+
+    import meshio
+
+    formats = []
+    ext = ""
+    for suffix in reversed(pathlib.Path(path).suffixes):
+        ext = (suffix + ext).lower()
+        formats += meshio.extension_to_filetypes.get(ext, [])
+    if not formats:
+        raise InputError(path, f"unknown mesh file type {ext or '(no extension)'!r}; use the "
+                               ".npz written by torch-flatten or a format meshio reads "
+                               "(.vtu, .vtk, .msh, .mesh, ...)")
+    readers = getattr(getattr(meshio, "_helpers", None), "reader_map", None)
+    if readers is None:                 # a meshio without the reader table
+        try:
+            return meshio.read(path, file_format=formats[0])
+        except SystemExit:
+            raise InputError(path, f"could not read the mesh as {formats[0]}") from None
+    errors = []
+    for fmt in formats:
+        try:
+            return readers[fmt](path)
+        except Exception as exc:
+            errors.append(f"as {fmt}: {type(exc).__name__}: {exc}")
+    raise InputError(path, f"could not read the mesh ({'; '.join(errors)})")
+
+
 def load_mesh(path):
     """Read a mesh saved by :func:`save_mesh` (``.npz`` with ``verts`` and ``tets``), or
-    any mesh file pyvista reads (``.vtu``, ``.vtk``, ...) holding tetrahedra.
+    any mesh file meshio reads (``.vtu``, ``.vtk``, ``.msh``, ``.mesh``, ...) holding
+    linear tetrahedra (all its ``tetra`` cell blocks, in order).
 
-    Returns ``(verts (N,3) float64, tets (K,4) int64)``; :class:`InputError` otherwise.
+    Returns ``(verts (N,3) float64, tets (K,4) int64)``; :class:`InputError` for a missing
+    or unreadable file, no tetrahedra, wrong array shapes, non-numeric or non-finite
+    coordinates, or tet indices that are not integers.  Whether the tets make a usable
+    mesh (index range, orientation, ...) is :class:`~torch_flatten.mesh.TetMesh`'s check.
     """
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise InputError(path, "mesh file does not exist")
     try:
-        if path.endswith(".npz"):
+        if path.lower().endswith(".npz"):
             with np.load(path, allow_pickle=False) as z:
                 if "verts" not in z or "tets" not in z:
                     raise InputError(path, f"mesh .npz needs arrays 'verts' and 'tets', has "
                                            f"{sorted(z.files)}")
-                verts, tets = np.asarray(z["verts"], np.float64), np.asarray(z["tets"])
+                verts, tets = np.asarray(z["verts"]), np.asarray(z["tets"])
         else:
-            import pyvista as pv
-
-            grid = pv.read(path)
-            cells = grid.cells_dict
-            tet = cells.get(10)  # VTK_TETRA
-            if tet is None:
-                raise InputError(path, "mesh file holds no tetrahedra")
-            verts, tets = np.asarray(grid.points, np.float64), np.asarray(tet)
+            m = _meshio_read(path)
+            blocks = [np.asarray(c.data) for c in m.cells if c.type == "tetra"]
+            if not blocks:
+                kinds = sorted({c.type for c in m.cells})
+                raise InputError(path, "mesh file holds no tetrahedra"
+                                       + (f" (cells: {kinds})" if kinds else ""))
+            verts, tets = np.asarray(m.points), np.concatenate(blocks)
     except InputError:
         raise
     except Exception as exc:
@@ -433,4 +611,18 @@ def load_mesh(path):
     if verts.ndim != 2 or verts.shape[1] != 3 or tets.ndim != 2 or tets.shape[1] != 4:
         raise InputError(path, f"mesh arrays have shapes verts {verts.shape}, tets {tets.shape}; "
                                "expected (N, 3) and (K, 4)")
+    if verts.dtype == bool or not (np.issubdtype(verts.dtype, np.integer)
+                                   or np.issubdtype(verts.dtype, np.floating)):
+        raise InputError(path, f"mesh vertex coordinates have unsupported type {verts.dtype}")
+    verts = verts.astype(np.float64)
+    if not np.isfinite(verts).all():
+        raise InputError(path, f"{int((~np.isfinite(verts).all(axis=1)).sum())} mesh vertices "
+                               "have NaN/inf coordinates")
+    if np.issubdtype(tets.dtype, np.floating):
+        if not (np.isfinite(tets).all() and np.all(tets == np.round(tets))):
+            raise InputError(path, "mesh tet indices are not integers")
+    elif tets.dtype == bool or not np.issubdtype(tets.dtype, np.integer):
+        raise InputError(path, f"mesh tet indices have unsupported type {tets.dtype}")
+    if tets.size and (tets.min() < np.iinfo(np.int64).min / 2 or tets.max() > np.iinfo(np.int64).max / 2):
+        raise InputError(path, "mesh tet indices are out of any vertex range")
     return verts, tets.astype(np.int64)

@@ -19,6 +19,9 @@ __all__ = ["MeshError", "TetMesh", "tet_signed_volumes", "boundary_faces",
            "triangle_areas_normals"]
 
 
+# Faces opposite vertex 0..3, wound outward for a positively oriented tet.
+_LOCAL_FACES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
+
 
 def tet_signed_volumes(verts: np.ndarray, tets: np.ndarray) -> np.ndarray:
     """Signed volumes of tets.
@@ -49,12 +52,44 @@ def boundary_faces(tets: np.ndarray) -> np.ndarray:
     -------
     (F, 3) int array.
     """
-    # Faces opposite vertex 0..3, wound outward for a positively oriented tet.
-    local = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
-    faces = tets[:, local].reshape(-1, 3)
+    faces = tets[:, _LOCAL_FACES].reshape(-1, 3)
     key = np.sort(faces, axis=1)
     _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
     inverse = inverse.reshape(-1)
+    return faces[counts[inverse] == 1]
+
+
+def _check_faces(tets: np.ndarray) -> np.ndarray:
+    """Check that the positively oriented ``tets`` fit together; return the boundary faces.
+
+    In a consistently oriented manifold mesh every interior face is shared by exactly two
+    tets, one on each side, and so is traversed in opposite directions by their outward
+    windings.  A face wound the same way by both tets has both on the same side of it
+    (the mesh folds over itself there) although each tet alone is positive.
+    """
+    faces = tets[:, _LOCAL_FACES].reshape(-1, 3)
+    key = np.sort(faces, axis=1)
+    # Parity of the winding relative to the sorted order: even for a cyclic rotation.
+    rot = (faces == key[:, :1]).argmax(axis=1)
+    even = faces[np.arange(len(faces)), (rot + 1) % 3] == key[:, 1]
+    _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+    tet_of = np.repeat(np.arange(len(tets)), 4)
+    over = counts[inverse] > 2
+    if over.any():
+        n = int((counts > 2).sum())
+        raise MeshError(f"{n} faces are shared by more than two tets (a non-manifold mesh; "
+                        f"first tets: {np.unique(tet_of[over])[:10].tolist()})")
+    shared = np.flatnonzero(counts[inverse] == 2)
+    if len(shared):
+        order = shared[np.argsort(inverse[shared], kind="stable")]
+        a, b = order[0::2], order[1::2]            # the two sides of each interior face
+        same = even[a] == even[b]
+        if same.any():
+            bad = np.unique(np.stack([tet_of[a[same]], tet_of[b[same]]], axis=1).ravel())
+            raise MeshError(f"{int(same.sum())} interior faces are wound the same way by both "
+                            "of their tets (they lie on the same side of the face: the mesh "
+                            f"folds over itself; first tets: {bad[:10].tolist()})")
     return faces[counts[inverse] == 1]
 
 
@@ -75,11 +110,24 @@ class TetMesh:
     verts : (N, 3) array-like of float
         Vertex positions (world mm).
     tets : (K, 4) array-like of int
-        Vertex indices of each tet.  Tets of negative volume get two vertices swapped.
+        Vertex indices of each tet.  All tets must agree in orientation: either all of
+        positive volume, or all negative (a consistently reflected mesh, e.g. one built
+        through a mirroring affine or by fTetWild, which winds every tet the other way),
+        in which case every tet gets two vertices swapped and ``reoriented`` is True.  A
+        mesh with tets of both signs is refused: swapping only the negative ones would
+        hide a fold.
     dtype : torch.dtype
         Precision of the torch tensors derived from the mesh (float64 default).
     allow_disconnected : bool
         A placenta is one piece; by default a mesh in several pieces is refused.
+
+    Raises
+    ------
+    MeshError
+        Bad shapes or indices, NaN/inf positions, degenerate tets, tets of both
+        orientations, an interior face shared by two tets on the same side of it (both
+        wind it the same way: the mesh folds over itself), a face shared by more than two
+        tets, or several pieces (unless ``allow_disconnected``).
 
     Attributes
     ----------
@@ -87,7 +135,9 @@ class TetMesh:
     tets : (K, 4) int64 numpy array, every tet positively oriented.
     vertex_map : (N_input,) int64, new index of each input vertex (-1 for dropped ones).
     n_unused : number of input vertices used by no tet (dropped).
-    n_flipped_input : number of input tets that were negatively oriented (swapped).
+    reoriented : True when every input tet was negatively oriented and all were swapped.
+    n_flipped_input : number of input tets that were negatively oriented (swapped): 0, or
+        all of them when ``reoriented``.
     """
 
     verts: np.ndarray
@@ -96,6 +146,7 @@ class TetMesh:
     allow_disconnected: bool = False
     vertex_map: np.ndarray = field(init=False)
     n_unused: int = field(init=False)
+    reoriented: bool = field(init=False)
     n_flipped_input: int = field(init=False)
 
     def __post_init__(self):
@@ -146,9 +197,20 @@ class TetMesh:
             raise MeshError(f"{len(rows)} degenerate tets (zero volume; first tets: "
                             f"{rows[:10].tolist()})")
         neg = vol < 0
-        self.n_flipped_input = int(neg.sum())
+        n_neg = int(neg.sum())
+        if 0 < n_neg < len(tets):
+            minority = np.flatnonzero(neg if n_neg <= len(tets) - n_neg else ~neg)
+            raise MeshError(
+                f"tets disagree in orientation: {n_neg} of {len(tets)} have negative volume "
+                f"and {len(tets) - n_neg} positive, so {len(minority)} tets are inverted "
+                f"relative to the rest (first tets: {minority[:10].tolist()}); the mesh is "
+                "tangled (folded) or its tets are wound inconsistently")
+        self.reoriented = n_neg == len(tets)
+        self.n_flipped_input = n_neg
         tets = tets.copy()
-        tets[neg, 2], tets[neg, 3] = tets[neg, 3].copy(), tets[neg, 2].copy()
+        if self.reoriented:
+            tets[:, 2], tets[:, 3] = tets[:, 3].copy(), tets[:, 2].copy()
+        self._cache = {"bf": _check_faces(tets)}
         self.verts = np.ascontiguousarray(verts)
         self.tets = np.ascontiguousarray(tets)
         if not self.allow_disconnected:

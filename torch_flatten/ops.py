@@ -32,20 +32,69 @@ def _kernel(name: str, device: torch.device):
     return None
 
 
-def _check_mesh_args(verts, tets, rest_inv=None):
-    torch._check(verts.dim() == 2 and verts.shape[1] == 3, lambda: "verts must be (N, 3)")
-    torch._check(tets.dim() == 2 and tets.shape[1] == 4, lambda: "tets must be (K, 4)")
-    torch._check(tets.dtype == torch.int64, lambda: "tets must be int64")
+def _is_real(t: Tensor) -> bool:
+    """False for fake / meta tensors (tracing, ``opcheck``), whose values cannot be read."""
+    from torch._subclasses.fake_tensor import is_fake
+    return t.device.type != "meta" and not is_fake(t)
+
+
+def _check_mesh_args(op, verts, tets, rest_inv=None, *, vname="verts", any_float=False):
+    """The shape, dtype, device and index checks of every op, before the kernel dispatch.
+
+    Both backends run them, so the pure-torch reference and the compiled kernel refuse
+    the same inputs with the same ``RuntimeError`` messages (``"<op>: <problem>"``, as the
+    kernels' own checks word them).  The index-range check reads the data, so it is
+    skipped for fake / meta tensors.
+    """
+    torch._check(verts.dim() == 2 and verts.shape[1] == 3,
+                 lambda: f"{op}: {vname} must be (N, 3), got {list(verts.shape)}")
+    if any_float:                 # flip_free_step computes in float64 whatever it gets
+        torch._check(verts.dtype.is_floating_point,
+                     lambda: f"{op}: verts and direction must be floating point")
+    else:
+        torch._check(verts.dtype in (torch.float32, torch.float64),
+                     lambda: f"{op}: {vname} must be float32 or float64, got {verts.dtype}")
+    torch._check(tets.dim() == 2 and tets.shape[1] == 4,
+                 lambda: f"{op}: tets must be (K, 4), got {list(tets.shape)}")
+    torch._check(tets.dtype == torch.int64, lambda: f"{op}: tets must be int64, got {tets.dtype}")
+    torch._check(tets.device == verts.device, lambda: f"{op}: all tensors must be on one device")
     if rest_inv is not None:
-        torch._check(rest_inv.shape == (tets.shape[0], 3, 3), lambda: "rest_inv must be (K, 3, 3)")
-        torch._check(rest_inv.dtype == verts.dtype, lambda: "rest_inv dtype must match verts")
+        _check_frame(op, "rest_inv", rest_inv, tets, verts, vname)
+    _check_indices(op, tets, verts.shape[0])
+
+
+def _check_frame(op, name, f, tets, verts, vname="verts"):
+    torch._check(f.dim() == 3 and f.shape[0] == tets.shape[0] and f.shape[1:] == (3, 3),
+                 lambda: f"{op}: {name} must be (K, 3, 3), got {list(f.shape)}")
+    torch._check(f.dtype == verts.dtype, lambda: f"{op}: {name} dtype must match {vname}")
+    torch._check(f.device == verts.device, lambda: f"{op}: all tensors must be on one device")
+
+
+def _check_per_tet(op, name, t, tets, verts):
+    torch._check(t.dim() == 1 and t.shape[0] == tets.shape[0],
+                 lambda: f"{op}: {name} must be (K,), got {list(t.shape)}")
+    torch._check(t.dtype == verts.dtype, lambda: f"{op}: {name} dtype must match verts")
+    torch._check(t.device == verts.device, lambda: f"{op}: all tensors must be on one device")
+
+
+def _check_indices(op, tets, n_verts):
+    """Every vertex index of ``tets`` in ``[0, n_verts)``: negative indices would wrap in
+    torch indexing (and read the wrong vertex) where the kernels refuse them."""
+    if tets.numel() == 0 or not _is_real(tets):
+        return
+    lo, hi = torch.aminmax(tets)
+    if int(lo) >= 0 and int(hi) < n_verts:
+        return
+    bad = ((tets < 0) | (tets >= n_verts)).any(dim=1)
+    k = int(torch.nonzero(bad)[0, 0])
+    raise RuntimeError(f"{op}: tets[{k}] has a vertex index outside [0, {n_verts})")
 
 
 # ---- symmetric Dirichlet density ---------------------------------------------------------
 @torch.library.custom_op("torch_flatten::sd_density", mutates_args=())
 def sd_density(verts: Tensor, tets: Tensor, rest_inv: Tensor) -> Tensor:
     """(K,) symmetric Dirichlet density ``||J||^2 + ||J^-1||^2`` (inf if det J <= 0)."""
-    _check_mesh_args(verts, tets, rest_inv)
+    _check_mesh_args("sd_density", verts, tets, rest_inv)
     k = _kernel("sd_density", verts.device)
     if k is not None:
         return k(verts.contiguous(), tets.contiguous(), rest_inv.contiguous())
@@ -61,7 +110,8 @@ def _(verts, tets, rest_inv):
 def sd_density_backward(grad_density: Tensor, verts: Tensor, tets: Tensor,
                         rest_inv: Tensor) -> Tensor:
     """(N, 3) gradient of ``sum_k grad_density[k] * D_k`` w.r.t. ``verts`` (analytic)."""
-    _check_mesh_args(verts, tets, rest_inv)
+    _check_mesh_args("sd_density_backward", verts, tets, rest_inv)
+    _check_per_tet("sd_density_backward", "grad_density", grad_density, tets, verts)
     k = _kernel("sd_density_backward", verts.device)
     if k is not None:
         return k(grad_density.contiguous(), verts.contiguous(), tets.contiguous(),
@@ -99,11 +149,6 @@ def _sd_energy_fused_reference(verts, tets, rest_inv, weights):
     return torch.where(weights != 0, weights * d, torch.zeros_like(d)).sum()
 
 
-def _check_weights(tets, weights, verts):
-    torch._check(weights.shape == tets.shape[:1], lambda: "weights must be (K,)")
-    torch._check(weights.dtype == verts.dtype, lambda: "weights dtype must match verts")
-
-
 @torch.library.custom_op("torch_flatten::sd_energy_fused", mutates_args=())
 def sd_energy_fused(verts: Tensor, tets: Tensor, rest_inv: Tensor, weights: Tensor) -> Tensor:
     """Scalar ``sum_{k: w_k != 0} w_k D_k`` in one fused pass (no (K,) intermediate).
@@ -114,8 +159,8 @@ def sd_energy_fused(verts: Tensor, tets: Tensor, rest_inv: Tensor, weights: Tens
     chunks, so the value is reproducible bit for bit whatever the thread count.
     Differentiable w.r.t. ``verts`` and ``weights``.
     """
-    _check_mesh_args(verts, tets, rest_inv)
-    _check_weights(tets, weights, verts)
+    _check_mesh_args("sd_energy_fused", verts, tets, rest_inv)
+    _check_per_tet("sd_energy_fused", "weights", weights, tets, verts)
     k = _kernel("sd_energy", verts.device)
     if k is not None:
         return k(verts.contiguous(), tets.contiguous(), rest_inv.contiguous(),
@@ -153,8 +198,8 @@ def sd_energy_and_grad(verts: Tensor, tets: Tensor, rest_inv: Tensor,
 
     Not differentiable itself (it *is* the gradient); for solvers that need both.
     """
-    _check_mesh_args(verts, tets, rest_inv)
-    _check_weights(tets, weights, verts)
+    _check_mesh_args("sd_energy_and_grad", verts, tets, rest_inv)
+    _check_per_tet("sd_energy_and_grad", "weights", weights, tets, verts)
     k = _kernel("sd_energy_and_grad", verts.device)
     if k is not None:
         e, g = k(verts.contiguous(), tets.contiguous(), rest_inv.contiguous(),
@@ -206,8 +251,13 @@ def flip_free_step(verts: Tensor, direction: Tensor, tets: Tensor) -> Tensor:
     ``inf`` where the cubic has no positive root, ``0`` for tets already inverted.
     Computed in float64 whatever the input precision.
     """
-    _check_mesh_args(verts, tets)
-    torch._check(direction.shape == verts.shape, lambda: "direction must match verts")
+    _check_mesh_args("flip_free_step", verts, tets, any_float=True)
+    torch._check(direction.shape == verts.shape,
+                 lambda: "flip_free_step: direction must have verts' shape")
+    torch._check(direction.dtype.is_floating_point,
+                 lambda: "flip_free_step: verts and direction must be floating point")
+    torch._check(direction.device == verts.device,
+                 lambda: "flip_free_step: all tensors must be on one device")
     k = _kernel("flip_free_step", verts.device)
     if k is not None:
         return k(verts.contiguous(), direction.contiguous(), tets.contiguous())
@@ -225,7 +275,9 @@ def sd_hessian_vector(v: Tensor, tets: Tensor, u: Tensor, rv: Tensor, lam_sym: T
                       lam_anti: Tensor) -> Tensor:
     """(N, 3) projected SD Hessian times ``v``; the per-tet frames come from
     :func:`torch_flatten.symmetric_dirichlet.sd_projected_hessian_frames`."""
-    _check_mesh_args(v, tets)
+    _check_mesh_args("sd_hessian_vector", v, tets, vname="v")
+    for name, f in (("u", u), ("rv", rv), ("lam_sym", lam_sym), ("lam_anti", lam_anti)):
+        _check_frame("sd_hessian_vector", name, f, tets, v, "v")
     k = _kernel("sd_hessian_vector", v.device)
     if k is not None:
         return k(v.contiguous(), tets.contiguous(), u.contiguous(), rv.contiguous(),

@@ -20,6 +20,7 @@ import torch
 
 from . import ops
 from .energy import per_mesh_sum
+from .errors import ArgumentError
 
 __all__ = ["FlipFreeGD", "GradientDirection", "LaplacianDirection", "LBFGSDirection",
            "NewtonDirection",
@@ -255,7 +256,8 @@ def make_direction(method):
     try:
         return DIRECTIONS[method]()
     except KeyError:
-        raise ValueError(f"unknown method {method!r}; choose one of {sorted(DIRECTIONS)}") from None
+        raise ArgumentError("method", f"unknown method {method!r}; choose one of "
+                                      f"{sorted(DIRECTIONS)}") from None
 
 
 def _identity_rows(m: sp.csr_matrix, fixed: np.ndarray) -> sp.csr_matrix:
@@ -267,6 +269,33 @@ def _identity_rows(m: sp.csr_matrix, fixed: np.ndarray) -> sp.csr_matrix:
 
 
 # ---- the optimizer -----------------------------------------------------------------------
+def _check_options(*, fraction, armijo, backtrack, max_backtracks, tol, rtol, n_meshes):
+    """:class:`ArgumentError` naming the first :class:`FlipFreeGD` option out of range."""
+    def real(name, v):
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+            raise ArgumentError(name, f"must be a real number, got {v!r}")
+        return float(v)
+
+    def integer(name, v, lo):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
+            raise ArgumentError(name, f"must be an integer >= {lo}, got {v!r}")
+
+    f = real("fraction", fraction)
+    if not 0 < f <= 1:
+        raise ArgumentError("fraction", f"must lie in (0, 1] (share of the flip-free bound), "
+                                        f"got {fraction!r}")
+    for name, v in (("armijo", armijo), ("backtrack", backtrack)):
+        if not 0 < real(name, v) < 1:
+            raise ArgumentError(name, f"must lie in (0, 1), got {v!r}")
+    integer("max_backtracks", max_backtracks, 1)
+    integer("n_meshes", n_meshes, 1)
+    for name, v in (("tol", tol), ("rtol", rtol)):
+        x = real(name, v)
+        if not (math.isfinite(x) and x >= 0):
+            raise ArgumentError(name, f"must be a finite number >= 0, got {v!r}")
+
+
+
 class FlipFreeGD(torch.optim.Optimizer):
     """Flip-free gradient descent over one (N, 3) tensor of vertex positions.
 
@@ -281,12 +310,14 @@ class FlipFreeGD(torch.optim.Optimizer):
         needed by the preconditioned directions.
     energy : the :class:`~torch_flatten.energy.FlattenEnergy` being minimised; needed by
         ``"newton"`` (its Hessian), supplies ``laplacian`` and ``vert_weight``.
-    fraction : share of the flip-free bound used as the largest trial step (0.9).
-    armijo : sufficient-decrease constant.
-    backtrack : step shrink factor per failed trial.
-    max_backtracks : trials per iteration before a mesh counts as stalled.
-    tol : stop a mesh when its gradient norm falls below ``tol`` (0: never).
-    rtol : stop when the relative energy decrease of an iteration is below ``rtol``.
+    fraction : share of the flip-free bound used as the largest trial step (0.9), in (0, 1].
+    armijo : sufficient-decrease constant, in (0, 1).
+    backtrack : step shrink factor per failed trial, in (0, 1).
+    max_backtracks : trials per iteration before a mesh counts as stalled (>= 1).
+    tol : stop a mesh when its gradient norm falls below ``tol`` (0: never; >= 0).
+    rtol : stop when the relative energy decrease of an iteration is below ``rtol`` (>= 0).
+
+    A bad option raises :class:`~torch_flatten.errors.ArgumentError` naming it.
     target_energy : stop when the energy is at or below it (scalar or (B,)).
     fixed : (F,) indices of vertices that do not move.
 
@@ -302,6 +333,8 @@ class FlipFreeGD(torch.optim.Optimizer):
                  fraction=0.9,
                  armijo=1e-4, backtrack=0.5, max_backtracks=60, tol=0.0, rtol=0.0,
                  target_energy=None, fixed=None):
+        _check_options(fraction=fraction, armijo=armijo, backtrack=backtrack,
+                       max_backtracks=max_backtracks, tol=tol, rtol=rtol, n_meshes=n_meshes)
         super().__init__(params, dict(fraction=fraction))
         ps = [p for g in self.param_groups for p in g["params"]]
         if len(ps) != 1 or ps[0].dim() != 2 or ps[0].shape[1] != 3:
