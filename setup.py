@@ -48,9 +48,13 @@ setup(
     description="Flip-free volumetric flattening of the placenta (MRI) in PyTorch",
     packages=find_packages(include=["torch_flatten", "torch_flatten.*"]),
     python_requires=">=3.10",
-    install_requires=["torch>=2.4", "numpy", "scipy", "trimesh", "pytetwild", "pyvista",
-                      "nibabel", "scikit-image", "matplotlib"],
-    extras_require={"test": ["pytest"], "bench": ["libigl"]},
+    # The default (lattice) mesher needs nothing heavy: fTetWild and the VTK stack that
+    # pytetwild imports are an extra (``pip install ".[ftetwild]"``).
+    install_requires=["torch>=2.4", "numpy", "scipy", "trimesh", "nibabel", "scikit-image",
+                      "matplotlib", "meshio"],
+    extras_require={"ftetwild": ["pytetwild", "pyvista"],
+                    "test": ["pytest", "hypothesis", "pytetwild", "pyvista"],
+                    "bench": ["libigl"]},
     entry_points={"console_scripts": ["torch-flatten=torch_flatten.cli:main"]},
     ext_modules=ext_modules,
     cmdclass=cmdclass,

@@ -180,10 +180,10 @@ def evaluate_mesh_subject(sid, ph, *, spacing=6.0, layers=2, oracle=False, oracl
 
 
 def _read_vtu(path):
-    import pyvista as pv
-    g = pv.read(path)
-    tets = np.asarray(g.cells_dict[10] if hasattr(g, "cells_dict") else g.cells.reshape(-1, 5)[:, 1:])
-    return np.asarray(g.points, float), tets.astype(np.int64), g
+    """(points, tets, point_data) of a .vtu written by the pipeline."""
+    import meshio
+    m = meshio.read(path)
+    return np.asarray(m.points, float), m.cells_dict["tetra"].astype(np.int64), m.point_data
 
 
 def evaluate_pipeline_subject(sid, seg, image, truth_path, out_dir, *, lam=1.0,
@@ -204,9 +204,9 @@ def evaluate_pipeline_subject(sid, seg, image, truth_path, out_dir, *, lam=1.0,
     voxel = float(min(nib.load(seg).header.get_zooms()[:3]))
     row = _common_row(sid, shape or (ph.shape if ph else ""), voxel, m)
     row["seconds"] = float(m.get("seconds", {}).get("total", secs))
-    rest, tets, g_o = _read_vtu(os.path.join(out_dir, "mesh_original.vtu"))
-    flat = np.asarray(g_o.point_data["flat_coords"], float)
-    labels = np.asarray(g_o.point_data["labels"])
+    rest, tets, point_data = _read_vtu(os.path.join(out_dir, "mesh_original.vtu"))
+    flat = np.asarray(point_data["flat_coords"], float)
+    labels = np.asarray(point_data["labels"])
     if truth is not None:
         row["h_true_mm"] = truth["h"]
         row["offcentre"] = bool(np.hypot(*ph.thick_offset) > 0)

@@ -244,8 +244,8 @@ def test_sigkill_then_resume_equals_clean_run(ref, tmp_path):
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert os.path.exists(first), "the run ended before writing a subject"
-    # Also leave a half-written subject behind, as a kill during the rename could.
-    part = os.path.join(out, ref["ids"][1])
+    # Also leave a half-written staging folder behind, as a kill mid-write does.
+    part = os.path.join(out, f".{ref['ids'][1]}.partial-k1ll3d00")
     os.makedirs(part, exist_ok=True)
     open(os.path.join(part, "flat_image.nii.gz"), "wb").close()
     assert main([ref["in"], "--out", out, "--workers", "0", *OPTS]) == 0

@@ -81,11 +81,28 @@ def test_preprocess_components_holes_border():
     twin[22:35, 3:17, 5:12] = True
     with pytest.raises(im.InputError, match="similar size"):
         im.preprocess_mask(twin, (1.0, 1.0, 1.0), "t.nii")
+    # A small field-of-view cut is kept, with the cut measured; a deep one is refused.
     edge = _slab_mask()
     edge[0, 10, 10] = True
     edge[1:6, 10, 10] = True
-    with pytest.raises(im.InputError, match="border"):
-        im.preprocess_mask(edge, (1.0, 1.0, 1.0), "b.nii")
+    prep = im.preprocess_mask(edge, (1.0, 1.0, 1.0), "b.nii")
+    assert prep.cut["voxels"] == 1 and prep.cut["area_mm2"] == 1.0
+    assert any("field of view" in w for w in prep.warnings)
+    half = _slab_mask()
+    lo = np.argwhere(half).min(0)
+    with pytest.raises(im.InputError, match="cut off by the field of view"):
+        im.preprocess_mask(half[lo[0] + 1:lo[0] + 2], (1.0, 1.0, 1.0), "h.nii")
+
+
+def test_fov_cut_area_matches_hand_count():
+    # A 10 x 10 x 4 box of 1 x 1 x 2 mm voxels against the x = 0 face: the cut is its
+    # 10 x 4 voxel faces of 1 x 2 mm = 80 mm^2 of a 520 mm^2 voxel-face surface.
+    m = np.zeros((20, 20, 10), bool)
+    m[0:10, 5:15, 3:7] = True
+    cut = im.fov_cut(m, (1.0, 1.0, 2.0))
+    assert cut == {"voxels": 40, "area_mm2": 80.0, "share": pytest.approx(80.0 / 520.0)}
+    m[0] = False
+    assert im.fov_cut(m, (1.0, 1.0, 2.0))["voxels"] == 0
     tiny = np.zeros((10, 10, 10), bool)
     tiny[4:6, 4:6, 4:6] = True
     with pytest.raises(im.InputError, match="too small"):
@@ -123,19 +140,13 @@ def test_surface_world_coordinates_and_outward_winding(flip):
     assert np.percentile(np.abs(w), 99) < ph["h"] + 0.6 * zooms.max()
 
 
-def test_tetrahedralize_in_private_cwd(tmp_path, monkeypatch):
-    monkeypatch.chdir(tmp_path)
-    ph = make_phantom(semi_axes=(30.0, 22.0), half_thickness=7.0)
-    zooms = im.voxel_sizes(ph["affine"])
-    prep = im.preprocess_mask(ph["seg"] > 0, zooms)
-    v, f = im.clean_surface(*im.extract_surface(prep.field, ph["affine"]))
-    verts, tets, info = im.tetrahedralize(v, f, 800)
-    assert os.getcwd() == str(tmp_path)
-    assert os.listdir(tmp_path) == []             # no __tracked_surface.stl left here
-    assert 300 < len(tets) < 2500 and info["tries"] >= 1
+def test_save_and_load_mesh_round_trip(tmp_path):
+    from torch_flatten.meshing import mesh_mask
     from torch_flatten.mesh import TetMesh
+    ph = make_phantom(semi_axes=(30.0, 22.0), half_thickness=7.0)
+    prep = im.preprocess_mask(ph["seg"] > 0, im.voxel_sizes(ph["affine"]))
+    verts, tets, _ = mesh_mask(prep.mask, ph["affine"], target_tets=800)
     m = TetMesh(verts, tets)
-    assert m.volumes().sum() == pytest.approx(abs(im._signed_volume(v, f)), rel=0.05)
     path = tmp_path / "sub" / "mesh.npz"
     path.parent.mkdir()
     im.save_mesh(path, m.verts, m.tets)

@@ -3,7 +3,7 @@
 See README.md.  Main entry points: :func:`flatten_mesh`, :func:`flatten_batch`,
 :func:`relax`, :class:`FlipFreeGD`, :mod:`torch_flatten.ops`, :func:`backend`;
 files to files: :func:`flatten_subject`, :func:`map_to_original` (imported lazily: they
-pull in nibabel, pyvista and matplotlib).
+pull in nibabel, meshio and matplotlib).
 """
 from . import ops
 from ._ext import backend

@@ -3,8 +3,13 @@
 Flatten one subject::
 
     torch-flatten SEG [--image IMG] --out DIR [--label N | --threshold T]
-                  [--device cpu|cuda] [--lam L] [--tets N] [--voxel-size MM] [--mesh PATH]
-                  [--h MM] [--max-iter N] [--swap-sides] [--force] [--no-preview] [--quiet]
+                  [--device cpu|cuda] [--lam L] [--tets N] [--voxel-size MM]
+                  [--mesher lattice|ftetwild] [--mesh PATH] [--h MM] [--max-iter N]
+                  [--swap-sides] [--force] [--no-preview] [--quiet]
+
+Flatten a cohort (the options of ``scripts/flatten_cohort.py``)::
+
+    torch-flatten cohort INPUT --out DIR [options]
 
 Map a template-space volume (labels, a drawn landmark, a statistic map) back onto the
 original grid of a flattened subject::
@@ -15,7 +20,9 @@ The output files are described in docs/outputs.md.  A line goes to stderr when e
 starts (``torch-flatten: tets ...``) and when it ends (with its seconds), a one-screen
 summary at the end to stdout.
 
-Exit status: 0 success; 2 bad input, a bad option value or an output folder that cannot
+Exit status: 0 success; 3 written, but the result failed a plausibility check
+(:mod:`torch_flatten.qc`: ``metrics.json`` ``status`` is ``suspect``, ``qc.reasons`` says
+why; a warning names them); 2 bad input, a bad option value or an output folder that cannot
 be used (``torch-flatten: error: <file or option>: <problem>``), checked before any work;
 1 any other failure: meshing, the solver, or writing the outputs (``torch-flatten: error:
 <file>: could not write: <reason> (<ERRNO>); ...``: disk full, file too large, ...; the
@@ -32,6 +39,8 @@ import warnings
 __all__ = ["main", "build_parser", "build_unflatten_parser"]
 
 PROG = "torch-flatten"
+# Written, but the result failed a plausibility check (metrics.json: status, qc.reasons).
+EXIT_SUSPECT = 3
 # Python argument names (ArgumentError.name) -> the option a user typed.
 _OPTION = {"device": "--device", "lam": "--lam", "target_tets": "--tets",
            "voxel_size": "--voxel-size", "h": "--h", "max_iter": "--max-iter",
@@ -77,9 +86,13 @@ def build_parser():
         description="Flatten a placenta segmentation (and its image) onto the two-plane "
                     "template. Outputs (see docs/outputs.md): flat_image/flat_mask/"
                     "flat_labels/coords .nii.gz, mesh_original/mesh_flat .vtu, mesh.npz, "
-                    "metrics.json, preview.png. Also: 'torch-flatten unflatten RESULT_DIR "
+                    "metrics.json, preview.png. Other commands: 'torch-flatten cohort "
+                    "INPUT --out DIR [options]' flattens a cohort (folder or CSV manifest; "
+                    "see 'torch-flatten cohort -h'); 'torch-flatten unflatten RESULT_DIR "
                     "VOLUME --out OUT' maps a template-space volume back to the original "
-                    "grid. Exit status 2: bad input or option; 1: any other failure.")
+                    "grid. Exit status 0: written and plausible; 3: written but flagged suspect (see "
+                    "metrics.json qc.reasons and sides.png); 2: bad input or option; 1: any "
+                    "other failure.")
     p.add_argument("seg", metavar="SEG",
                    help="segmentation NIfTI (labelmap, or a probability map with --threshold)")
     p.add_argument("--image", metavar="IMG", help="image NIfTI on the same grid (3D or 4D)")
@@ -97,6 +110,9 @@ def build_parser():
                    help="target number of tets (default 6500)")
     p.add_argument("--voxel-size", type=_positive, default=None, metavar="MM",
                    help="template voxel size (default: smallest input voxel size)")
+    p.add_argument("--mesher", default="lattice", choices=("lattice", "ftetwild"),
+                   help="tet mesher: lattice (default; deterministic, seconds) or ftetwild "
+                        "(not reproducible, minutes on fine anisotropic grids)")
     p.add_argument("--mesh", metavar="PATH",
                    help="use this mesh (mesh.npz of an earlier run, or .vtu) instead of "
                         "meshing: reproducible reruns")
@@ -193,6 +209,9 @@ def _summary(out):
         f"  sides       {_sides_line(m.get('sides', {}))}",
         f"  coords      {m['coords']['voxels']} voxels, {m['coords']['extrapolated_voxels']} "
         "outside the mesh (extrapolated)",
+        f"  status      {m.get('status', 'ok').upper()}"
+        + ("" if m.get("status", "ok") == "ok" else
+           " (" + "; ".join(m.get("qc", {}).get("reasons", [])) + ")"),
         "  seconds     " + ", ".join(f"{k} {s[k]:.1f}" for k in
                                      ("load", "mask", "surface", "tets", "labels", "solve",
                                       "resample", "write", "total")),
@@ -207,6 +226,9 @@ def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] == "unflatten":
         return _unflatten(argv[1:])
+    if argv and argv[0] == "cohort":
+        from .cohort import main as cohort_main
+        return cohort_main(argv[1:], prog=f"{PROG} cohort")
     args = build_parser().parse_args(argv)
 
     from .errors import ArgumentError, InputError, MeshError
@@ -240,7 +262,7 @@ def main(argv=None) -> int:
                                   target_tets=args.tets, voxel_size=args.voxel_size,
                                   force=args.force, mesh=args.mesh, h=args.h,
                                   progress=progress, solver_options=opts,
-                                  preview=not args.no_preview)
+                                  preview=not args.no_preview, mesher=args.mesher)
         except InputError as exc:           # OutputDirError included
             _err(str(exc))
             return 2
@@ -260,7 +282,7 @@ def main(argv=None) -> int:
             _err(f"{args.seg}: {type(exc).__name__}: {exc}")
             return 1
     print(_summary(out))
-    return 0
+    return EXIT_SUSPECT if out["metrics"].get("status") == "suspect" else 0
 
 
 if __name__ == "__main__":  # pragma: no cover

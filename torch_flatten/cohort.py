@@ -14,7 +14,7 @@ merged summary after a barrier.
 
 How the work is laid out (one rank)
 -----------------------------------
-* CPU-bound stages (load, mask, surface, fTetWild) run in a process pool of ``--workers``
+* CPU-bound stages (load, mask, meshing) run in a process pool of ``--workers``
   spawned processes (:func:`torch_flatten.pipeline.prepare_subject`), each with one torch
   / BLAS thread.  Meshes are cached in ``<out>/.mesh_cache/`` keyed by the segmentation's
   content hash, label and target tet count: fTetWild is not reproducible, the cache makes
@@ -29,8 +29,9 @@ How the work is laid out (one rank)
   metrics.json parses and its ``cohort`` record matches the inputs' content hash and the
   result-affecting options; anything else is redone.
 
-Exit status: 0 all subjects ok, 1 some failed, 2 bad usage or input listing, 130
-interrupted (SIGINT; what was done is written and kept).
+Exit status: 0 all subjects ok, 1 some failed, 3 none failed but some were flagged
+``suspect`` by the quality check (written; status and reasons in the summary), 2 bad usage
+or input listing, 130 interrupted (SIGINT; what was done is written and kept).
 """
 from __future__ import annotations
 
@@ -61,7 +62,7 @@ __all__ = ["Subject", "ListingError", "discover", "discover_folder", "read_manif
            "SUMMARY_COLUMNS", "reconcile", "clean_stale_staging", "csv_escape",
            "csv_unescape"]
 
-EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_SUSPECT, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 PROG = "flatten_cohort"
 ID_RE = re.compile(r"^[A-Za-z0-9._-]+$")
 MAX_ID_LEN = 128
@@ -323,6 +324,7 @@ class CohortOptions:
     preview: bool = True
     # A probability-map segmentation is binarised at this value (None: a label map).
     threshold: float | None = None
+    mesher: str = "lattice"
     # Ids whose fetal/maternal labels are exchanged (an ambiguous side vote turned over).
     # Per subject, so it is checked per subject on resume, not part of result_key.
     swap_sides: frozenset = frozenset()
@@ -336,6 +338,7 @@ class CohortOptions:
                 "solver_options": {k: self.solver_options[k]
                                    for k in sorted(self.solver_options)},
                 "preview": bool(self.preview), "torch_flatten": __version__,
+                "mesher": self.mesher,
                 "code": code_fingerprint(),
                 # Only when set, so results made without a threshold stay valid.
                 **({"threshold": float(self.threshold)} if self.threshold is not None
@@ -347,13 +350,14 @@ class CohortOptions:
 
 
 def mesh_cache_path(out, hashes, options) -> str:
-    """``<out>/.mesh_cache/<seg sha256>-l<label>-t<tets>[-p<threshold>].npz``: the mesh
-    depends on the segmentation's content, the label, the tet target and the threshold
-    that binarises a probability map only."""
+    """``<out>/.mesh_cache/<seg sha256>-l<label>-t<tets>-m<mesher>[-p<threshold>].npz``:
+    the mesh depends on the segmentation's content, the label, the tet target, the
+    mesher and the threshold that binarises a probability map only."""
     lab = "any" if options.label is None else str(int(options.label))
     thr = "" if options.threshold is None else f"-p{float(options.threshold)!r}"
     return os.path.join(out, MESH_CACHE,
-                        f"{hashes['seg']}-l{lab}-t{int(options.target_tets)}{thr}.npz")
+                        f"{hashes['seg']}-l{lab}-t{int(options.target_tets)}"
+                        f"-m{options.mesher}{thr}.npz")
 
 
 def subject_status(subject_dir, hashes, options, swap=False):
@@ -481,7 +485,8 @@ def prepare_task(task):
             with warnings_caught():
                 return prepare_subject(seg, image, label=opts.label,
                                        target_tets=opts.target_tets, mesh=m, h=opts.h,
-                                       mesh_options=mesh_options, keep_image=False, **kw)
+                                       mesh_options=mesh_options, keep_image=False,
+                                       mesher=opts.mesher, **kw)
         try:
             prep = prepare(mesh)
         except Exception as exc:
@@ -541,6 +546,7 @@ class Progress:
 
     def __init__(self, total, *, rank=0, world=1, quiet=False, stream=None):
         self.total, self.done, self.ok, self.failed, self.reused = total, 0, 0, 0, 0
+        self.suspect = 0
         self.t0 = time.perf_counter()
         self.quiet = quiet
         self.stream = stream or sys.stderr
@@ -555,6 +561,8 @@ class Progress:
         self.done += 1
         if rec["status"] == "ok":
             self.ok += 1
+        elif rec["status"] == "suspect":
+            self.suspect += 1
         else:
             self.failed += 1
         if rec.get("reused"):
@@ -573,12 +581,15 @@ class Progress:
         s = rec.get("seconds") or {}
         what = ("reused" if rec.get("reused") else
                 f"{rec['status']} {s.get('total', 0.0):.1f}s" if rec["status"] == "ok"
+                else f"SUSPECT {s.get('total', 0.0):.1f}s" if rec["status"] == "suspect"
                 else "FAILED")
-        err = f": {rec['error'][:80]}" if rec["status"] != "ok" else ""
+        err = f": {rec['error'][:80]}" if not written(rec) else ""
         print(f"{self.prefix}[{bar}] {self.done:>{len(str(self.total))}}/{self.total} "
-              f"{rec['id']} {what}{err} | {self.ok} ok, {self.failed} failed | elapsed "
+              f"{rec['id']} {what}{err} | {self.ok} ok, "
+              + (f"{self.suspect} suspect, " if self.suspect else "")
+              + f"{self.failed} failed | elapsed "
               f"{_fmt_s(el)}, ETA {_fmt_s(eta)}", file=self.stream, flush=True)
-        if rec["status"] == "ok" and not rec.get("reused"):
+        if written(rec) and not rec.get("reused"):
             for w in rec.get("warnings") or []:
                 print(f"{self.prefix}  {rec['id']}: warning: {w}", file=self.stream, flush=True)
 
@@ -586,6 +597,22 @@ class Progress:
 # ---------------------------------------------------------------------------------------
 # Scheduling
 # ---------------------------------------------------------------------------------------
+# Record statuses of a subject whose outputs were written: plausible, or flagged by
+# torch_flatten.qc (its folder is complete, the reasons are in its metrics.json).
+WRITTEN = ("ok", "suspect")
+
+
+def written(rec) -> bool:
+    """Does this summary record's subject have a complete output folder?"""
+    return rec["status"] in WRITTEN
+
+
+def _status_of(metrics):
+    """``ok`` or ``suspect``, from a subject's metrics.json (results written before the
+    quality check existed are ``ok``)."""
+    return "suspect" if (metrics or {}).get("status") == "suspect" else "ok"
+
+
 def _headline(metrics):
     td = metrics.get("template_distance_vox") or {}
     return {"template_distance_median_vox": td.get("median"),
@@ -601,7 +628,7 @@ def _record(subject, status, *, error=None, metrics=None, seconds=None, reused=F
     rec = {"id": subject.id, "status": status, "error": error or "",
            "seg": subject.seg, "image": subject.image, "reused": bool(reused),
            "rank": rank, "batch": batch,
-           "out_dir": os.path.join(out, subject.id) if (out and status == "ok") else ""}
+           "out_dir": os.path.join(out, subject.id) if (out and status in WRITTEN) else ""}
     rec.update(_headline(metrics or {}))
     rec["warnings"] = [str(w) for w in (metrics or {}).get("warnings") or []]
     rec["seconds"] = {k: float(v) for k, v in (seconds or {}).items()
@@ -800,8 +827,8 @@ def run_cohort(subjects, out, options=None, *, device="cpu", workers=0, batch_si
         done, why, metrics = (subject_status(sdir, h, options, s.id in options.swap_sides)
                               if resume else (False, "", None))
         if done:
-            records[s.id] = _record(s, "ok", metrics=metrics, seconds=metrics.get("seconds"),
-                                    reused=True, rank=rank,
+            records[s.id] = _record(s, _status_of(metrics), metrics=metrics,
+                                    seconds=metrics.get("seconds"), reused=True, rank=rank,
                                     batch=(metrics.get("cohort") or {}).get("batch", {}).get("index"),
                                     out=out)
             state[s.id] = "done"
@@ -825,7 +852,9 @@ def run_cohort(subjects, out, options=None, *, device="cpu", workers=0, batch_si
                 continue                     # cannot reproduce its mesh: leave it out
             task_of[s.id] = len(tasks)
             tasks.append((s.id, s.seg, s.image, options, cache, fallback,
-                          {"num_threads": 1} if workers > 0 else {}))
+                          # fTetWild threads itself; pool workers get one thread each.
+                          {"num_threads": 1} if workers > 0 and options.mesher == "ftetwild"
+                          else {}))
     for s in mine:                           # reused / failed-early show up at once
         if state[s.id] != "todo" and s.id in records:
             prog.update(records[s.id])
@@ -941,7 +970,8 @@ def _finish(s, p, res, out, options, device, hashes, bi, member_ids, share, t_ba
                                   force=force, preview=options.preview, solve_seconds=share,
                                   extra_metrics=extra,
                                   swap_hint=f"rerun the cohort with --swap-sides {s.id}")
-        return _record(s, "ok", metrics=out_["metrics"], seconds=out_["seconds"], rank=rank,
+        return _record(s, _status_of(out_["metrics"]), metrics=out_["metrics"],
+                       seconds=out_["seconds"], rank=rank,
                        batch=bi, out=out)
     except Exception as exc:
         return _record(s, "failed", error=_describe(exc), rank=rank, batch=bi,
@@ -998,12 +1028,13 @@ def cohort_stats(records, wall_seconds, processed):
     ``processed`` is how many subjects this run attempted (failed ones included);
     ``flattened`` counts those it flattened successfully, and only they make
     ``subjects_per_minute`` (failed and reused subjects would inflate it)."""
-    ok = [r for r in records if r["status"] == "ok"]
-    fresh = [r for r in ok if not r["reused"]]
+    done = [r for r in records if written(r)]
+    fresh = [r for r in done if not r["reused"]]
     stage = {st: sum((r["seconds"] or {}).get(st, 0.0) for r in fresh) for st in STAGE_COLUMNS}
     tot = sum(stage.values()) or 1.0
-    return {"n_subjects": len(records), "ok": len(ok),
-            "failed": sum(r["status"] != "ok" for r in records),
+    return {"n_subjects": len(records), "ok": sum(r["status"] == "ok" for r in records),
+            "suspect": sum(r["status"] == "suspect" for r in records),
+            "failed": sum(not written(r) for r in records),
             "reused": sum(bool(r["reused"]) for r in records),
             "processed": processed, "flattened": len(fresh), "wall_seconds": wall_seconds,
             "subjects_per_minute": (60.0 * len(fresh) / wall_seconds)
@@ -1044,7 +1075,9 @@ def _stats_line(meta):
     (failed and reused subjects not counted)"``."""
     spm = meta.get("subjects_per_minute")
     flat = meta.get("flattened", meta.get("processed"))
-    return (f"{meta['ok']} ok, {meta['failed']} failed, {meta['reused']} reused (*) of "
+    return (f"{meta['ok']} ok, "
+            + (f"{meta['suspect']} suspect, " if meta.get("suspect") else "")
+            + f"{meta['failed']} failed, {meta['reused']} reused (*) of "
             f"{meta['n_subjects']}; {flat} flattened in {meta['wall_seconds']:.1f} s"
             + (f" = {spm:.2f} subjects/minute" if spm else "")
             + (" (failed and reused subjects not counted)"
@@ -1132,7 +1165,7 @@ def _report_bars(plt, records):
 
     ids = [r["id"] for r in records]
     x = np.arange(len(ids))
-    ok = np.array([r["status"] == "ok" for r in records], bool)
+    ok = np.array([written(r) for r in records], bool)
     fig, axes = plt.subplots(2, 2, figsize=(max(8, 0.45 * len(ids) + 4), 7.5))
     for ax, (key, title) in zip(axes.flat[:3], _REPORT_PANELS):
         v = _values(records, key)
@@ -1147,7 +1180,7 @@ def _report_bars(plt, records):
     ax = axes.flat[3]
     bottom = np.zeros(len(ids))
     for st, col in zip(STAGE_COLUMNS, plt.cm.tab10.colors):
-        v = np.array([(r["seconds"] or {}).get(st, 0.0) if r["status"] == "ok" else 0.0
+        v = np.array([(r["seconds"] or {}).get(st, 0.0) if written(r) else 0.0
                       for r in records])
         ax.bar(x, v, bottom=bottom, color=col, label=st)
         bottom += v
@@ -1162,7 +1195,7 @@ def _report_bars(plt, records):
 def _report_aggregate(plt, records):
     import numpy as np
 
-    ok = [r for r in records if r["status"] == "ok"]
+    ok = [r for r in records if written(r)]
     fig, axes = plt.subplots(2, 3, figsize=(15, 8))
     for ax, (key, title) in zip(axes.flat[:3], _REPORT_PANELS):
         v = _values(ok, key)
@@ -1171,7 +1204,7 @@ def _report_aggregate(plt, records):
             ax.hist(v, bins=min(50, max(5, int(np.sqrt(v.size)))), color="tab:blue")
             ax.axvline(np.median(v), color="k", lw=1, label=f"median {np.median(v):.3g}")
             ax.legend(loc="upper right", fontsize=7)
-        ax.set_title(f"{title}: {v.size} ok subjects", fontsize=9)
+        ax.set_title(f"{title}: {v.size} subjects with outputs", fontsize=9)
         ax.set_ylabel("subjects")
     ax = axes.flat[3]
     p95 = _values(ok, "template_distance_p95_vox")
@@ -1189,11 +1222,12 @@ def _report_aggregate(plt, records):
         ax.set_xticklabels(STAGE_COLUMNS, rotation=45, ha="right", fontsize=7)
     ax.set_title(f"seconds per stage, {len(fresh)} subjects flattened now", fontsize=9)
     ax = axes.flat[5]
-    counts = {"ok": len(ok) - sum(bool(r["reused"]) for r in ok),
-              "ok (reused)": sum(bool(r["reused"]) for r in ok),
-              "failed": sum(r["status"] != "ok" for r in records)}
+    counts = {"ok": sum(r["status"] == "ok" and not r["reused"] for r in ok),
+              "ok (reused)": sum(r["status"] == "ok" and bool(r["reused"]) for r in ok),
+              "suspect": sum(r["status"] == "suspect" for r in ok),
+              "failed": sum(not written(r) for r in records)}
     bars = ax.bar(list(counts), list(counts.values()),
-                  color=["tab:blue", "tab:cyan", "tab:red"])
+                  color=["tab:blue", "tab:cyan", "tab:orange", "tab:red"])
     for b_, n in zip(bars, counts.values()):
         ax.annotate(str(n), (b_.get_x() + b_.get_width() / 2, b_.get_height()),
                     ha="center", va="bottom", fontsize=8)
@@ -1214,7 +1248,8 @@ def format_table(records, meta, max_rows=30):
             f"{'tets':>6} {'sec':>6}  error / warning")
     lines = [head, "-" * len(head)]
     shown = records
-    failed_first = sorted(records, key=lambda r: r["status"] == "ok")
+    failed_first = sorted(records, key=lambda r: ("failed", "suspect", "ok").index(
+        r["status"] if r["status"] in WRITTEN else "failed"))
     if len(records) > max_rows:
         shown = sorted(failed_first[:max_rows], key=lambda r: r["id"])
     for r in shown:
@@ -1453,19 +1488,20 @@ def _number(kind, low=None, low_open=False, what=""):
     return parse
 
 
-def build_parser():
+def build_parser(prog="flatten_cohort.py"):
     from .optim import DIRECTIONS
 
     pos_float = _number(float, 0.0, True, "a finite number > 0")
 
     p = argparse.ArgumentParser(
-        prog="flatten_cohort.py",
+        prog=prog,
         description="Flatten a cohort of placenta segmentations (folder or CSV manifest); "
                     "without INPUT, a small demo cohort of phantoms is generated and "
                     "flattened. Writes one folder per subject (the layout of docs/outputs.md) "
                     "plus summary.csv, "
                     "summary.json, report.md and report.png. Exit status: 0 all ok, 1 some "
-                    "failed, 2 bad usage or input listing, 130 interrupted.",
+                    "failed, 3 none failed but some are flagged suspect, 2 bad usage or "
+                    "input listing, 130 interrupted.",
         epilog="Folder naming rule: <id>_seg.nii.gz (+ optional <id>_image.nii.gz; .nii "
                "also), or one sub-folder <id>/ holding seg.nii.gz (+ image.nii.gz). Manifest: "
                "CSV with columns id,seg,image (paths relative to the CSV). Ids: "
@@ -1479,7 +1515,7 @@ def build_parser():
                         "cuda:LOCAL_RANK")
     p.add_argument("--workers", type=_number(int, 0, what="an integer >= 0"), default=None,
                    metavar="N",
-                   help="processes for the CPU-bound stages (mask, surface, fTetWild); 0 = "
+                   help="processes for the CPU-bound stages (load, mask, meshing); 0 = "
                         "in the main process (default min(4, CPUs per rank))")
     p.add_argument("--batch-size", type=_number(int, 1, what="an integer >= 1"), default=None,
                    metavar="B",
@@ -1494,7 +1530,7 @@ def build_parser():
                    help="distortion weight, > 0 (default 1)")
     p.add_argument("--tets", type=_number(int, 100, what="an integer >= 100"), default=6500,
                    metavar="N",
-                   help="target tets per subject for fTetWild (default 6500)")
+                   help="target tets per subject (default 6500)")
     p.add_argument("--label", type=int, default=None, metavar="N",
                    help="placenta label value (default: any non-zero voxel)")
     p.add_argument("--threshold", type=pos_float, default=None, metavar="T",
@@ -1510,6 +1546,9 @@ def build_parser():
                    help="solver iteration cap (default: the solver's)")
     p.add_argument("--tol", type=pos_float, default=None,
                    help="solver gradient tolerance, > 0 (default: the solver's)")
+    p.add_argument("--mesher", default="lattice", choices=("lattice", "ftetwild"),
+                   help="tet mesher: lattice (default; deterministic, seconds) or ftetwild "
+                        "(not reproducible, minutes on fine grids)")
     p.add_argument("--method", default=None, choices=sorted(DIRECTIONS),
                    help="solver direction (default newton; gd is the paper's plain descent)")
     p.add_argument("--no-preview", action="store_true", help="no preview.png per subject")
@@ -1542,7 +1581,7 @@ def _options(args):
     return CohortOptions(lam=args.lam, target_tets=args.tets, label=args.label,
                          voxel_size=args.voxel_size, h=args.h, solver_options=solver,
                          preview=not args.no_preview, swap_sides=swaps,
-                         threshold=args.threshold)
+                         threshold=args.threshold, mesher=args.mesher)
 
 
 def _resolve_device(device, local_rank, world):
@@ -1571,9 +1610,10 @@ def make_demo(demo_dir, size="demo", n=None):
     return demo_dir
 
 
-def main(argv=None) -> int:
-    """Entry point of ``scripts/flatten_cohort.py``; returns the exit status."""
-    parser = build_parser()
+def main(argv=None, prog="flatten_cohort.py") -> int:
+    """Entry point of ``scripts/flatten_cohort.py`` and ``torch-flatten cohort``; returns
+    the exit status."""
+    parser = build_parser(prog)
     try:
         args = parser.parse_args(argv)
         if args.label is not None and args.threshold is not None:
@@ -1677,7 +1717,7 @@ def reconcile(records, out, options):
     the reason.  Failed records are kept as they are."""
     fixed = []
     for r in records:
-        if r["status"] != "ok":
+        if not written(r):
             fixed.append(r)
             continue
         sdir = os.path.join(out, r["id"])
@@ -1692,6 +1732,7 @@ def reconcile(records, out, options):
                            "Rerun the cohort")
         else:
             r.update(_headline(metrics))
+            r["status"] = _status_of(metrics)
             r["warnings"] = [str(w) for w in metrics.get("warnings") or []]
             sec = metrics.get("seconds")
             if isinstance(sec, dict):
@@ -1735,4 +1776,6 @@ def _merge(args, out, world, subjects, input_desc, options, workers, t0):
           f"{os.path.join(out, 'report.md')}", flush=True)
     if interrupted:
         return EXIT_INTERRUPTED
-    return EXIT_FAILED if meta["failed"] else EXIT_OK
+    if meta["failed"]:
+        return EXIT_FAILED
+    return EXIT_SUSPECT if meta.get("suspect") else EXIT_OK

@@ -142,6 +142,16 @@ def load_sample(subject_dir, sid=None, *, coords=False, shape=None, coords_shape
     return sample
 
 
+def _status(d):
+    """``ok`` or ``suspect`` from a subject folder's metrics.json (unreadable: ``ok``, so
+    that the read error surfaces when the sample is loaded, naming the file)."""
+    try:
+        with open(os.path.join(d, "metrics.json")) as fh:
+            return "suspect" if json.load(fh).get("status") == "suspect" else "ok"
+    except (OSError, ValueError, AttributeError):
+        return "ok"
+
+
 def _complete(d, coords):
     need = _NEEDED + (("coords.nii.gz",) if coords else ())
     return all(os.path.isfile(os.path.join(d, f)) for f in need)
@@ -154,7 +164,10 @@ class FlattenedCohort(torch.utils.data.Dataset):
     ----------
     root : the cohort's ``--out`` folder.
     ids : subject ids to serve (default: every ``ok`` row of ``summary.csv``, or, without
-        one, every sub-folder holding a complete result), in sorted order.
+        one, every sub-folder holding a complete result that is not ``suspect``), in
+        sorted order.
+    include_suspect : also serve the subjects the quality check flagged ``suspect``
+        (:mod:`torch_flatten.qc`; by default they are left out).
     coords : also serve the coordinate maps (``coords``, ``coords_affine``).
     shape : fixed (X, Y, Z) crop / pad of the template volumes (for batching).
     coords_shape : fixed crop / pad of ``coords``.
@@ -165,21 +178,23 @@ class FlattenedCohort(torch.utils.data.Dataset):
     """
 
     def __init__(self, root, ids=None, *, coords=False, shape=None, coords_shape=None,
-                 image=True, transform=None):
+                 image=True, transform=None, include_suspect=False):
         self.root = os.path.abspath(os.fspath(root))
         if not os.path.isdir(self.root):
             raise FileNotFoundError(f"{self.root}: no such cohort folder")
+        served = ("ok", "suspect") if include_suspect else ("ok",)
         if ids is None:
             from .cohort import csv_unescape
             summary = os.path.join(self.root, "summary.csv")
             if os.path.isfile(summary):
                 with open(summary, newline="") as fh:    # ids such as -2-3 are escaped
                     ids = [csv_unescape(r["id"]) for r in csv.DictReader(fh)
-                           if r.get("status") == "ok"]
+                           if r.get("status") in served]
             else:
                 ids = [n for n in os.listdir(self.root) if not n.startswith(".")
                        and os.path.isdir(os.path.join(self.root, n))]
-                ids = [n for n in ids if _complete(os.path.join(self.root, n), coords)]
+                ids = [n for n in ids if _complete(os.path.join(self.root, n), coords)
+                       and _status(os.path.join(self.root, n)) in served]
         ids = sorted(str(i) for i in ids)
         for sid in ids:
             d = os.path.join(self.root, sid)

@@ -1,4 +1,6 @@
-"""NIfTI in, tet mesh out: loading, validation, mask preprocessing, surface, meshing, h.
+"""NIfTI in, clean mask out: loading, validation, label choice, mask clean-up and the
+field-of-view cut, the marching-cubes surface (for fTetWild), h from the distance transform,
+mesh files. Meshing itself is in :mod:`torch_flatten.meshing`.
 
 Everything geometric is in world millimetres through the NIfTI affine (voxel index ->
 world mm), so anisotropic voxels and oblique or mirrored (det < 0) orientations need no
@@ -11,9 +13,7 @@ of the file at fault; the command line turns it into ``torch-flatten: error: <fi
 """
 from __future__ import annotations
 
-import contextlib
 import os
-import tempfile
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -23,7 +23,7 @@ from .errors import InputError
 
 __all__ = ["InputError", "Volume", "load_nifti", "load_segmentation", "load_image",
            "select_label", "preprocess_mask", "PreparedMask", "fov_cut", "MAX_CUT_SHARE", "extract_surface",
-           "clean_surface", "tetrahedralize", "load_mesh", "save_mesh",
+           "clean_surface", "load_mesh", "save_mesh",
            "half_height_from_mask", "voxel_sizes", "check_same_grid"]
 
 # Component size ratio (second largest / largest) above which the input is refused:
@@ -458,73 +458,6 @@ def clean_surface(verts, faces, path="segmentation", max_faces=None):
     if _signed_volume(v, f) < 0:
         f = f[:, ::-1].copy()
     return v, f
-
-
-@contextlib.contextmanager
-def _private_cwd():
-    """Run inside a fresh temporary directory (fTetWild writes ``__tracked_surface.stl``
-    into the current directory); restore the old one after, remove the temporary one."""
-    old = os.getcwd()
-    with tempfile.TemporaryDirectory(prefix="torch_flatten_tetwild_") as tmp:
-        os.chdir(tmp)
-        try:
-            yield tmp
-        finally:
-            os.chdir(old)
-
-
-# Measured tets per (volume / edge^3) of fTetWild with coarsen=True on placenta-like slabs;
-# used to turn a target tet count into an edge length (refined by one re-run if far off).
-_TETS_PER_EDGE3 = 7.5
-
-
-def tetrahedralize(verts, faces, target_tets: int = 6500, *, path="segmentation",
-                   epsilon: float = 3e-3, max_tries: int = 2, tolerance: float = 0.5,
-                   num_threads: int = 0):
-    """Tetrahedralise a closed surface with fTetWild (pytetwild), near ``target_tets``.
-
-    The ideal edge length is chosen from the enclosed volume so that about
-    ``target_tets`` tets result; when the count is off by more than ``tolerance``
-    (relative), the edge length is rescaled by ``(count/target)^(1/3)`` and meshed again,
-    at most ``max_tries`` runs.  fTetWild runs in a private temporary directory (it
-    writes ``__tracked_surface.stl`` into the current one) and is not reproducible run to
-    run: keep the mesh it returns (:func:`save_mesh`) and pass it back in for reruns.
-
-    Returns
-    -------
-    verts : (N, 3) float64, tets : (K, 4) int64 (orientation fixed later by TetMesh),
-    info : dict with ``edge_length_mm``, ``tries``, ``n_tets``.
-    """
-    import pytetwild
-
-    verts = np.asarray(verts, np.float64)
-    faces = np.asarray(faces, np.int64)
-    vol = abs(_signed_volume(verts, faces))
-    diag = float(np.linalg.norm(verts.max(0) - verts.min(0)))
-    edge = (vol * _TETS_PER_EDGE3 / max(int(target_tets), 1)) ** (1.0 / 3.0)
-    best = None
-    tries = 0
-    for tries in range(1, max_tries + 1):
-        with _private_cwd():
-            try:
-                v, t = pytetwild.tetrahedralize(verts, faces.astype(np.int32),
-                                                edge_length_fac=edge / diag,
-                                                epsilon=epsilon, coarsen=True,
-                                                num_threads=num_threads, quiet=True)
-            except Exception as exc:
-                raise InputError(path, f"tetrahedral meshing failed ({type(exc).__name__}: "
-                                       f"{exc})") from None
-        n = len(t)
-        if best is None or abs(np.log(max(n, 1) / target_tets)) < abs(np.log(max(len(best[1]), 1) / target_tets)):
-            best = (v, t, edge)
-        if n > 0 and abs(n / target_tets - 1.0) <= tolerance:
-            break
-        edge = edge * (max(n, 1) / target_tets) ** (1.0 / 3.0)
-    v, t, edge = best
-    if len(t) < MIN_TETS:
-        raise InputError(path, f"mask too small to mesh: fTetWild returned {len(t)} tets")
-    return (np.asarray(v, np.float64), np.asarray(t, np.int64),
-            {"edge_length_mm": float(edge), "tries": tries, "n_tets": int(len(t))})
 
 
 def half_height_from_mask(mask: np.ndarray, zooms, percentile: float = 95.0) -> float:

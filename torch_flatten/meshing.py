@@ -36,9 +36,14 @@ import scipy.sparse.csgraph as csgraph
 from .errors import InputError
 
 __all__ = ["mesh_mask", "mask_sdf", "tet_quality", "boundary_manifold_defects",
-           "METHODS"]
+           "field_of_view_cut", "METHODS", "DEFAULT_METHOD"]
 
 METHODS = ("lattice", "ftetwild")
+# Measured tets per (volume / edge^3) of fTetWild with coarsen=True on placenta-like slabs;
+# turns a target tet count into an edge length (refined by one re-run if far off).
+_TETS_PER_EDGE3 = 7.5
+# Chosen by measurement (docs/meshing.md): deterministic, fastest, best worst tet.
+DEFAULT_METHOD = "lattice"
 
 # Blur of the signed distance field, in units of the coarsest voxel size (see docs/meshing.md).
 DEFAULT_SIGMA_FACTOR = 0.5
@@ -553,7 +558,7 @@ def _mesh_ftetwild(mask, affine, target_tets, path, *, epsilon=3e-3, max_tries=2
     vol = abs(float(_signed_volumes(np.vstack([sv, sv[:1] * 0]),
                                     np.column_stack([sf, np.full(len(sf), len(sv))])).sum()))
     diag = float(np.linalg.norm(sv.max(0) - sv.min(0)))
-    edge = (vol * imaging._TETS_PER_EDGE3 / max(int(target_tets), 1)) ** (1.0 / 3.0)
+    edge = (vol * _TETS_PER_EDGE3 / max(int(target_tets), 1)) ** (1.0 / 3.0)
     best = None
     for tries in range(1, max_tries + 1):
         v, t = _tetwild_child(sv, sf, edge / diag, epsilon, num_threads, path)
@@ -577,8 +582,21 @@ def _mesh_ftetwild(mask, affine, target_tets, path, *, epsilon=3e-3, max_tries=2
 # --------------------------------------------------------------------------------------
 # Public entry point
 # --------------------------------------------------------------------------------------
-def _cut_report(verts, tets, affine, shape, tol_vox):
-    """Boundary vertices on a face of the volume box and the area of the cut faces."""
+def field_of_view_cut(verts, tets, affine, shape, tol_vox=0.1):
+    """Boundary vertices on a face of the volume box, and the area of the cut faces.
+
+    Parameters
+    ----------
+    verts : (N, 3) world mm; tets : (K, 4) positively oriented.
+    affine : (4, 4) voxel -> world mm of the grid; shape : its (X, Y, Z).
+    tol_vox : a boundary vertex is on the cut when it lies within this many voxels of
+        the outermost voxel-centre plane, or beyond it.
+
+    Returns
+    -------
+    cut_vertices : (M,) int64 indices; area_mm2 : float, of the boundary faces whose
+        three vertices are all on the cut.
+    """
     bf = _boundary(tets, len(verts))
     bverts = np.unique(bf)
     inv = np.linalg.inv(affine)
@@ -611,7 +629,7 @@ def mesh_mask(mask, affine, *, target_tets=6500, method="lattice", path="segment
         coarsest voxel size), ``smooth_rounds`` (6), ``spacing_mm`` (fixes the lattice
         spacing), ``max_refits`` (2), ``tolerance`` (0.1).  ftetwild: ``epsilon``,
         ``max_tries``, ``tolerance``, ``num_threads``, ``sigma_mm`` (as
-        :func:`torch_flatten.imaging.tetrahedralize` and ``preprocess_mask``).
+        ``preprocess_mask``).
 
     Returns
     -------
@@ -647,7 +665,7 @@ def mesh_mask(mask, affine, *, target_tets=6500, method="lattice", path="segment
     if len(tets) < MIN_TETS:
         raise InputError(path, f"mask too small to mesh: {len(tets)} tets")
     dmin, dmax, rr = tet_quality(verts, tets)
-    cut, cut_area = _cut_report(verts, tets, affine, mask.shape, cut_tol_vox)
+    cut, cut_area = field_of_view_cut(verts, tets, affine, mask.shape, cut_tol_vox)
     info = {"method": method, "n_tets": int(len(tets)), "n_verts": int(len(verts)),
             "target_tets": int(target_tets), **extra,
             "min_dihedral_deg": float(dmin.min()), "max_dihedral_deg": float(dmax.max()),

@@ -38,7 +38,7 @@ __all__ = ["atomic_path", "write_nifti", "write_json", "write_vtu", "write_previ
 #: The files of one subject's result folder (``preview.png`` is optional).
 OUTPUT_FILES = ("flat_image.nii.gz", "flat_mask.nii.gz", "flat_labels.nii.gz",
                 "coords.nii.gz", "mesh_original.vtu", "mesh_flat.vtu", "mesh.npz",
-                "metrics.json", "preview.png")
+                "metrics.json", "preview.png", "sides.png")
 #: The metrics.json key that marks a folder as a torch_flatten result.
 RESULT_KEY = "torch_flatten"
 #: The owner file inside a staging folder.
@@ -70,7 +70,6 @@ def result_marker(kind="subject") -> dict:
     from . import __version__
 
     return {"version": __version__, "kind": kind}
-
 
 
 @contextlib.contextmanager
@@ -367,8 +366,12 @@ def _is_result(folder):
             m = json.load(fh)
     except (OSError, ValueError):
         return False
-    rec = m.get(RESULT_KEY) if isinstance(m, dict) else None
-    return isinstance(rec, dict) and rec.get("kind") == "subject"
+    if not isinstance(m, dict):
+        return False
+    rec = m.get(RESULT_KEY)
+    # Cohort results written before the marker existed carry the runner's own record.
+    return ((isinstance(rec, dict) and rec.get("kind") == "subject")
+            or isinstance(m.get("cohort"), dict))
 
 
 # ---- staging folders and their owners -------------------------------------------------

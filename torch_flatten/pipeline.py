@@ -2,15 +2,16 @@
 
 Stages (each timed, reported through ``progress`` and in ``metrics.json["seconds"]``):
 ``load`` (read and validate the NIfTI files), ``mask`` (label choice, largest component,
-holes, smoothing, h from the distance transform), ``surface`` (marching cubes in world
-mm), ``tets`` (fTetWild), ``labels`` and ``solve`` (:func:`torch_flatten.flatten_mesh`),
+holes, field-of-view cut, h from the distance transform), ``surface`` (0 with the
+default mesher), ``tets`` (:func:`torch_flatten.meshing.mesh_mask`), ``labels`` and ``solve`` (:func:`torch_flatten.flatten_mesh`),
 ``resample`` (template image, mask, labels; coordinates back on the input grid),
 ``write``.  ``mesh`` is ``mask + surface + tets`` (the contract's name), ``total`` all.
 The output files are described in docs/outputs.md.
 
-Reproducibility: fTetWild is not reproducible run to run, so the mesh used is always
-written as ``mesh.npz``; passing it back (``mesh=`` / ``--mesh``) skips surface and
-meshing and everything after that is deterministic.
+Reproducibility: the default lattice mesher is deterministic, so the same NIfTI gives the
+same mesh and the same outputs on CPU.  fTetWild (``mesher="ftetwild"``) is not
+reproducible run to run; the mesh used is always written as ``mesh.npz``, and passing it
+back (``mesh=`` / ``--mesh``) skips meshing.
 
 The output folder is checked before any work (it must be creatable, or empty, or with
 ``force`` hold a previous torch_flatten result and nothing else; never an input's folder
@@ -36,11 +37,13 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from . import imaging
+from . import imaging, meshing, qc
 from .errors import ArgumentError, InputError
 from .outputs import (OUTPUT_FILES, RESULT_KEY, check_output_dir, remove_stale_stages,
                       result_marker, staged_output_dir, write_json, write_nifti,
                       write_preview, write_vtu)
+from .mesh import boundary_faces
+from .preview import write_side_preview
 from .resample import FlatMap
 
 __all__ = ["flatten_subject", "prepare_subject", "finish_subject", "PreparedSubject",
@@ -148,13 +151,17 @@ class PreparedSubject:
     raw_voxels, n_components, dropped_voxels : mask bookkeeping for metrics.json.
     h : template half height (mm); h_source ``"given"`` or ``"edt_p95"``.
     verts : (N, 3) float64 world mm; tets : (K, 4) int64, the mesh to solve on.
-    mesh_info : how the mesh was made (``source``, fTetWild settings, ...).
+    mesh_info : how the mesh was made (``source``, the mesher's settings and quality).
     seconds : per stage (``load``, ``mask``, ``surface``, ``tets``).
     notes : warnings collected so far.
     image : the loaded image :class:`~torch_flatten.imaging.Volume`, or None when it was
         not kept (``keep_image=False``: :func:`finish_subject` reads ``image_path`` again,
         which keeps pool results small for 4D series).
     image_frames : number of frames of the image (0 without one).
+    cut_vertices : (M,) int64 indices into ``verts`` of the boundary vertices on the
+        field-of-view cut (they become rim); empty when the volume does not cut it.
+    fov_cut : :func:`torch_flatten.imaging.fov_cut` of the mask (``voxels``,
+        ``area_mm2``, ``share``).
     """
 
     seg_path: str
@@ -177,6 +184,8 @@ class PreparedSubject:
     image: object = None
     image_frames: int = 0
     threshold: object = None
+    cut_vertices: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    fov_cut: dict = field(default_factory=dict)
 
     @property
     def zooms(self) -> np.ndarray:
@@ -203,11 +212,12 @@ class PreparedSubject:
 
 
 def prepare_subject(seg, image=None, *, label=None, threshold=None, target_tets=6500,
-                    mesh=None, h=None, progress=None, mesh_options=None, keep_image=True):
+                    mesh=None, h=None, progress=None, mesh_options=None, keep_image=True,
+                    mesher=meshing.DEFAULT_METHOD):
     """Load, validate, clean the mask and mesh one subject (the CPU-bound stages).
 
-    Parameters are those of :func:`flatten_subject` (``mesh_options`` goes to
-    :func:`torch_flatten.imaging.tetrahedralize`); ``keep_image=False`` validates the
+    Parameters are those of :func:`flatten_subject` (``mesher`` and ``mesh_options`` go
+    to :func:`torch_flatten.meshing.mesh_mask`); ``keep_image=False`` validates the
     image but does not keep its voxels in the result (read again when finishing).
 
     Returns
@@ -250,27 +260,32 @@ def prepare_subject(seg, image=None, *, label=None, threshold=None, target_tets=
                        f"h = {h_mm:.2f} mm")
     # ---- surface + tets ----------------------------------------------------------
     if mesh is None:
-        prog.start("surface", "marching cubes")
+        # The lattice mesher works from the mask directly; fTetWild's marching-cubes
+        # surface is made inside mesh_mask, so "surface" is part of "tets" here.
+        seconds["surface"] = 0.0
+        prog.start("tets", f"meshing ({mesher}), about {int(target_tets)} tets")
         t0 = time.perf_counter()
-        sv, sf = imaging.extract_surface(prep.field, segv.affine)
-        sv, sf = imaging.clean_surface(sv, sf, segv.path)
-        report("surface", t0, f"{len(sv)} vertices, {len(sf)} triangles")
-        prog.start("tets", f"meshing, about {int(target_tets)} tets")
-        t0 = time.perf_counter()
-        verts, tets, tinfo = imaging.tetrahedralize(sv, sf, target_tets, path=segv.path,
-                                                    **dict(mesh_options or {}))
-        mesh_info = {"source": "fTetWild", "surface_vertices": int(len(sv)),
-                     "surface_faces": int(len(sf)), **tinfo, "target_tets": int(target_tets)}
-        report("tets", t0, f"{len(tets)} tets, {len(verts)} vertices (edge "
-                           f"{tinfo['edge_length_mm']:.2f} mm)")
+        verts, tets, tinfo = meshing.mesh_mask(prep.mask, segv.affine,
+                                               target_tets=target_tets, method=mesher,
+                                               path=segv.path, **dict(mesh_options or {}))
+        cut = np.asarray(tinfo.pop("cut_vertices"), np.int64)
+        mesh_info = {"source": mesher, **tinfo}
+        report("tets", t0, f"{len(tets)} tets, {len(verts)} vertices (spacing "
+                           f"{tinfo['spacing_mm']:.2f} mm, min dihedral "
+                           f"{tinfo['min_dihedral_deg']:.1f} deg)")
     else:
         prog.start("tets", "reading the given mesh")
         t0 = time.perf_counter()
         lo, hi = _mask_world_box(prep.mask, segv.affine)
         verts, tets, src = _mesh_input(mesh, lo - 2 * vox_min, hi + 2 * vox_min, segv.path)
         mesh_info = {"source": src}
+        cut = np.zeros(0, np.int64)
+        if prep.cut.get("voxels"):
+            cut, area = _given_mesh_cut(verts, tets, segv, src)
+            mesh_info["cut_area_mm2"] = area
         seconds["surface"] = 0.0
         report("tets", t0, f"given mesh: {len(tets)} tets, {len(verts)} vertices")
+    mesh_info["cut_vertices"] = int(len(cut))
     return PreparedSubject(
         seg_path=segv.path, image_path=imgv.path if imgv is not None else None, label=label,
         shape3=tuple(segv.shape3), affine=np.asarray(segv.affine, np.float64),
@@ -279,7 +294,19 @@ def prepare_subject(seg, image=None, *, label=None, threshold=None, target_tets=
         h=h_mm, h_source=h_source, verts=np.asarray(verts, np.float64),
         tets=np.asarray(tets, np.int64), mesh_info=mesh_info, seconds=seconds, notes=notes,
         image=imgv if keep_image else None,
-        image_frames=(imgv.n_frames if imgv is not None else 0), threshold=threshold)
+        image_frames=(imgv.n_frames if imgv is not None else 0), threshold=threshold,
+        cut_vertices=cut, fov_cut=dict(prep.cut))
+
+
+def _given_mesh_cut(verts, tets, segv, where):
+    """Field-of-view cut vertices of a given mesh, which may hold unused vertices or
+    negatively oriented tets: indices into the given ``verts``."""
+    from .mesh import TetMesh
+
+    m = TetMesh(verts, tets)
+    cut, area = meshing.field_of_view_cut(m.verts, m.tets, segv.affine, segv.shape3)
+    inverse = np.flatnonzero(m.vertex_map >= 0)
+    return inverse[cut], area
 
 
 def _swap_sides_command(prepared, out_dir):
@@ -368,10 +395,12 @@ def finish_subject(prepared, result, out_dir, *, device="cpu", voxel_size=None, 
                                        f"{int(flat_mask.sum())} voxels inside; "
                                        f"{cinfo['extrapolated_voxels']} of {cinfo['voxels']} "
                                        "input voxels extrapolated")
+    # ---- quality control -----------------------------------------------------------
+    report = _quality(prepared, res, imgv, notes)
     # ---- write ---------------------------------------------------------------------
     prog.start("write", f"to {out_dir}")
     t0 = time.perf_counter()
-    metrics = {RESULT_KEY: result_marker("subject"), **res.metrics}
+    metrics = {RESULT_KEY: result_marker("subject"), "status": report.status, **res.metrics}
     metrics["solver_seconds"] = s_solver
     zooms = prepared.zooms
     metrics.update({
@@ -391,8 +420,9 @@ def finish_subject(prepared, result, out_dir, *, device="cpu", voxel_size=None, 
         "template": {"shape": list(fmap.template_shape), "spacing_mm": spacing,
                      "affine": fmap.template_affine.tolist(),
                      "voxels_inside": int(flat_mask.sum())},
-        "coords": cinfo, "warnings": notes,
+        "coords": cinfo, "qc": report.to_dict(), "warnings": notes,
     })
+    metrics["mesh"]["fov_cut"] = dict(prepared.fov_cut)
     if extra_metrics:
         metrics.update(extra_metrics)
     tr = None
@@ -422,6 +452,13 @@ def finish_subject(prepared, result, out_dir, *, device="cpu", voxel_size=None, 
             write_preview(p("preview.png"), flat_image, flat_mask, flat_labels,
                           fmap.template_affine, res.h, res.per_tet_distortion,
                           res.log2_detJ, title=title, mask_only=imgv is None)
+            stamp = ("SUSPECT" if report.status == "suspect" else
+                     "AMBIGUOUS" if sides.get("ambiguous") and not sides.get("swapped") else None)
+            write_side_preview(p("sides.png"), imgv.data if imgv is not None else None,
+                               prepared.mask, prepared.affine, res.rest_verts,
+                               boundary_faces(res.tets), res.labels, stamp=stamp,
+                               title=f"{os.path.basename(prepared.seg_path)}: sides on the "
+                                     f"input grid ({report.status})")
         seconds["write"] = time.perf_counter() - t0
         seconds["mesh"] = seconds["mask"] + seconds.get("surface", 0.0) + seconds["tets"]
         if _t_start is not None:
@@ -438,10 +475,23 @@ def finish_subject(prepared, result, out_dir, *, device="cpu", voxel_size=None, 
             "seconds": metrics["seconds"], "warnings": notes, "result": res, "map": fmap}
 
 
+def _quality(prepared, res, imgv, notes):
+    """:func:`torch_flatten.qc.assess` of a solved subject; a suspect result adds a
+    warning to ``notes`` (and warns) that names the reasons."""
+    h_edt = prepared.h if prepared.h_source != "given" else None
+    report = qc.assess(res, voxel_size=prepared.voxel_min, h_edt_mm=h_edt)
+    if report.status != "ok":
+        msg = ("suspect result, do not use it without a look at sides.png and preview.png: "
+               + "; ".join(report.reasons))
+        notes.append(msg)
+        warnings.warn(f"{prepared.seg_path}: {msg}", stacklevel=3)
+    return report
+
+
 def flatten_subject(seg, image=None, out_dir=None, *, label=None, threshold=None,
                     device="cpu", lam=1.0, target_tets=6500, voxel_size=None, force=False,
                     mesh=None, h=None, progress=None, solver_options=None, mesh_options=None,
-                    preview=True):
+                    preview=True, mesher=meshing.DEFAULT_METHOD):
     """Flatten one subject: segmentation (+ image) NIfTI in, the outputs of
     docs/outputs.md in ``out_dir``.
 
@@ -462,7 +512,7 @@ def flatten_subject(seg, image=None, out_dir=None, *, label=None, threshold=None
         (:func:`torch_flatten.imaging.select_label`).
     device : ``"cpu"`` or ``"cuda"[:n]`` for the solver and the resampling.
     lam : weight of the distortion term.
-    target_tets : about how many tets fTetWild should make (paper: ~6,500).
+    target_tets : about how many tets the mesher should make (paper: ~6,500).
     voxel_size : template grid spacing (mm); default the smallest input voxel size.
     force : replace a previous result in ``out_dir`` (see ``out_dir``).
     mesh : a precomputed mesh in world mm (path of a ``mesh.npz`` written by an earlier
@@ -474,8 +524,10 @@ def flatten_subject(seg, image=None, out_dir=None, *, label=None, threshold=None
         event="start")`` when a stage starts (and with ``event="end"`` after it).
     solver_options : extra keyword arguments for :func:`torch_flatten.flatten_mesh`
         (``max_iter``, ``tol``, ``method``, ...).
-    mesh_options : extra keyword arguments for :func:`torch_flatten.imaging.tetrahedralize`
-        (``num_threads`` for process pools, ``epsilon``, ``max_tries``).
+    mesher : ``"lattice"`` (default: deterministic, the same NIfTI gives the same mesh bit
+        for bit) or ``"ftetwild"`` (:func:`torch_flatten.meshing.mesh_mask`).
+    mesh_options : extra keyword arguments for :func:`torch_flatten.meshing.mesh_mask`
+        (lattice: ``sigma_mm``, ``spacing_mm``; ftetwild: ``num_threads``, ``epsilon``).
     preview : write ``preview.png``.
 
     Returns
@@ -502,7 +554,7 @@ def flatten_subject(seg, image=None, out_dir=None, *, label=None, threshold=None
     check_output_dir(out_dir, force, _inputs(seg, image, mesh))   # fail fast, before any work
     prepared = prepare_subject(seg, image, label=label, threshold=threshold,
                                target_tets=target_tets, mesh=mesh, h=h, progress=progress,
-                               mesh_options=mesh_options, keep_image=True)
+                               mesh_options=mesh_options, keep_image=True, mesher=mesher)
     _Progress(progress).start("solve", f"labels and solve, {len(prepared.tets)} tets on "
                                        f"{device}")
     t0 = time.perf_counter()
