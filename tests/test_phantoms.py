@@ -173,3 +173,90 @@ def test_make_cohort_demo(tmp_path):
     assert len(specs) == 28 and {s: shapes.count(s) for s in set(shapes)} == \
         {"bowl": 12, "wrap": 8, "fold": 4, "saddle": 4}
     assert sum(ph.voxel_size != (3.0, 3.0, 3.0) for _, ph in specs) == 7
+
+
+# sha256 of the default phantoms, computed on the generator before the families were
+# added: the demo cohort's rasters and 2-frame images, the full cohort's parameters.
+DEMO_COHORT_SHA = "bc55ed395c52b0c4d6f1cf68bc0482ac7316b0a95db7c288c161f35f61b00239"
+FULL_PARAMS_SHA = "afed802cadba9ca48ef080ee87e4350adf5e990f0433e2b8a953a330c9c60511"
+
+
+def _cohort_sha(specs, rasters):
+    import json
+    m = hashlib.sha256()
+    for sid, ph in specs:
+        m.update(sid.encode())
+        m.update(json.dumps(ph.to_dict(), sort_keys=True).encode())
+        if rasters:
+            r = ph.rasterize()
+            for k in ("mask", "side", "coords", "affine"):
+                m.update(np.ascontiguousarray(r[k]).tobytes())
+            m.update(ph.image(r, frames=2).tobytes())
+    return m.hexdigest()
+
+
+def test_default_cohort_bitwise_unchanged_by_families():
+    assert _cohort_sha(P.cohort_specs(4, size="demo"), True) == DEMO_COHORT_SHA
+    assert _cohort_sha(P.cohort_specs(28), False) == FULL_PARAMS_SHA
+
+
+@pytest.mark.parametrize("family", P.FAMILIES)
+def test_family_truth(family):
+    ph = P.make_family(family, seed=0)
+    assert P.Phantom.from_dict(ph.to_dict()).to_dict() == ph.to_dict()
+    r = ph.rasterize()
+    mask, side, coords = r["mask"].astype(bool), r["side"], r["coords"]
+    organ = np.isfinite(coords).all(-1)
+    # Fetal / maternal truth of organ boundary voxels is the sign of the true height.
+    for lab, sign in ((1, 1.0), (2, -1.0)):
+        sel = (side == lab) & organ
+        assert sel.sum() > 30 and np.all(sign * coords[sel][:, 2] > 0)
+    assert not (r["artefact"] & ~mask).any() and (side[r["artefact"]] == P.ARTEFACT).all()
+    # Organ voxels map back onto their voxel centres through the (possibly oblique) affine.
+    ijk = np.argwhere(organ & mask)
+    world = ijk @ r["affine"][:3, :3].T + r["affine"][:3, 3]
+    np.testing.assert_allclose(ph.to_scanner(coords[organ & mask].astype(float)), world,
+                               atol=2e-3)
+    from scipy import ndimage
+    n_pieces = ndimage.label(mask, np.ones((3, 3, 3), bool))[1]
+    filled = ndimage.binary_fill_holes(mask).sum() - mask.sum()
+    border = mask[[0, -1]].any() or mask[:, [0, -1]].any() or mask[:, :, [0, -1]].any()
+    if family != "speckle":                           # speckle may do either
+        assert (n_pieces > 1) == (family == "islands")
+        assert (filled > 0) == (family == "holes")
+    assert bool(border) == (family == "fov_cut")
+    assert (r["artefact"].sum() > 0) == (family in ("islands", "spur", "bridge"))
+    if family == "oblique":
+        assert np.abs(r["affine"][:3, :3] - np.diag(np.diag(r["affine"][:3, :3]))).max() > 0.1
+
+
+@pytest.mark.parametrize("family", ["lobulated", "bilobed"])
+def test_outline_families_mesh_with_truth(family):
+    ph = P.make_family(family, seed=1)
+    verts, tets, truth = P.phantom_mesh(ph, spacing=5.0, layers=2)
+    assert (tet_signed_volumes(verts, tets) > 0).all()
+    f = truth["flat"]
+    assert ph.inside_outline(f[:, 0], f[:, 1]).mean() > 0.7
+    lab = ph.side_labels(verts)
+    inner = ph.outline_distance(f[:, 0], f[:, 1]) < -8.0
+    sel = np.isin(truth["labels"], (1, 2)) & inner
+    assert sel.sum() > 50 and np.array_equal(lab[sel], truth["labels"][sel])
+    if family == "bilobed":                           # the neck is thinner than the lobes
+        c = ph.outline_params["sep"]
+        assert ph.half_thickness(np.array([0.0]), np.array([0.0]))[0] < \
+            ph.half_thickness(np.array([c]), np.array([0.0]))[0]
+
+
+def test_surroundings_fluid_fetal_wall_maternal():
+    ph = P.make_family("fluid4d", seed=0)
+    r = ph.rasterize()
+    out = ph.surroundings(r)
+    from scipy import ndimage
+    mask = r["mask"].astype(bool)
+    shell = ndimage.binary_dilation(mask, iterations=2) & ~mask
+    ijk = np.argwhere(shell)
+    lab = ph.side_labels(ijk @ r["affine"][:3, :3].T + r["affine"][:3, 3])
+    vals = out[tuple(ijk.T)]
+    assert np.median(vals[lab == 1]) == P.FLUID and np.median(vals[lab == 2]) == P.WALL
+    img = ph.image(r, frames=3, surroundings=True)
+    assert img.shape == mask.shape + (3,) and np.isfinite(img).all()

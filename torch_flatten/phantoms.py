@@ -47,9 +47,22 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 __all__ = ["curved_slab_mesh", "bend_points", "Phantom", "make_phantom", "phantom_mesh",
-           "write_phantom", "load_truth", "make_cohort", "SHAPES", "COHORT_SIZES"]
+           "write_phantom", "load_truth", "make_cohort", "make_family", "SHAPES", "OUTLINES",
+           "FAMILIES", "DEFECTS", "ARTEFACT", "COHORT_SIZES"]
 
 SHAPES = ("bowl", "wrap", "fold", "saddle", "flat")
+OUTLINES = ("ellipse", "lobulated", "bilobed")
+DEFECTS = ("speckle", "holes", "islands", "spur", "bridge", "fov_cut")
+
+# Truth label of boundary points on segmentation artefacts (speckle, spurs, bridges,
+# islands): they belong to no side of the placenta and are left out of the scoring.
+ARTEFACT = 5
+
+# Intensities around the organ (placenta tissue is 1 to 1.3 plus cotyledons, see
+# Phantom.texture): amniotic fluid is the brightest tissue on T2 / BOLD, the uterine wall
+# darker than the placenta; fluid and wall layers as thick as a few voxels.
+FLUID, WALL = 1.8, 0.75
+FLUID_MM, WALL_MM = 15.0, 8.0
 
 # Kuhn split of the unit cube: one tet per permutation of the axes, all sharing the
 # diagonal (0,0,0)-(1,1,1); neighbouring cubes then share faces exactly.
@@ -234,11 +247,13 @@ def bend_points(flat: np.ndarray, shape: str = "bowl", radius: float = 60.0, *,
     raise ValueError(f"unknown shape {shape!r}; expected one of {SHAPES}")
 
 
-def _elliptic_kuhn_grid(semi_axes, spacing, layers):
+def _elliptic_kuhn_grid(semi_axes, spacing, layers, inside=None):
     """Kuhn tets (6 per cell) of the grid cells whose centre lies in an ellipse.
 
-    Returns the used nodes' ``u``, ``v`` (mm) and normalised height ``s`` in [-1, 1]
-    (``layers`` cells through the thickness), and (K, 4) tets indexing those nodes.
+    ``inside(u, v) -> bool`` replaces the ellipse test by another outline; ``semi_axes``
+    are then the outline's half extents.  Returns the used nodes' ``u``, ``v`` (mm) and
+    normalised height ``s`` in [-1, 1] (``layers`` cells through the thickness), and
+    (K, 4) tets indexing those nodes.
     """
     a, b = semi_axes
     nx, ny = int(np.ceil(a / spacing)), int(np.ceil(b / spacing))
@@ -249,7 +264,10 @@ def _elliptic_kuhn_grid(semi_axes, spacing, layers):
     idx = np.arange(gx.size).reshape(gx.shape)
     cx = 0.5 * (xs[:-1] + xs[1:])
     cy = 0.5 * (ys[:-1] + ys[1:])
-    ii, jj = np.nonzero((cx[:, None] / a) ** 2 + (cy[None, :] / b) ** 2 <= 1.0)
+    if inside is None:
+        ii, jj = np.nonzero((cx[:, None] / a) ** 2 + (cy[None, :] / b) ** 2 <= 1.0)
+    else:
+        ii, jj = np.nonzero(inside(cx[:, None] + 0.0 * cy[None, :], 0.0 * cx[:, None] + cy[None, :]))
     corners = np.concatenate([np.stack([idx[ii + dx, jj + dy, k + dz]
                                         for dx, dy, dz in _CORNER], 1) for k in range(layers)])
     tets = corners[:, _KUHN].reshape(-1, 4)
@@ -302,6 +320,24 @@ def curved_slab_mesh(semi_axes=(60.0, 40.0), half_thickness=9.0, spacing=6.0, la
 # --------------------------------------------------------------------------------------
 # The phantom
 # --------------------------------------------------------------------------------------
+def _ellipse_distance(u, v, a, b):
+    """First-order signed distance (mm, < 0 inside) of (u, v) to the ellipse a, b."""
+    f = (u / a) ** 2 + (v / b) ** 2 - 1.0
+    g = 2.0 * np.hypot(u / a ** 2, v / b ** 2)
+    return f / np.maximum(g, 1e-12)
+
+
+_IDENTITY9 = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
+# The fields the phantom families added, at the values that give the original phantoms.
+_FAMILY_DEFAULTS = {"outline": "ellipse", "outline_params": {}, "grid_rotation": _IDENTITY9,
+                    "defects": []}
+
+
+def _same(x, y) -> bool:
+    return json.dumps(x, default=lambda o: np.asarray(o).tolist(), sort_keys=True) == \
+        json.dumps(y, sort_keys=True)
+
+
 @dataclass
 class Phantom:
     """One synthetic placenta: flat geometry, bend, pose, voxel grid and texture.
@@ -322,7 +358,19 @@ class Phantom:
     cotyledons : list of ``[u, v, sigma, amplitude, phase]`` hyperintense blobs (flat).
     gradient : maternal-to-fetal intensity drop (maternal side brighter).
     noise : Gaussian noise sd of the image (relative to the placenta's base intensity 1).
-    seed : seed of the image noise.
+    seed : seed of the image noise and of the defects.
+    outline : flat outline, one of :data:`OUTLINES`: ``"ellipse"`` (semi-axes
+        ``semi_axes``), ``"lobulated"`` (the ellipse's radius times ``1 + sum amp
+        cos(k theta + phase)`` over ``outline_params["lobes"] = [[k, amp, phase], ...]``),
+        ``"bilobed"`` (two elliptic lobes of semi-axes ``outline_params["lobe_axes"]``
+        centred at ``u = +-outline_params["sep"]``, joined by a neck of half width
+        ``outline_params["neck"]``; each lobe has its own thickness maximum, the neck
+        has ``t_rim``).
+    outline_params : see ``outline``.
+    grid_rotation : 3x3 (row-major) rotation of the voxel axes in the scanner (an oblique
+        acquisition); identity gives an axis-aligned grid.
+    defects : segmentation artefacts added to the rasterised mask, a list of dicts with
+        ``"kind"`` one of :data:`DEFECTS` (see :meth:`rasterize`).
     """
 
     shape: str = "bowl"
@@ -342,11 +390,20 @@ class Phantom:
     gradient: float = 0.3
     noise: float = 0.05
     seed: int = 0
+    outline: str = "ellipse"
+    outline_params: dict = field(default_factory=dict)
+    grid_rotation: tuple = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
+    defects: list = field(default_factory=list)
 
     def __post_init__(self):
         if self.shape not in SHAPES:
             raise ValueError(f"unknown shape {self.shape!r}; expected one of {SHAPES}")
-        a, b = self.semi_axes
+        if self.outline not in OUTLINES:
+            raise ValueError(f"unknown outline {self.outline!r}; expected one of {OUTLINES}")
+        for d in self.defects:
+            if d.get("kind") not in DEFECTS:
+                raise ValueError(f"unknown defect {d!r}; expected a kind in {DEFECTS}")
+        a, b = self.outline_extent()
         ext = max(a, b) + 20.0
         if self.shape in ("wrap", "saddle"):
             self._cu = _wrap_curve(self.radius, ext)
@@ -360,13 +417,18 @@ class Phantom:
     # ---- (de)serialisation ------------------------------------------------------------
     def to_dict(self) -> dict:
         d = asdict(self)
+        # Family fields at their defaults are left out, so the dicts (and the truth files
+        # holding them) of the original phantoms stay as they were.
+        for k, v in _FAMILY_DEFAULTS.items():
+            if _same(d[k], v):
+                del d[k]
         return json.loads(json.dumps(d, default=lambda o: np.asarray(o).tolist()))
 
     @classmethod
     def from_dict(cls, d) -> "Phantom":
         d = dict(d)
         for k in ("semi_axes", "thick_offset", "rotation", "translation", "voxel_size",
-                  "grid_origin_jitter"):
+                  "grid_origin_jitter", "grid_rotation"):
             if k in d:
                 d[k] = tuple(float(x) for x in d[k])
         return cls(**d)
@@ -376,10 +438,59 @@ class Phantom:
     def R(self) -> np.ndarray:
         return np.asarray(self.rotation, float).reshape(3, 3)
 
+    def outline_extent(self):
+        """``(A, B)``: half extents (mm) of the flat outline along u and v."""
+        a, b = self.semi_axes
+        if self.outline == "lobulated":
+            grow = 1.0 + sum(abs(amp) for _, amp, _ in self.outline_params["lobes"])
+            return a * grow, b * grow
+        if self.outline == "bilobed":
+            la, lb = self.outline_params["lobe_axes"]
+            return self.outline_params["sep"] + la, max(lb, self.outline_params["neck"])
+        return a, b
+
+    def outline_distance(self, u, v):
+        """(P,) approximate signed distance (mm) of flat points to the outline, < 0
+        inside (exact in sign; the ellipse's first-order ``f / |grad f|``)."""
+        u, v = np.asarray(u, float), np.asarray(v, float)
+        if self.outline == "bilobed":
+            c = self.outline_params["sep"]
+            la, lb = self.outline_params["lobe_axes"]
+            neck = self.outline_params["neck"]
+            qu, qv = np.abs(u) - c, np.abs(v) - neck
+            box = (np.hypot(np.maximum(qu, 0), np.maximum(qv, 0))
+                   + np.minimum(np.maximum(qu, qv), 0.0))
+            return np.minimum(np.minimum(_ellipse_distance(u - c, v, la, lb),
+                                         _ellipse_distance(u + c, v, la, lb)), box)
+        a, b = self.semi_axes
+        if self.outline == "lobulated":
+            rho = np.hypot(u / a, v / b)
+            th = np.arctan2(v / b, u / a)
+            r = 1.0 + sum(amp * np.cos(k * th + ph) for k, amp, ph in self.outline_params["lobes"])
+            grad = np.where(rho > 1e-9, np.hypot(u / a ** 2, v / b ** 2) / np.maximum(rho, 1e-9),
+                            1.0 / max(a, b))
+            return (rho - r) / grad
+        return _ellipse_distance(u, v, a, b)
+
+    def inside_outline(self, u, v):
+        """(P,) bool: flat ``(u, v)`` inside the outline (the ellipse test unchanged)."""
+        if self.outline == "ellipse":
+            a, b = self.semi_axes
+            return (np.asarray(u) / a) ** 2 + (np.asarray(v) / b) ** 2 <= 1
+        return self.outline_distance(u, v) <= 0.0
+
     def half_thickness(self, u, v):
         """Half thickness ``t(u, v)``: ``t_rim + (t_center - t_rim) (1 - rho^2)``, rho the
-        elliptic radius about ``thick_offset`` scaled so ``rho <= 1`` on the whole disc."""
-        a, b = self.semi_axes
+        elliptic radius about ``thick_offset`` scaled so ``rho <= 1`` on the whole disc
+        (bilobed: the larger of the two lobes' profiles, each about its own centre)."""
+        if self.outline == "bilobed":
+            c = self.outline_params["sep"]
+            la, lb = self.outline_params["lobe_axes"]
+            u, v = np.asarray(u, float), np.asarray(v, float)
+            bump = np.maximum(np.clip(1.0 - ((u - c) / la) ** 2 - (v / lb) ** 2, 0.0, None),
+                              np.clip(1.0 - ((u + c) / la) ** 2 - (v / lb) ** 2, 0.0, None))
+            return self.t_rim + (self.t_center - self.t_rim) * bump
+        a, b = self.outline_extent()
         cu, cv = self.thick_offset
         aa, bb = a + abs(cu), b + abs(cv)
         rho2 = ((np.asarray(u) - cu) / aa) ** 2 + ((np.asarray(v) - cv) / bb) ** 2
@@ -387,21 +498,17 @@ class Phantom:
 
     def true_h(self, n=401) -> float:
         """Area-mean half thickness over the flat disc (the volume-keeping plane height)."""
-        a, b = self.semi_axes
+        a, b = self.outline_extent()
         uu, vv = np.meshgrid(np.linspace(-a, a, n), np.linspace(-b, b, n), indexing="ij")
-        m = (uu / a) ** 2 + (vv / b) ** 2 <= 1
+        m = self.inside_outline(uu, vv)
         return float(self.half_thickness(uu[m], vv[m]).mean())
 
     def flat_excess(self, flat):
         """(P,) how far (mm, approx.) a flat point lies outside the flat placenta
         (<= 0 inside): max of the outline's signed distance and ``|w| - t``."""
         flat = np.asarray(flat, float)
-        a, b = self.semi_axes
         u, v, w = flat.T
-        f = (u / a) ** 2 + (v / b) ** 2 - 1.0
-        g = 2.0 * np.hypot(u / a ** 2, v / b ** 2)
-        d_out = f / np.maximum(g, 1e-12)
-        return np.maximum(d_out, np.abs(w) - self.half_thickness(u, v))
+        return np.maximum(self.outline_distance(u, v), np.abs(w) - self.half_thickness(u, v))
 
     def inside_flat(self, flat):
         return self.flat_excess(flat) <= 0.0
@@ -454,12 +561,9 @@ class Phantom:
         """(P,) true side of scanner points near the surface: 1 fetal, 2 maternal, 3 rim
         (the side wall), by the nearest of the three flat surfaces."""
         flat, _ = self.to_flat(world)
-        a, b = self.semi_axes
         u, v, w = flat.T
         t = self.half_thickness(u, v)
-        f = (u / a) ** 2 + (v / b) ** 2 - 1.0
-        g = 2.0 * np.hypot(u / a ** 2, v / b ** 2)
-        d_side = -f / np.maximum(g, 1e-12)
+        d_side = -self.outline_distance(u, v)
         d = np.stack([t - w, w + t, d_side], 1)      # signed distances, > 0 inside
         lab = np.argmin(d, axis=1) + 1
         lab[~np.isfinite(flat).all(1)] = 3
@@ -467,6 +571,13 @@ class Phantom:
 
     # ---- voxel grid -------------------------------------------------------------------
     def surface_samples(self, n=61):
+        if self.outline != "ellipse":
+            a, b = self.outline_extent()
+            uu, vv = np.meshgrid(np.linspace(-a, a, 4 * n), np.linspace(-b, b, 4 * n))
+            m = self.outline_distance(uu, vv) <= 0.0
+            u, v = uu[m], vv[m]
+            t = self.half_thickness(u, v)
+            return np.concatenate([np.stack([u, v, t], 1), np.stack([u, v, -t], 1)])
         a, b = self.semi_axes
         th = np.linspace(0, 2 * np.pi, 4 * n, endpoint=False)
         pts = []
@@ -480,12 +591,19 @@ class Phantom:
         """Axis-aligned scanner grid covering the placenta: ``(shape, affine)``."""
         vox = np.asarray(self.voxel_size, float)
         pts = self.to_scanner(self.surface_samples())
+        oblique = not _same(self.grid_rotation, _IDENTITY9)
+        rg = np.asarray(self.grid_rotation, float).reshape(3, 3)
+        if oblique:                      # box in the frame of the voxel axes (columns)
+            pts = pts @ rg
         lo = np.floor(pts.min(0) / vox - margin_vox) * vox + np.asarray(self.grid_origin_jitter)
         hi = pts.max(0) + margin_vox * vox
         shape = tuple(int(x) for x in np.ceil((hi - lo) / vox) + 1)
         affine = np.eye(4)
         affine[:3, :3] = np.diag(vox)
         affine[:3, 3] = lo
+        if oblique:
+            affine[:3, :3] = rg @ np.diag(vox)
+            affine[:3, 3] = rg @ lo
         return shape, affine
 
     def rasterize(self, margin_vox=3):
@@ -498,6 +616,12 @@ class Phantom:
         (1 fetal, 2 maternal, 3 rim; 4 inner voxels; 0 outside), ``affine``.
         """
         from scipy import ndimage
+        # Room on the grid for what the defects add outside the organ.
+        reach = [float(d.get("length", 0)) + 1.0 if d["kind"] == "spur" else
+                 float(d.get("height", 4)) + float(d.get("thick", 2)) if d["kind"] == "bridge"
+                 else float(d.get("gap", 3)) + 2.0 * float(d.get("radius", 1.5)) + 1.0
+                 if d["kind"] == "islands" else 0.0 for d in self.defects]
+        margin_vox = max([margin_vox] + [margin_vox + int(np.ceil(x)) for x in reach])
         shape, affine = self.grid(margin_vox)
         ijk = np.stack(np.meshgrid(*[np.arange(s) for s in shape], indexing="ij"), -1)
         world = ijk.reshape(-1, 3) @ affine[:3, :3].T + affine[:3, 3]
@@ -508,8 +632,168 @@ class Phantom:
         side = np.zeros(shape, np.int8)
         side[mask] = 4
         side[edge] = self.side_labels(world[edge.ravel()])
-        return {"mask": mask.astype(np.uint8), "coords": coords, "side": side,
-                "affine": affine}
+        out = {"mask": mask.astype(np.uint8), "coords": coords, "side": side,
+               "affine": affine, "artefact": np.zeros(shape, bool)}
+        return self._apply_defects(out) if self.defects else out
+
+    # ---- segmentation artefacts ---------------------------------------------------------
+    def _apply_defects(self, r):
+        """The raster with :attr:`defects` applied, in order, each seeded by
+        ``(seed, index)``.  Kinds (parameters in voxels unless said otherwise):
+
+        - ``speckle`` (``rate`` 0.1): each voxel of the one-voxel band either side of the
+          mask boundary flips with probability ``rate``.
+        - ``holes`` (``n`` 3, ``radius`` 1): balls removed at least ``radius + 1``
+          voxels deep (enclosed cavities; a clean-up fills them).
+        - ``islands`` (``n`` 2, ``radius`` 1.5, ``gap`` 3): balls centred ``gap +
+          radius`` voxels off a random side, never touching the mask (26-connectivity).
+        - ``spur`` (``side`` 1, ``length`` 6, ``thick`` 2, ``at`` flat (u, v) as
+          fractions of the extents, default random): a straight finger of square
+          ``thick x thick`` cross-section along the side's outward normal.
+        - ``bridge`` (``side`` 1, ``height`` 4, ``span`` 0.5, ``thick`` 2): a handle of
+          three fingers leaving the side at two points ``span`` of the u extent apart,
+          ``height`` voxels off it.
+        - ``fov_cut`` (``axis`` 0, ``frac`` 0.2, ``end`` "low"): the grid cropped so that
+          its face cuts ``frac`` of the mask's extent along ``axis`` away; the mask
+          voxels on the cut face get side 3.
+
+        Voxels added by islands, spurs and bridges are marked in ``artefact`` (side
+        :data:`ARTEFACT`); speckle is boundary noise and keeps the true side of its
+        surface; ``coords`` stay the organ's (NaN outside it).
+        """
+        from scipy import ndimage
+        mask = r["mask"].astype(bool)
+        side, art, affine = r["side"].copy(), r["artefact"].copy(), r["affine"].copy()
+        coords = r["coords"]
+        ball = ndimage.generate_binary_structure(3, 1)
+        for i, d in enumerate(self.defects):
+            rng = np.random.default_rng([int(self.seed), 23, i])
+            kind = d["kind"]
+            if kind == "speckle":
+                band = (ndimage.binary_dilation(mask, ball) & ~ndimage.binary_erosion(mask, ball))
+                flip = band & (rng.random(mask.shape) < d.get("rate", 0.1))
+                # Boundary noise, not an artefact: the true side of a flipped voxel is that
+                # of the surface it sits on (set below).
+                side[flip] = 0
+                mask = mask ^ flip
+            elif kind == "holes":
+                rad = float(d.get("radius", 1.0))
+                depth = ndimage.distance_transform_edt(mask)
+                cand = np.argwhere(depth >= rad + 1.0)
+                for c in cand[rng.choice(len(cand), size=min(int(d.get("n", 3)), len(cand)),
+                                         replace=False)]:
+                    hole = _index_ball(mask.shape, c, rad)
+                    mask &= ~hole
+                    side[hole] = 0
+            elif kind == "islands":
+                rad = float(d.get("radius", 1.5))
+                near = ndimage.binary_dilation(mask, np.ones((3, 3, 3), bool))
+                for _ in range(int(d.get("n", 2))):
+                    p, n_idx = self._surface_point(affine, rng, d.get("side"))
+                    c = p + (float(d.get("gap", 3)) + rad) * n_idx
+                    blob = _index_ball(mask.shape, c, rad) & ~near
+                    mask |= blob
+                    art |= blob
+            elif kind in ("spur", "bridge"):
+                thick = float(d.get("thick", 2))
+                if kind == "spur":
+                    p, n_idx = self._surface_point(affine, rng, d.get("side", 1), d.get("at"))
+                    segs = [(p - n_idx, p + float(d.get("length", 6)) * n_idx)]
+                else:
+                    du = 0.5 * float(d.get("span", 0.5))
+                    v0 = rng.uniform(-0.2, 0.2)
+                    p1, n1 = self._surface_point(affine, rng, d.get("side", 1), (-du, v0))
+                    p2, n2 = self._surface_point(affine, rng, d.get("side", 1), (du, v0))
+                    hgt = float(d.get("height", 4))
+                    q1, q2 = p1 + hgt * n1, p2 + hgt * n2
+                    segs = [(p1 - n1, q1), (q1, q2), (q2, p2 - n2)]
+                finger = np.zeros_like(mask)
+                for s0, s1 in segs:
+                    finger |= _index_prism(mask.shape, s0, s1, thick)
+                add = finger & ~mask
+                mask |= finger
+                art |= add
+            elif kind == "fov_cut":
+                ax = int(d.get("axis", 0))
+                idx = np.flatnonzero(mask.any(axis=tuple(j for j in range(3) if j != ax)))
+                cut = int(round(idx[0] + float(d.get("frac", 0.2)) * (idx[-1] - idx[0])))
+                if d.get("end", "low") == "low":
+                    sl = slice(cut, None)
+                    ijk0 = np.zeros(3); ijk0[ax] = cut
+                    affine[:3, 3] = affine[:3, :3] @ ijk0 + affine[:3, 3]
+                else:
+                    sl = slice(None, cut + 1)
+                full = [slice(None)] * 3
+                full[ax] = sl
+                full = tuple(full)
+                mask, side, art, coords = mask[full], side[full], art[full], coords[full]
+                face = [slice(None)] * 3
+                face[ax] = 0 if d.get("end", "low") == "low" else -1
+                face = tuple(face)
+                side = side.copy()
+                side[face][mask[face]] = 3
+        side = side.copy()
+        new = mask & (side == 0)
+        if new.any():
+            ijk = np.argwhere(new)
+            side[new] = self.side_labels(ijk @ affine[:3, :3].T + affine[:3, 3])
+        side[art & mask] = ARTEFACT
+        side[~mask] = 0
+        return {"mask": mask.astype(np.uint8), "coords": np.ascontiguousarray(coords),
+                "side": side, "affine": affine, "artefact": art & mask}
+
+    def _surface_point(self, affine, rng, side=None, at=None):
+        """A point on the fetal (``side`` 1) or maternal (2, default random) surface and
+        the unit outward normal there, both in voxel index coordinates of ``affine``.
+        ``at`` is the flat (u, v) as fractions of the outline extents (default a random
+        point well inside the outline)."""
+        side = int(side) if side is not None else int(rng.integers(1, 3))
+        ext = np.asarray(self.outline_extent())
+        if at is not None:
+            uv = np.asarray(at, float) * ext
+        else:
+            # 10 mm inside the outline: the normal there is the side's, not the rim's.
+            while True:
+                uv = rng.uniform(-0.6, 0.6, 2) * ext
+                if self.outline_distance(uv[0:1], uv[1:2])[0] < -10.0:
+                    break
+        sign = 1.0 if side == 1 else -1.0
+        t = float(self.half_thickness(uv[0:1], uv[1:2])[0])
+        flat = np.array([[uv[0], uv[1], sign * t]])
+        # Outward normal: the image of the flat normal through the map's Jacobian
+        # inverse-transpose, by finite differences (mm).
+        eps = 1e-3
+        jac = np.stack([(self.to_scanner(flat + eps * e) - self.to_scanner(flat - eps * e))[0]
+                        / (2 * eps) for e in np.eye(3)], 1)
+        n_world = np.linalg.solve(jac.T, np.array([0.0, 0.0, sign]))
+        inv = np.linalg.inv(affine[:3, :3])
+        p_idx = inv @ (self.to_scanner(flat)[0] - affine[:3, 3])
+        n_idx = inv @ n_world
+        return p_idx, n_idx / np.linalg.norm(n_idx)
+
+    def boundary_truth(self, world, raster):
+        """(P,) true label of boundary points: :meth:`side_labels` (1 fetal, 2 maternal,
+        3 rim), :data:`ARTEFACT` for points within a voxel of an artefact voxel, 3 within
+        a voxel of a field-of-view cut face (the cut organ is not a side).
+
+        Parameters
+        ----------
+        world : (P, 3) scanner points (mm).
+        raster : the :meth:`rasterize` output the points were meshed from.
+        """
+        from scipy import ndimage
+        world = np.asarray(world, float).reshape(-1, 3)
+        lab = self.side_labels(world)
+        ijk = (world - raster["affine"][:3, 3]) @ np.linalg.inv(raster["affine"][:3, :3]).T
+        shape = np.array(raster["mask"].shape)
+        near_art = ndimage.binary_dilation(raster["artefact"], np.ones((3, 3, 3), bool),
+                                           iterations=1)
+        cell = np.clip(np.rint(ijk).astype(int), 0, shape - 1)
+        lab[near_art[tuple(cell.T)]] = ARTEFACT
+        if any(d["kind"] == "fov_cut" for d in self.defects):
+            on_face = ((ijk < 1.0) | (ijk > shape - 2.0)).any(1)
+            lab[on_face & (lab != ARTEFACT)] = 3
+        return lab
 
     # ---- texture ------------------------------------------------------------------------
     def texture(self, flat, frame=None, n_frames=1):
@@ -531,20 +815,84 @@ class Phantom:
             out = out + a * prof * np.exp(-((u - cu) ** 2 + (v - cv) ** 2) / (2 * sig * sig))
         return out
 
-    def image(self, raster=None, frames=1, background=0.5):
+    def image(self, raster=None, frames=1, background=0.5, surroundings=False):
         """BOLD-like image on the grid: (X, Y, Z) float32, or (X, Y, Z, T) with
-        ``frames > 1``; texture inside, ``background`` outside, Gaussian noise."""
+        ``frames > 1``; texture inside, ``background`` outside, Gaussian noise.
+
+        ``surroundings=True`` puts the organ in its surroundings (:meth:`surroundings`):
+        amniotic fluid on the fetal side, uterine wall on the maternal side."""
         raster = raster if raster is not None else self.rasterize()
         mask = raster["mask"].astype(bool)
         flat = raster["coords"][mask].astype(float)
+        if self.defects and not np.isfinite(flat).all():
+            flat = _nearest_organ_coords(raster)[mask]
         rng = np.random.default_rng([int(self.seed), 7])
+        outside = self.surroundings(raster, background) if surroundings else background
         vols = []
         for t in range(frames):
-            vol = np.full(mask.shape, background, float)
+            vol = np.full(mask.shape, outside, float) if surroundings else \
+                np.full(mask.shape, background, float)
             vol[mask] = self.texture(flat, frame=t if frames > 1 else None, n_frames=frames)
             vol += self.noise * rng.standard_normal(mask.shape)
             vols.append(vol.astype(np.float32))
         return vols[0] if frames == 1 else np.stack(vols, -1)
+
+    def surroundings(self, raster, background=0.5, fluid=FLUID, wall=WALL,
+                     wall_mm=WALL_MM, fluid_mm=FLUID_MM):
+        """(X, Y, Z) noise-free intensity outside the organ: ``fluid`` (amniotic fluid,
+        bright on T2 / BOLD) within ``fluid_mm`` of the fetal side, ``wall`` (uterine
+        wall, between background and placenta) within ``wall_mm`` of the maternal side,
+        ``background`` further out.  The side of an outside voxel is that of the nearest
+        organ surface (:meth:`side_labels`); off the rim, the sign of its height."""
+        from scipy import ndimage
+        mask = raster["mask"].astype(bool)
+        affine = raster["affine"]
+        zooms = np.linalg.norm(affine[:3, :3], axis=0)
+        dist = ndimage.distance_transform_edt(~mask, sampling=zooms)
+        out = np.full(mask.shape, float(background))
+        near = ~mask & (dist <= max(wall_mm, fluid_mm))
+        ijk = np.argwhere(near)
+        world = ijk @ affine[:3, :3].T + affine[:3, 3]
+        lab = self.side_labels(world)
+        flat, _ = self.to_flat(world)
+        fetal = np.where(lab == 3, flat[:, 2] > 0, lab == 1)
+        d = dist[near]
+        val = np.where(fetal & (d <= fluid_mm), fluid,
+                       np.where(~fetal & (d <= wall_mm), wall, background))
+        out[tuple(ijk.T)] = val
+        return out
+
+
+def _nearest_organ_coords(raster):
+    """(X, Y, Z, 3) ``coords`` with every voxel given those of the nearest organ voxel:
+    artefact voxels (in the mask, outside the organ) take the texture next to them."""
+    from scipy import ndimage
+    fin = np.isfinite(raster["coords"]).all(-1)
+    _, idx = ndimage.distance_transform_edt(~fin, return_indices=True)
+    return raster["coords"][tuple(idx)]
+
+
+def _index_ball(shape, centre, radius):
+    """(X, Y, Z) bool: voxels within ``radius`` (index units) of ``centre``."""
+    ijk = np.indices(shape, dtype=float)
+    d2 = sum((ijk[k] - centre[k]) ** 2 for k in range(3))
+    return d2 <= radius * radius
+
+
+def _index_prism(shape, p0, p1, thick):
+    """(X, Y, Z) bool: voxels whose centre lies in the square prism of side ``thick``
+    (index units) about the segment ``p0 -> p1``."""
+    axis = np.asarray(p1, float) - np.asarray(p0, float)
+    length = float(np.linalg.norm(axis))
+    axis /= length
+    e1 = np.cross(axis, [1.0, 0.0, 0.0] if abs(axis[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(axis, e1)
+    d = np.indices(shape, dtype=float).reshape(3, -1).T - np.asarray(p0, float)
+    along = d @ axis
+    ok = ((along >= 0) & (along <= length) & (np.abs(d @ e1) <= 0.5 * thick)
+          & (np.abs(d @ e2) <= 0.5 * thick))
+    return ok.reshape(shape)
 
 
 def _honeycomb(a, b, spacing, rng):
@@ -633,13 +981,101 @@ def make_phantom(shape="bowl", seed=0, *, scale=1.0, voxel_size=None, offcentre=
     return Phantom(**params)
 
 
+#: Phantom families beyond the five shapes: segmentation artefacts, outlines and grids
+#: that side labelling and meshing must survive (see :func:`make_family`).
+FAMILIES = ("lobulated", "anisotropic", "oblique", "speckle", "holes", "islands", "spur",
+            "bridge", "bilobed", "saddle", "fov_cut", "fluid4d")
+
+
+def make_family(family, seed=0, *, scale=0.5, voxel_size=None, **overrides) -> Phantom:
+    """A random phantom of one of :data:`FAMILIES`, deterministic in ``seed``.
+
+    The base is :func:`make_phantom` (same draws), then the family's own parameters come
+    from a separate random stream, so the shape families and the cohort are unchanged.
+
+    ============  ======  ===========  ==================================================
+    family        shape   voxels (mm)  what is added
+    ============  ======  ===========  ==================================================
+    lobulated     bowl    3            outline radius x (1 + 3 cosines, k 2-6, amp 4-9 %)
+    anisotropic   wrap    2 x 2 x 5    nothing (fine in-plane, thick slices)
+    oblique       bowl    3 x 3 x 4    voxel axes at a random rotation (20-40 deg)
+    speckle       bowl    3            boundary voxels flipped (rate 0.1-0.2)
+    holes         fold    3            3-5 enclosed cavities
+    islands       bowl    3            2-3 detached blobs off the surface
+    spur          saddle  2 x 2 x 4    a 2-voxel-thick finger, 6-9 voxels, off the fetal
+                                       side
+    bridge        wrap    3            a 2-voxel handle over the fetal side
+    bilobed       bowl    3            two lobes and a neck (40-55 % of a lobe's width)
+    saddle        saddle  3            (the saddle shape family at this scale)
+    fov_cut       bowl    3            the grid cuts 15-25 % of the organ off one end
+    fluid4d       bowl    3            image noise 0.1-0.15 (use ``surroundings``)
+    ============  ======  ===========  ==================================================
+
+    Parameters
+    ----------
+    family : one of :data:`FAMILIES`.
+    seed : int.
+    scale : lengths scaled as in :func:`make_phantom` (0.5: ~10 x 7.5 cm, fast).
+    voxel_size : override the family's voxels.
+    overrides : any :class:`Phantom` field, applied last.
+    """
+    if family not in FAMILIES:
+        raise ValueError(f"unknown family {family!r}; expected one of {FAMILIES}")
+    shape = {"anisotropic": "wrap", "spur": "saddle", "bridge": "wrap", "holes": "fold",
+             "saddle": "saddle"}.get(family, "bowl")
+    vox = {"anisotropic": (2.0, 2.0, 5.0), "oblique": (3.0, 3.0, 4.0),
+           "spur": (2.0, 2.0, 4.0)}.get(family, 3.0)
+    vox = voxel_size if voxel_size is not None else vox
+    base = make_phantom(shape, seed=seed, scale=scale, voxel_size=vox)
+    rng = np.random.default_rng([int(seed), 1000 + FAMILIES.index(family)])
+    kw = {}
+    if family == "lobulated":
+        ks = rng.choice(np.arange(2, 7), size=3, replace=False)
+        kw["outline"] = "lobulated"
+        kw["outline_params"] = {"lobes": [[int(k), float(rng.uniform(0.04, 0.09)),
+                                           float(rng.uniform(0, 2 * np.pi))] for k in ks]}
+    elif family == "oblique":
+        from scipy.spatial.transform import Rotation
+        axis = rng.standard_normal(3)
+        rot = Rotation.from_rotvec(axis / np.linalg.norm(axis)
+                                   * np.deg2rad(rng.uniform(20.0, 40.0)))
+        kw["grid_rotation"] = tuple(rot.as_matrix().ravel().tolist())
+    elif family == "speckle":
+        kw["defects"] = [{"kind": "speckle", "rate": float(rng.uniform(0.1, 0.2))}]
+    elif family == "holes":
+        kw["defects"] = [{"kind": "holes", "n": int(rng.integers(3, 6)), "radius": 1.0}]
+    elif family == "islands":
+        kw["defects"] = [{"kind": "islands", "n": int(rng.integers(2, 4)), "radius": 1.5,
+                          "gap": 3}]
+    elif family == "spur":
+        kw["defects"] = [{"kind": "spur", "side": 1, "length": int(rng.integers(6, 10)),
+                          "thick": 2, "at": rng.uniform(-0.3, 0.3, 2).tolist()}]
+    elif family == "bridge":
+        kw["defects"] = [{"kind": "bridge", "side": 1, "height": 4, "span": 0.5, "thick": 2}]
+    elif family == "bilobed":
+        a, b = base.semi_axes
+        la, lb = 0.55 * a, 0.8 * b
+        kw["outline"] = "bilobed"
+        kw["outline_params"] = {"sep": float(0.9 * la), "lobe_axes": [float(la), float(lb)],
+                                "neck": float(rng.uniform(0.4, 0.55) * lb)}
+        kw["thick_offset"] = (0.0, 0.0)
+    elif family == "fov_cut":
+        kw["defects"] = [{"kind": "fov_cut", "axis": int(rng.integers(0, 3)),
+                          "frac": float(rng.uniform(0.15, 0.25)),
+                          "end": "low" if rng.random() < 0.5 else "high"}]
+    elif family == "fluid4d":
+        kw["noise"] = float(rng.uniform(0.1, 0.15))
+    params = {**base.to_dict(), **kw, **overrides}
+    return Phantom.from_dict(params)
+
+
 # --------------------------------------------------------------------------------------
 # Structured tet mesh of a phantom
 # --------------------------------------------------------------------------------------
 def phantom_mesh(phantom, spacing=6.0, layers=2, *, scanner=True, seed=0, **phantom_kw):
     """A structured Kuhn tet mesh of a phantom with per-vertex truth.
 
-    The flat disc is gridded at ``spacing`` (cells whose centre lies inside the ellipse),
+    The flat disc is gridded at ``spacing`` (cells whose centre lies inside the outline),
     each column split into ``layers`` cells of normalised height, so ``w = s t(u, v)``
     with ``s`` in ``[-1, 1]``; then bent (and posed, with ``scanner``).
 
@@ -662,7 +1098,11 @@ def phantom_mesh(phantom, spacing=6.0, layers=2, *, scanner=True, seed=0, **phan
     """
     ph = phantom if isinstance(phantom, Phantom) else make_phantom(phantom, seed=seed,
                                                                     **phantom_kw)
-    u, v, s, tets = _elliptic_kuhn_grid(ph.semi_axes, spacing, layers)
+    if ph.outline == "ellipse":
+        u, v, s, tets = _elliptic_kuhn_grid(ph.semi_axes, spacing, layers)
+    else:
+        u, v, s, tets = _elliptic_kuhn_grid(ph.outline_extent(), spacing, layers,
+                                            inside=ph.inside_outline)
     flat = np.stack([u, v, s * ph.half_thickness(u, v)], 1)
     verts = ph.to_scanner(flat) if scanner else ph.bend(flat)
     tets, labels = _orient_and_label(verts, tets, s)
@@ -685,14 +1125,15 @@ def _save_nifti(path, data, affine, zooms):
     return str(path)
 
 
-def write_phantom(phantom, out_dir, sid, *, frames=1):
+def write_phantom(phantom, out_dir, sid, *, frames=1, surroundings=False):
     """Write one phantom: ``<sid>_seg.nii.gz`` (uint8 0/1), ``<sid>_image.nii.gz``
-    (float32, 4D with ``frames > 1``), ``<sid>_truth_coords.nii.gz`` (X, Y, Z, 3 float32
-    true template mm, NaN outside) and ``<sid>_truth.npz`` (``coords``, ``side``,
-    ``mask``, ``affine``, ``h``, ``params`` JSON).  Returns a dict of paths and stats."""
+    (float32, 4D with ``frames > 1``; amniotic fluid and uterine wall around the organ
+    with ``surroundings``), ``<sid>_truth_coords.nii.gz`` (X, Y, Z, 3 float32 true
+    template mm, NaN outside) and ``<sid>_truth.npz`` (``coords``, ``side``, ``mask``,
+    ``affine``, ``h``, ``params`` JSON).  Returns a dict of paths and stats."""
     os.makedirs(out_dir, exist_ok=True)
     r = phantom.rasterize()
-    img = phantom.image(r, frames=frames)
+    img = phantom.image(r, frames=frames, surroundings=surroundings)
     aff = r["affine"]
     vox = phantom.voxel_size
     p = {"id": sid}

@@ -6,7 +6,11 @@ second eigenvector.  The cluster with more boundary area on its convex hull is m
 (the uterine side is the convex one; the paper counts hull vertices).  The rim starts
 as the vertices with a neighbour in the other cluster and is dilated to a geodesic width
 along the boundary; stray pieces of a side beyond it join it, and it is widened until
-neither side falls apart into larger pieces.
+neither side falls apart into larger pieces, but never past :data:`MAX_RIM_SHARE` of the
+boundary area: then each side keeps its largest piece and the rest joins the rim.  A
+split is only accepted when both parts are large (:data:`MIN_SIDE_SHARE`), so a spur, an
+island or a patch by the rim can never be a side.  :func:`image_side_evidence` checks the
+choice against the image (amniotic fluid outside the fetal side).
 
 Which cluster is maternal is a vote, and on a nearly flat or saddle-shaped placenta both
 sides reach the hull about equally: the vote's margin is reported (``side_margin``), a
@@ -24,8 +28,10 @@ from scipy.spatial import ConvexHull
 from .mesh import TetMesh
 from .template import FETAL, INTERIOR, MATERNAL, RIM
 
-__all__ = ["boundary_adjacency", "spectral_bipartition", "label_sides", "swap_sides",
-           "absorb_small_islands", "SIDE_MARGIN", "ISLAND_SHARE"]
+__all__ = ["boundary_adjacency", "spectral_bipartition", "spectral_vectors", "smooth_normals",
+           "label_sides", "swap_sides", "absorb_small_islands", "keep_largest_pieces",
+           "image_side_evidence", "SIDE_MARGIN", "ISLAND_SHARE", "MIN_SIDE_SHARE",
+           "MAX_RIM_SHARE", "EVIDENCE_CONTRAST"]
 
 # Below this difference of hull-area shares (maternal minus fetal, out of 1) the choice of
 # the maternal side is flagged as ambiguous.  Phantom caps, wraps and folds scored 0.76-1.0,
@@ -35,6 +41,28 @@ SIDE_MARGIN = 0.2
 # Pieces of a side (rim removed) with less than this share of the side's largest piece's
 # area are stray vertices, not a second lobe: they join the rim.
 ISLAND_SHARE = 0.05
+
+# Each part of an accepted split must hold this share of the boundary area in one piece
+# (measured: the true split of every phantom family, seeds 0-2, 0.45-0.50; a 17-vertex
+# spur split off by the raw normals is far under 0.01).
+MIN_SIDE_SHARE = 0.2
+
+# The rim may be widened (to reconnect a side) only while it stays under this share of the
+# boundary area; a rim that starts above it is not widened at all.  Half-size phantoms
+# with a 3-voxel rim start at 0.25-0.64 (the side wall alone is ~0.2 of their boundary).
+MAX_RIM_SHARE = 0.3
+
+# Eigenvectors tried for the split, in order (the 2nd, 3rd and 4th).
+SPLIT_CANDIDATES = 3
+
+# Normal smoothing iterations at most (the diffusion reaches edge * sqrt(iterations)).
+SMOOTH_MAX_ITER = 64
+
+# |normalised contrast| of the image outside fetal vs maternal faces below which the
+# image says nothing about the sides (see image_side_evidence).  Measured on the 4D
+# phantoms (noise 0.1-0.15, 3 frames): 0.44-0.46 with fluid and wall around the organ,
+# at most 0.012 without.
+EVIDENCE_CONTRAST = 0.1
 
 
 def boundary_adjacency(faces: np.ndarray, n: int, weighted_verts=None) -> sp.csr_matrix:
@@ -49,6 +77,62 @@ def boundary_adjacency(faces: np.ndarray, n: int, weighted_verts=None) -> sp.csr
     a = sp.coo_matrix((w, (i, j)), shape=(n, n)).tocsr()
     a = a.maximum(a.T)
     return a
+
+
+def _normalised_affinity(normals, adjacency, gamma, ring):
+    """``S = D^-1/2 W D^-1/2`` of the normal affinity over ``ring``-edge neighbourhoods,
+    with ``D^-1/2`` (M,) and the unit top eigenvector ``sqrt(d)`` (M,) of S."""
+    m = len(normals)
+    step = (adjacency != 0).astype(np.float64) + sp.identity(m, format="csr")
+    reach = step.copy()
+    for _ in range(ring - 1):
+        reach = (reach @ step).astype(bool).astype(np.float64)
+    reach = sp.triu(reach, k=1).tocoo()
+    # exp(gamma (n.n - 1)): the constant factor exp(-gamma) cancels in the normalisation.
+    w = np.exp(gamma * (np.einsum("ij,ij->i", normals[reach.row], normals[reach.col]) - 1.0))
+    wmat = sp.coo_matrix((w, (reach.row, reach.col)), shape=(m, m)).tocsr()
+    wmat = wmat + wmat.T
+    d = np.asarray(wmat.sum(axis=1)).ravel()
+    dinv = 1.0 / np.sqrt(np.maximum(d, 1e-300))
+    s = sp.diags(dinv) @ wmat @ sp.diags(dinv)
+    u = np.sqrt(np.maximum(d, 0.0))
+    u /= np.linalg.norm(u)
+    return s, dinv, u
+
+
+def spectral_vectors(normals: np.ndarray, adjacency: sp.csr_matrix, gamma: float = 20.0,
+                     ring: int = 3, k: int = 1):
+    """The 2nd to (k+1)-th eigenvectors of the normalised Laplacian (random-walk form).
+
+    Parameters
+    ----------
+    normals : (M, 3) unit normals.
+    adjacency : (M, M) boundary edge graph.
+    gamma : affinity sharpness.
+    ring : neighbourhood size in edges.
+    k : how many non-trivial eigenvectors.
+
+    Returns
+    -------
+    (M, k) float, columns in increasing order of the Laplacian's eigenvalue.
+    """
+    s, dinv, u = _normalised_affinity(normals, adjacency, gamma, ring)
+    m = len(normals)
+    # The largest eigenvalue of S (the smallest of L = I - S) is 1, with eigenvector
+    # sqrt(d).  Deflate it and take the top of what is left: the 2nd eigenvector of L.
+    # Asking ARPACK for the top two of S instead misses the 2nd when it lies within ~tol
+    # of 1, i.e. exactly when the two sides are nearly disconnected (a sharp-edged slab:
+    # 1 - 1.1e-5, returned the 3rd eigenvector, which splits the side wall off).
+    deflated = spla.LinearOperator((m, m), matvec=lambda x: s @ x - u * (u @ x),
+                                   dtype=np.float64)
+    v0 = np.cos(np.arange(m) * 0.7) + 1.5         # deterministic start vector
+    v0 -= u * (u @ v0)
+    # tol 1e-6: only the sign pattern is used; identical labels to 1e-10 on a 289k-tet
+    # mesh, 2.5x faster (1e-5 already moved 0.04% of the labels).
+    vals, vecs = spla.eigsh(deflated, k=k + 1, which="LA", v0=v0,
+                            tol=1e-6, maxiter=20 * m)
+    order = np.argsort(-vals)[:k]
+    return vecs[:, order] * dinv[:, None]
 
 
 def spectral_bipartition(normals: np.ndarray, adjacency: sp.csr_matrix, gamma: float = 20.0,
@@ -66,35 +150,24 @@ def spectral_bipartition(normals: np.ndarray, adjacency: sp.csr_matrix, gamma: f
     -------
     (M,) bool, one cluster ``True``.
     """
-    m = len(normals)
-    step = (adjacency != 0).astype(np.float64) + sp.identity(m, format="csr")
-    reach = step.copy()
-    for _ in range(ring - 1):
-        reach = (reach @ step).astype(bool).astype(np.float64)
-    reach = sp.triu(reach, k=1).tocoo()
-    # exp(gamma (n.n - 1)): the constant factor exp(-gamma) cancels in the normalisation.
-    w = np.exp(gamma * (np.einsum("ij,ij->i", normals[reach.row], normals[reach.col]) - 1.0))
-    wmat = sp.coo_matrix((w, (reach.row, reach.col)), shape=(m, m)).tocsr()
-    wmat = wmat + wmat.T
-    d = np.asarray(wmat.sum(axis=1)).ravel()
-    dinv = 1.0 / np.sqrt(np.maximum(d, 1e-300))
-    s = sp.diags(dinv) @ wmat @ sp.diags(dinv)
-    # The largest eigenvalue of S (the smallest of L = I - S) is 1, with eigenvector
-    # sqrt(d).  Deflate it and take the top of what is left: the 2nd eigenvector of L.
-    # Asking ARPACK for the top two of S instead misses the 2nd when it lies within ~tol
-    # of 1, i.e. exactly when the two sides are nearly disconnected (a sharp-edged slab:
-    # 1 - 1.1e-5, returned the 3rd eigenvector, which splits the side wall off).
-    u = np.sqrt(np.maximum(d, 0.0))
-    u /= np.linalg.norm(u)
-    deflated = spla.LinearOperator((m, m), matvec=lambda x: s @ x - u * (u @ x),
-                                   dtype=np.float64)
-    v0 = np.cos(np.arange(m) * 0.7) + 1.5         # deterministic start vector
-    v0 -= u * (u @ v0)
-    # tol 1e-6: only the sign pattern is used; identical labels to 1e-10 on a 289k-tet
-    # mesh, 2.5x faster (1e-5 already moved 0.04% of the labels).
-    vals, vecs = spla.eigsh(deflated, k=2, which="LA", v0=v0, tol=1e-6, maxiter=20 * m)
-    second = vecs[:, np.argmax(vals)] * dinv
-    return second > 0
+    return spectral_vectors(normals, adjacency, gamma, ring, k=1)[:, 0] > 0
+
+
+def smooth_normals(normals: np.ndarray, adjacency: sp.csr_matrix, areas: np.ndarray,
+                   iterations: int) -> np.ndarray:
+    """(M, 3) unit normals diffused ``iterations`` times over the 1-ring (area weighted).
+
+    Diffusion reaches about ``edge * sqrt(iterations)``: features narrower than that
+    (a finger two voxels thick, boundary speckle, a staircase) lose their own normals and
+    take those of the surface they stick out of.
+    """
+    step = ((adjacency != 0).astype(np.float64) + sp.identity(len(normals), format="csr")) \
+        @ sp.diags(areas)
+    out = normals.copy()
+    for _ in range(iterations):
+        out = step @ out
+        out /= np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-300)
+    return out
 
 
 def hull_distance(points: np.ndarray, merge: float = 0.0, chunk: int = 4096) -> np.ndarray:
@@ -116,6 +189,15 @@ def label_sides(mesh: TetMesh, rim_width: float, gamma: float = 20.0, ring: int 
                 max_widen: int = 6, hull_tol: float | None = None):
     """Vertex labels 0 interior, 1 fetal, 2 maternal, 3 rim.
 
+    The boundary is split in two by the spectral clustering of its normals, taking the
+    first of the 2nd to 4th eigenvectors whose two parts each hold at least
+    :data:`MIN_SIDE_SHARE` of the boundary area in one connected piece, else the same on
+    normals smoothed over about half a rim width (:func:`smooth_normals`), else the split
+    by the normals' sign along the thinnest principal axis.  The rim is widened (by ``rim_width / 2``, at
+    most ``max_widen`` times, and never beyond :data:`MAX_RIM_SHARE` of the boundary area
+    when it starts below that) until each side is in one piece; if a side is still in
+    several, its largest piece is kept and the others join the rim.
+
     Parameters
     ----------
     mesh : the rest mesh.
@@ -129,36 +211,64 @@ def label_sides(mesh: TetMesh, rim_width: float, gamma: float = 20.0, ring: int 
     Returns
     -------
     labels : (N,) int64.
-    info : dict with ``rim_width`` used, cluster sizes, ``hull_area_share`` (maternal,
-        fetal), ``side_margin`` (their difference) and ``ambiguous`` (margin below
-        :data:`SIDE_MARGIN`).
+    info : dict with ``rim_width`` used, cluster sizes (``n_fetal``, ``n_maternal``,
+        ``n_rim``), ``islands_to_rim`` (vertices of small pieces moved),
+        ``hull_area_share`` (maternal, fetal), ``side_margin`` (their difference),
+        ``ambiguous`` (margin below :data:`SIDE_MARGIN`),
+        and the safeguards: ``split`` (which eigenvector split the boundary: 2-4, 12-14
+        on smoothed normals, -1 for the principal-axis split), ``split_share`` (the smaller part's largest piece,
+        share of the boundary area), ``side_area_share`` (maternal, fetal: share of the
+        boundary area), ``rim_share``, ``rim_cap_hit`` (the widening stopped at
+        :data:`MAX_RIM_SHARE` or ``max_widen`` with a side still in pieces),
+        ``pieces_to_rim`` / ``verts_to_rim`` (pieces and vertices of a side moved to the
+        rim to keep its largest piece).
     """
     faces = mesh.boundary_faces
     bv = np.unique(faces)
     local = np.full(mesh.n_verts, -1)
     local[bv] = np.arange(len(bv))
     lf = local[faces]
-    normals = mesh.boundary_vertex_normals()[bv]
     adj = boundary_adjacency(lf, len(bv))
-    cluster = spectral_bipartition(normals, adj, gamma, ring)
+    lengths = boundary_adjacency(lf, len(bv), mesh.verts[bv])
+    areas = mesh.boundary_vertex_areas()[bv]
+    total = float(areas.sum())
+    edge = float(lengths.data.mean())
+    iters = int(min(SMOOTH_MAX_ITER, np.ceil((0.5 * rim_width / edge) ** 2)))
+    normals = mesh.boundary_vertex_normals()[bv]
+    cluster, split, split_share = _robust_split(mesh.verts[bv], normals, adj, areas,
+                                                gamma, ring)
+    if split_share < MIN_SIDE_SHARE:
+        # Smoothing blurs the sides' contrast across a thin rim (it cost a 4 mm-slice
+        # saddle 37 % accuracy), so only when the raw normals gave no valid split.
+        smoothed = smooth_normals(normals, adj, areas, iters)
+        alt = _robust_split(mesh.verts[bv], smoothed, adj, areas, gamma, ring)
+        if alt[2] > split_share:
+            cluster, split, split_share = alt[0], alt[1] + (10 if alt[1] > 0 else 0), alt[2]
     maternal = cluster
     # Rim seeds: vertices with a neighbour in the other cluster.
     coo = adj.tocoo()
     cross = maternal[coo.row] != maternal[coo.col]
     seeds = np.unique(coo.row[cross])
-    lengths = boundary_adjacency(lf, len(bv), mesh.verts[bv])
     dist = (csgraph.dijkstra(lengths, directed=False, indices=seeds, min_only=True)
             if len(seeds) else np.full(len(bv), np.inf))
-    areas = mesh.boundary_vertex_areas()[bv]
     width = rim_width
-    for _ in range(max_widen + 1):
-        rim = dist <= width
-        # A stray vertex or two of one cluster beyond the rim (common on fTetWild meshes)
-        # joins the rim, rather than widening the whole rim to swallow it.
-        rim, absorbed = absorb_small_islands(adj, rim, maternal, areas, ISLAND_SHARE)
+    rim, absorbed = absorb_small_islands(adj, dist <= width, maternal, areas, ISLAND_SHARE)
+    base_share = float(areas[rim].sum()) / total
+    cap_hit = False
+    for _ in range(max_widen):
         if _sides_connected(adj, rim, maternal) or rim.all():
             break
-        width += 0.5 * rim_width
+        wider, moved = absorb_small_islands(adj, dist <= width + 0.5 * rim_width, maternal,
+                                            areas, ISLAND_SHARE)
+        # The widening may not take a rim that started thin beyond the cap: a bilobed
+        # placenta's lobes are not to be joined by eating its sides.
+        if float(areas[wider].sum()) / total > max(MAX_RIM_SHARE, base_share):
+            cap_hit = True
+            break
+        rim, absorbed, width = wider, moved, width + 0.5 * rim_width
+    else:
+        cap_hit = not _sides_connected(adj, rim, maternal)
+    rim, pieces, verts_moved = keep_largest_pieces(adj, rim, maternal, areas)
     # The maternal side is the convex one (on the uterine wall): the cluster with more
     # boundary area on the convex hull, rim excluded.  Area within a tolerance of the hull
     # surface rather than a count of hull vertices: on a cylinder-like side qhull keeps
@@ -166,20 +276,94 @@ def label_sides(mesh: TetMesh, rim_width: float, gamma: float = 20.0, ring: int 
     tol = hull_tol if hull_tol is not None else rim_width / 5.0
     near = hull_distance(mesh.verts[bv], merge=0.2 * tol) <= tol
     score = [float((areas * (near & ~rim & side)).sum()) for side in (cluster, ~cluster)]
+    hull_share = [x / max(sum(score), 1e-300) for x in score]
     maternal = cluster if score[0] >= score[1] else ~cluster
+    share = hull_share if maternal is cluster else hull_share[::-1]
     labels = np.full(mesh.n_verts, INTERIOR, np.int64)
     labels[bv] = np.where(rim, RIM, np.where(maternal, MATERNAL, FETAL))
-    share = [x / max(sum(score), 1e-300) for x in (score if maternal is cluster else score[::-1])]
     margin = float(share[0] - share[1])
     info = {"rim_width": float(width), "islands_to_rim": int(absorbed),
-            "hull_area_share": share, "side_margin": margin,
+            "hull_area_share": [float(x) for x in share], "side_margin": margin,
             "ambiguous": bool(margin < SIDE_MARGIN),
             "n_fetal": int((labels == FETAL).sum()),
-            "n_maternal": int((labels == MATERNAL).sum()), "n_rim": int((labels == RIM).sum())}
+            "n_maternal": int((labels == MATERNAL).sum()), "n_rim": int((labels == RIM).sum()),
+            "split": int(split), "split_share": float(split_share),
+            "side_area_share": [float(areas[~rim & maternal].sum() / total),
+                                float(areas[~rim & ~maternal].sum() / total)],
+            "rim_share": float(areas[rim].sum() / total), "rim_cap_hit": bool(cap_hit),
+            "pieces_to_rim": int(pieces), "verts_to_rim": int(verts_moved)}
     if info["n_fetal"] == 0 or info["n_maternal"] == 0:
         raise ValueError("side labelling found no fetal or no maternal vertices outside "
                          f"the rim (rim width {width:.3g} mm is too wide for this mesh)")
     return labels, info
+
+
+def _robust_split(points, normals, adj, areas, gamma, ring):
+    """The side bipartition that passes :data:`MIN_SIDE_SHARE`.
+
+    Returns ``(cluster (B,) bool, which, share)``: ``which`` is the eigenvector (2-4) or
+    -1 (thinnest-axis split, used when no eigenvector passes), ``share`` the smaller
+    part's largest connected piece as a share of the boundary area.
+    """
+    vecs = spectral_vectors(normals, adj, gamma, ring, k=SPLIT_CANDIDATES)
+    best = None
+    for j in range(vecs.shape[1]):
+        cand = vecs[:, j] > 0
+        share = _split_share(adj, cand, areas)
+        if share >= MIN_SIDE_SHARE:
+            return cand, j + 2, share
+        if best is None or share > best[2]:
+            best = (cand, j + 2, share)
+    # Thinnest principal axis of the boundary points: the normals of the two sides point
+    # either way along it on any placenta that does not wrap past a half turn.
+    c = points - np.average(points, axis=0, weights=areas)
+    _, vec = np.linalg.eigh((c * areas[:, None]).T @ c)
+    cand = normals @ vec[:, 0] > 0
+    share = _split_share(adj, cand, areas)
+    return (cand, -1, share) if share > best[2] else best
+
+
+def _split_share(adj, cluster, areas) -> float:
+    """Area share of the smaller of the two clusters' largest connected pieces."""
+    out = []
+    for side in (cluster, ~cluster):
+        keep = np.flatnonzero(side)
+        if len(keep) == 0:
+            return 0.0
+        n, comp = csgraph.connected_components(adj[keep][:, keep], directed=False)
+        out.append(np.bincount(comp, weights=areas[keep], minlength=n).max())
+    return float(min(out) / areas.sum())
+
+
+def keep_largest_pieces(adj, rim, side, areas):
+    """Move every piece of either side but its largest (by area) into the rim.
+
+    Parameters
+    ----------
+    adj : (B, B) sparse boundary adjacency.
+    rim : (B,) bool, the current rim.
+    side : (B,) bool, one cluster (its complement is the other).
+    areas : (B,) boundary vertex areas.
+
+    Returns
+    -------
+    rim : (B,) bool; n_pieces : pieces moved; n_verts : vertices moved.
+    """
+    rim = rim.copy()
+    pieces = moved = 0
+    for s in (side, ~side):
+        keep = np.flatnonzero(s & ~rim)
+        if len(keep) == 0:
+            continue
+        n, comp = csgraph.connected_components(adj[keep][:, keep], directed=False)
+        if n < 2:
+            continue
+        piece_area = np.bincount(comp, weights=areas[keep], minlength=n)
+        lost = keep[comp != np.argmax(piece_area)]
+        rim[lost] = True
+        pieces += n - 1
+        moved += len(lost)
+    return rim, pieces, moved
 
 
 def swap_sides(labels):
@@ -234,3 +418,57 @@ def _sides_connected(adj, rim, maternal) -> bool:
         if n > 1:
             return False
     return True
+
+
+def image_side_evidence(verts, boundary_faces, labels, image, affine, voxel_size,
+                        depths=(1.5, 2.5)) -> dict:
+    """What the image says about the side labels: amniotic fluid (bright on T2 / BOLD)
+    should lie outside the fetal side, the uterine wall (darker) outside the maternal.
+
+    The image is sampled (trilinear, through ``affine``) at the centroids of the fetal and
+    of the maternal boundary faces moved ``depths`` voxels along the outward face normals.
+
+    Parameters
+    ----------
+    verts : (N, 3) vertex positions (world mm).
+    boundary_faces : (F, 3) outward-wound boundary faces.
+    labels : (N,) vertex labels (1 fetal, 2 maternal, 3 rim, 0 interior); a face belongs
+        to a side when all three of its vertices do.
+    image : (X, Y, Z) or (X, Y, Z, T) array; 4D images are averaged over time.
+    affine : (4, 4) voxel-to-world matrix of ``image``.
+    voxel_size : mm per voxel step along the normal.
+    depths : sampling distances in voxels (past the partial-volume voxel at the boundary).
+
+    Returns
+    -------
+    dict with ``fetal_median``, ``maternal_median`` (intensities), ``contrast``
+    ``(fetal - maternal) / (|fetal| + |maternal|)`` in [-1, 1], ``agrees`` (True: fetal
+    outside brighter by at least :data:`EVIDENCE_CONTRAST`, False: darker by that,
+    None: too little contrast or no samples), ``n_fetal`` / ``n_maternal`` samples.
+    """
+    from scipy import ndimage
+
+    from .mesh import triangle_areas_normals
+    verts = np.asarray(verts, float)
+    faces = np.asarray(boundary_faces)
+    labels = np.asarray(labels)
+    img = np.asarray(image, float)
+    if img.ndim == 4:
+        img = img.mean(axis=3)
+    _, fn = triangle_areas_normals(verts, faces)
+    cent = verts[faces].mean(axis=1)
+    inv = np.linalg.inv(np.asarray(affine, float))
+    out = {}
+    for name, lab in (("fetal", FETAL), ("maternal", MATERNAL)):
+        sel = (labels[faces] == lab).all(axis=1)
+        pts = np.concatenate([cent[sel] + d * voxel_size * fn[sel] for d in depths])
+        ijk = pts @ inv[:3, :3].T + inv[:3, 3]
+        vals = ndimage.map_coordinates(img, ijk.T, order=1, mode="nearest")
+        out[f"n_{name}"] = int(len(vals))
+        out[f"{name}_median"] = float(np.median(vals)) if len(vals) else float("nan")
+    f, m = out["fetal_median"], out["maternal_median"]
+    contrast = (f - m) / max(abs(f) + abs(m), 1e-12) if np.isfinite(f + m) else float("nan")
+    out["contrast"] = float(contrast)
+    out["agrees"] = (None if not np.isfinite(contrast) or abs(contrast) < EVIDENCE_CONTRAST
+                     else bool(contrast > 0))
+    return out
