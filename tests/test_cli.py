@@ -194,7 +194,7 @@ def test_python_m_entry_point(tmp_path):
     r = subprocess.run([sys.executable, "-m", "torch_flatten", str(tmp_path / "none.nii.gz"),
                         "--out", str(tmp_path / "o")], capture_output=True, text=True, env=env)
     assert r.returncode == 2
-    assert r.stderr.strip().startswith("torch-flatten: error: ")
+    assert r.stderr.strip().splitlines()[-1].startswith("torch-flatten: error: ")
     assert "none.nii.gz: segmentation file does not exist" in r.stderr
     r = subprocess.run([sys.executable, "-m", "torch_flatten", "--help"], capture_output=True,
                        text=True, env=env)

@@ -283,7 +283,7 @@ def test_output_folder_rules_and_nothing_half_written(run_a, tmp_path, monkeypat
     flatten_subject(run_a["seg"], run_a["img"], out, mesh=mesh, force=True,
                     solver_options={"max_iter": 5}, preview=False)
     assert sorted(os.listdir(out)) == sorted(f for f in pipeline.OUTPUT_FILES
-                                             if f != "preview.png")
+                                             if f not in ("preview.png", "sides.png"))
     assert sorted(os.listdir(tmp_path)) == ["o"]
     # finish_subject applies the same rules: never over the folder of an input.
     prep = pipeline.prepare_subject(run_a["seg"], None, mesh=os.path.join(out, "mesh.npz"))
@@ -319,8 +319,10 @@ def test_flat_placenta_side_choice_is_flagged_ambiguous(tmp_path):
     m = out["metrics"]
     assert m["sides"]["ambiguous"] and not m["sides"]["swapped"]
     assert abs(m["sides"]["margin"]) < 0.2
-    hint = [w for w in m["warnings"] if "ambiguous" in w]
+    hint = [w for w in m["warnings"] if "ambiguous" in w and "--swap-sides" in w]
     assert len(hint) == 1
+    # Without an image to settle it, an ambiguous vote makes the result suspect.
+    assert m["status"] == "suspect" and "side_margin_min" in m["qc"]["failed"]
     assert f"torch-flatten {seg} --out {tmp_path / 'out'}_swapped --swap-sides --mesh " \
         f"{tmp_path / 'out' / 'mesh.npz'}" in hint[0]
 

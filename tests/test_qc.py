@@ -105,7 +105,7 @@ _PAST = [
     ({"h_ratio": qc.DEFAULT_THRESHOLDS["h_ratio_min"] * 0.99}, "h_ratio"),
     ({"distortion_above_min": qc.DEFAULT_THRESHOLDS["distortion_above_min_max"] * 1.01},
      "distortion_above_min"),
-    ({"template_distance_all_vox": {"median": 0.1, "p95": 1.8, "max": 2.0}},
+    ({"template_distance_all_vox": {"median": 0.1, "p95": 4.2, "max": 5.0}},
      "template_distance_p95_vox_max"),
     ({"template_distance_all_vox": {"median": 0.6, "p95": 1.0, "max": 2.0}},
      "template_distance_median_vox_max"),

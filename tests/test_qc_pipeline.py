@@ -77,3 +77,56 @@ def test_cohort_counts_suspect_subjects_apart():
     assert "1 suspect" in cohort._stats_line(meta)
     # Results written before the quality check existed read as ok.
     assert cohort._status_of({}) == "ok"
+
+
+@pytest.fixture(scope="module")
+def fluid(tmp_path_factory):
+    """A phantom with amniotic fluid (bright) outside its fetal side and the uterine wall
+    outside its maternal side, flattened as it is and turned over on the same mesh."""
+    from torch_flatten import phantoms
+    tmp = tmp_path_factory.mktemp("fluid")
+    ph = phantoms.make_family("fluid4d", seed=0, scale=0.6)
+    files = phantoms.write_phantom(ph, str(tmp / "in"), "f", surroundings=True)
+    common = ["--image", files["image"], "--tets", "2000", "--no-preview", "--quiet"]
+    good = tmp / "good"
+    rc_good = main([files["seg"], "--out", str(good), *common])
+    swapped = tmp / "swapped"
+    rc_swapped = main([files["seg"], "--out", str(swapped), "--mesh", str(good / "mesh.npz"),
+                       "--swap-sides", *common])
+    return {"good": good, "swapped": swapped, "rc": (rc_good, rc_swapped)}
+
+
+def test_image_evidence_agrees_with_the_right_sides(fluid):
+    m = _metrics(fluid["good"])
+    ev = m["sides"]["image_evidence"]
+    assert fluid["rc"][0] == 0 and m["status"] == "ok"
+    assert ev["agrees"] is True and ev["contrast"] > 0.1
+
+
+def test_image_evidence_flags_an_upside_down_result(fluid):
+    m = _metrics(fluid["swapped"])
+    ev = m["sides"]["image_evidence"]
+    assert ev["agrees"] is False and ev["contrast"] < -0.1
+    assert fluid["rc"][1] == EXIT_SUSPECT and m["status"] == "suspect"
+    assert "image_side_evidence" in m["qc"]["failed"]
+    assert any("upside down" in w for w in m["warnings"])
+
+
+def test_field_of_view_cut_is_flattened_with_the_cut_as_rim(tmp_path):
+    from torch_flatten import phantoms
+    from torch_flatten.pipeline import flatten_subject
+    ph = phantoms.make_family("fov_cut", seed=0, scale=0.6)
+    files = phantoms.write_phantom(ph, str(tmp_path / "in"), "c")
+    with pytest.warns(UserWarning, match="cut by the field of view"):
+        out = flatten_subject(files["seg"], out_dir=str(tmp_path / "out"), target_tets=2000,
+                              preview=False)
+    m = out["metrics"]
+    res = out["result"]
+    assert m["mesh"]["cut_vertices"] > 20 and m["mesh"]["fov_cut"]["share"] > 0.01
+    assert m["flipped_tets"] == 0
+    # Every boundary vertex on the volume border is rim.
+    import nibabel as nib
+    from torch_flatten.meshing import field_of_view_cut
+    img = nib.load(files["seg"])
+    cut, _ = field_of_view_cut(res.rest_verts, res.tets, img.affine, img.shape)
+    assert len(cut) == m["sides"]["cut_rim_vertices"] and np.all(res.labels[cut] == 3)

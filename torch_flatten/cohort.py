@@ -371,7 +371,8 @@ def subject_status(subject_dir, hashes, options, swap=False):
         return False, "subject folder is a symbolic link", None
     if not os.path.isdir(subject_dir):
         return False, "no output yet", None
-    want = [f for f in OUTPUT_FILES if options.preview or f != "preview.png"]
+    want = [f for f in OUTPUT_FILES
+            if options.preview or f not in ("preview.png", "sides.png")]
     missing = [f for f in want if not os.path.isfile(os.path.join(subject_dir, f))
                or os.path.getsize(os.path.join(subject_dir, f)) == 0]
     if missing:
@@ -1603,10 +1604,11 @@ def _resolve_device(device, local_rank, world):
 
 
 def make_demo(demo_dir, size="demo", n=None):
-    """Generate the bundled demo cohort (phantoms) into ``demo_dir``; return the folder."""
+    """Generate the bundled demo cohort (phantoms, their images with amniotic fluid and
+    the uterine wall around the organ) into ``demo_dir``; return the folder."""
     from .phantoms import make_cohort
     os.makedirs(demo_dir, exist_ok=True)
-    make_cohort(demo_dir, n=n, size=size)
+    make_cohort(demo_dir, n=n, size=size, surroundings=True)
     return demo_dir
 
 

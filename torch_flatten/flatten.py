@@ -188,6 +188,13 @@ def _check_item(item, i):
     for key in ("h", "h_init"):
         if key in item:
             item[key] = check_positive(f"meshes[{i}][{key!r}]", item[key], optional=True)
+    if item.get("rim_vertices") is not None:
+        r = np.asarray(item["rim_vertices"])
+        n = len(item["verts"])
+        if r.ndim != 1 or not np.issubdtype(r.dtype, np.integer) or (r.size and (
+                r.min() < 0 or r.max() >= n)):
+            raise ArgumentError(f"meshes[{i}]['rim_vertices']",
+                                f"must be a 1D array of vertex indices in [0, {n})")
     return item
 
 
@@ -206,7 +213,7 @@ class FlattenResult:
     iterations, converged, stop_reason, grad_norm : solver outcome.
     history : per iteration ``energy``, ``grad_norm``, ``step``, ``max_step`` (the
         flip-free bound).
-    metrics : DESIGN.md metrics dict.
+    metrics : the metrics dict of docs/outputs.md.
     per_tet_distortion, log2_detJ : (K,); log2_edge_ratio : (K, 6).
     center, rotation : the rigid alignment used as the start, ``(rest - center) @ rotation.T``.
     """
@@ -251,7 +258,13 @@ def _prepare(item, *, labels, h, lam, voxel_size, dtype, rim_voxels, h_init=None
         labels = check_labels(labels, mesh, labels_name)
         label_info = {"given": True}
     else:
-        labels, label_info = label_sides(mesh, rim_width=rim_voxels * voxel_size)
+        forced = None
+        if item.get("rim_vertices") is not None and len(item["rim_vertices"]):
+            forced = np.zeros(mesh.n_verts, bool)
+            idx = mesh.vertex_map[np.asarray(item["rim_vertices"], np.int64)]
+            forced[idx[idx >= 0]] = True
+        labels, label_info = label_sides(mesh, rim_width=rim_voxels * voxel_size,
+                                         forced_rim=forced)
     label_info["swapped"] = bool(swap_sides)
     if swap_sides:
         labels = _swap_sides(labels)
@@ -283,7 +296,14 @@ def _side_metrics(info):
     return {"source": "convex-hull area vote", "maternal_hull_share": float(share[0]),
             "fetal_hull_share": float(share[1]), "margin": float(info["side_margin"]),
             "ambiguous": bool(info["ambiguous"]), "swapped": info["swapped"],
-            "rim_width_mm": float(info["rim_width"])}
+            "rim_width_mm": float(info["rim_width"]),
+            # The safeguards of label_sides: which split was taken and how the rim grew.
+            "split": int(info.get("split", 2)), "split_share": info.get("split_share"),
+            "maternal_area_share": (info.get("side_area_share") or [None, None])[0],
+            "fetal_area_share": (info.get("side_area_share") or [None, None])[1],
+            "rim_share": info.get("rim_share"), "rim_cap_hit": info.get("rim_cap_hit"),
+            "pieces_to_rim": info.get("pieces_to_rim"),
+            "cut_rim_vertices": info.get("forced_rim", 0)}
 
 
 def _run(energy, x0, *, method, tol, rtol, max_iter, target_energy=None, fixed=None,
@@ -347,7 +367,9 @@ def flatten_batch(meshes, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
     ----------
     meshes : list of ``(verts, tets)`` pairs, :class:`TetMesh` or dicts with ``verts``,
         ``tets`` and optionally ``labels``, ``h``, ``h_init``, ``voxel_size``, ``lam``,
-        ``swap_sides`` overriding the shared keyword arguments for that mesh.
+        ``swap_sides`` overriding the shared keyword arguments for that mesh, and
+        ``rim_vertices`` ((M,) indices of input vertices that must be rim: the faces cut
+        by the field of view).
     Other parameters : as :func:`flatten_mesh`, shared by all meshes.
 
     Returns
@@ -427,7 +449,7 @@ def flatten_batch(meshes, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
 def flatten_mesh(verts, tets, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
                  method="newton", tol=1e-4, rtol=0.0, max_iter=None, device=None,
                  dtype=torch.float64, rim_voxels=5.0, h_init=None, fit_h=None,
-                 swap_sides=False, callback=None, progress=False):
+                 swap_sides=False, rim_vertices=None, callback=None, progress=False):
     """Flatten one placenta tet mesh onto the two-plane template.
 
     Parameters
@@ -457,6 +479,9 @@ def flatten_mesh(verts, tets, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
     swap_sides : exchange fetal and maternal after labelling (given or computed): for a
         placenta that came out upside down (``metrics["sides"]`` says how sure the
         automatic choice was).
+    rim_vertices : (M,) indices of input vertices that are rim whatever the labelling
+        finds, e.g. the boundary cut by the field of view
+        (:func:`torch_flatten.meshing.field_of_view_cut`); ignored with ``labels``.
     callback : ``callback(iteration, x, optimizer)`` after every iteration.
 
     Returns
@@ -476,7 +501,8 @@ def flatten_mesh(verts, tets, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
         A mesh that cannot be flattened: tets of both orientations (a tangled mesh),
         degenerate tets, several pieces, ... (see :class:`~torch_flatten.mesh.TetMesh`).
     """
-    return flatten_batch([{"verts": verts, "tets": tets}], labels=labels, h=h, lam=lam,
+    return flatten_batch([{"verts": verts, "tets": tets, "rim_vertices": rim_vertices}],
+                         labels=labels, h=h, lam=lam,
                          voxel_size=voxel_size, method=method, tol=tol, rtol=rtol,
                          max_iter=max_iter, device=device, dtype=dtype, rim_voxels=rim_voxels,
                          h_init=h_init, fit_h=fit_h, swap_sides=swap_sides,

@@ -1,4 +1,4 @@
-"""Quality of a flattening map: template fit, distortion, injectivity (DESIGN.md)."""
+"""Quality of a flattening map: template fit, distortion, injectivity (docs/outputs.md)."""
 from __future__ import annotations
 
 import numpy as np
@@ -41,7 +41,7 @@ def count_flipped(flat: np.ndarray, tets: np.ndarray) -> int:
 
 
 def map_metrics(rest, flat, tets, labels, h, voxel_size):
-    """Metrics of DESIGN.md for one map (rest and flat in mm).
+    """The metrics of docs/outputs.md for one map (rest and flat in mm).
 
     Returns
     -------

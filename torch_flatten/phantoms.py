@@ -1186,9 +1186,13 @@ def cohort_specs(n=28, seed=0, size="full"):
     return out
 
 
-def make_cohort(out_dir, n=None, seed=0, *, size="full", frames=1, workers=1):
+def make_cohort(out_dir, n=None, seed=0, *, size="full", frames=1, workers=1,
+                surroundings=False):
     """Write a phantom cohort and its ``manifest.csv`` (columns ``id,seg,image`` first,
-    then ``truth,shape,voxel_size,n_voxels``).  Returns the manifest rows."""
+    then ``truth,shape,voxel_size,n_voxels``).  Returns the manifest rows.
+
+    ``surroundings=True`` puts amniotic fluid and the uterine wall around each organ in
+    its image (:meth:`Phantom.surroundings`); the masks and truth are the same."""
     n = n if n is not None else COHORT_SIZES[size]["n"]
     os.makedirs(out_dir, exist_ok=True)
     specs = cohort_specs(n, seed, size)
@@ -1196,9 +1200,10 @@ def make_cohort(out_dir, n=None, seed=0, *, size="full", frames=1, workers=1):
     if workers > 1:
         from concurrent.futures import ProcessPoolExecutor
         with ProcessPoolExecutor(workers) as ex:
-            res = list(ex.map(_write_one, [(ph, out_dir, sid, frames) for sid, ph in specs]))
+            res = list(ex.map(_write_one, [(ph, out_dir, sid, frames, surroundings)
+                                           for sid, ph in specs]))
     else:
-        res = [_write_one((ph, out_dir, sid, frames)) for sid, ph in specs]
+        res = [_write_one((ph, out_dir, sid, frames, surroundings)) for sid, ph in specs]
     for (sid, ph), p in zip(specs, res):
         rows.append({"id": sid, "seg": os.path.abspath(p["seg"]),
                      "image": os.path.abspath(p["image"]),
@@ -1213,5 +1218,5 @@ def make_cohort(out_dir, n=None, seed=0, *, size="full", frames=1, workers=1):
 
 
 def _write_one(args):
-    ph, out_dir, sid, frames = args
-    return write_phantom(ph, out_dir, sid, frames=frames)
+    ph, out_dir, sid, frames, surroundings = args
+    return write_phantom(ph, out_dir, sid, frames=frames, surroundings=surroundings)

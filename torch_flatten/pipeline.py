@@ -44,6 +44,7 @@ from .outputs import (OUTPUT_FILES, RESULT_KEY, check_output_dir, remove_stale_s
                       write_preview, write_vtu)
 from .mesh import boundary_faces
 from .preview import write_side_preview
+from .sides import image_side_evidence
 from .resample import FlatMap
 
 __all__ = ["flatten_subject", "prepare_subject", "finish_subject", "PreparedSubject",
@@ -208,7 +209,7 @@ class PreparedSubject:
         # (h is solved for jointly with the vertices).
         key = "h" if self.h_source == "given" else "h_init"
         return {"verts": self.verts, "tets": self.tets, key: self.h,
-                "voxel_size": self.voxel_min}
+                "voxel_size": self.voxel_min, "rim_vertices": self.cut_vertices}
 
 
 def prepare_subject(seg, image=None, *, label=None, threshold=None, target_tets=6500,
@@ -262,7 +263,8 @@ def prepare_subject(seg, image=None, *, label=None, threshold=None, target_tets=
     if mesh is None:
         # The lattice mesher works from the mask directly; fTetWild's marching-cubes
         # surface is made inside mesh_mask, so "surface" is part of "tets" here.
-        seconds["surface"] = 0.0
+        prog.start("surface", "none of its own: part of meshing")
+        report("surface", time.perf_counter(), "part of tets")
         prog.start("tets", f"meshing ({mesher}), about {int(target_tets)} tets")
         t0 = time.perf_counter()
         verts, tets, tinfo = meshing.mesh_mask(prep.mask, segv.affine,
@@ -350,13 +352,6 @@ def finish_subject(prepared, result, out_dir, *, device="cpu", voxel_size=None, 
     seconds = dict(prepared.seconds)
     notes = list(prepared.notes)
     sides = res.metrics.get("sides", {})
-    if sides.get("ambiguous") and not sides.get("swapped"):
-        msg = (f"the fetal/maternal choice is ambiguous (convex-hull area share "
-               f"{sides['maternal_hull_share']:.2f} maternal vs {sides['fetal_hull_share']:.2f} "
-               "fetal): check preview.png; if the placenta is upside down, "
-               + (swap_hint or "rerun " + _swap_sides_command(prepared, out_dir)))
-        notes.append(msg)
-        warnings.warn(f"{prepared.seg_path}: {msg}", stacklevel=2)
     vox_min = prepared.voxel_min
     s_solver = dict(res.metrics.get("seconds", {}))
     t_flat = float(solve_seconds) if solve_seconds is not None else float(s_solver.get("total", 0.0))
@@ -396,6 +391,14 @@ def finish_subject(prepared, result, out_dir, *, device="cpu", voxel_size=None, 
                                        f"{cinfo['extrapolated_voxels']} of {cinfo['voxels']} "
                                        "input voxels extrapolated")
     # ---- quality control -----------------------------------------------------------
+    if (sides.get("ambiguous") and not sides.get("swapped")
+            and not _image_settles(prepared, res, imgv)):
+        msg = (f"the fetal/maternal choice is ambiguous (convex-hull area share "
+               f"{sides['maternal_hull_share']:.2f} maternal vs {sides['fetal_hull_share']:.2f} "
+               "fetal): check sides.png; if the placenta is upside down, "
+               + (swap_hint or "rerun " + _swap_sides_command(prepared, out_dir)))
+        notes.append(msg)
+        warnings.warn(f"{prepared.seg_path}: {msg}", stacklevel=2)
     report = _quality(prepared, res, imgv, notes)
     # ---- write ---------------------------------------------------------------------
     prog.start("write", f"to {out_dir}")
@@ -453,7 +456,8 @@ def finish_subject(prepared, result, out_dir, *, device="cpu", voxel_size=None, 
                           fmap.template_affine, res.h, res.per_tet_distortion,
                           res.log2_detJ, title=title, mask_only=imgv is None)
             stamp = ("SUSPECT" if report.status == "suspect" else
-                     "AMBIGUOUS" if sides.get("ambiguous") and not sides.get("swapped") else None)
+                     "AMBIGUOUS" if sides.get("ambiguous") and not sides.get("swapped")
+                     and sides.get("settled_by") != "image" else None)
             write_side_preview(p("sides.png"), imgv.data if imgv is not None else None,
                                prepared.mask, prepared.affine, res.rest_verts,
                                boundary_faces(res.tets), res.labels, stamp=stamp,
@@ -475,11 +479,50 @@ def finish_subject(prepared, result, out_dir, *, device="cpu", voxel_size=None, 
             "seconds": metrics["seconds"], "warnings": notes, "result": res, "map": fmap}
 
 
+def _side_evidence(prepared, res, imgv):
+    """The image's word on the side labels (cached in ``res.metrics["sides"]``), or None
+    without an image or with labels given by the user."""
+    sides = res.metrics.get("sides", {})
+    if imgv is None or sides.get("source") == "given":
+        return None
+    if "image_evidence" not in sides:
+        sides["image_evidence"] = image_side_evidence(
+            res.rest_verts, boundary_faces(res.tets), res.labels, imgv.data,
+            prepared.affine, prepared.voxel_min)
+    return sides["image_evidence"]
+
+
+def _image_settles(prepared, res, imgv):
+    ev = _side_evidence(prepared, res, imgv)
+    return ev is not None and ev["agrees"] is True
+
+
 def _quality(prepared, res, imgv, notes):
-    """:func:`torch_flatten.qc.assess` of a solved subject; a suspect result adds a
-    warning to ``notes`` (and warns) that names the reasons."""
+    """:func:`torch_flatten.qc.assess` of a solved subject, with the image's independent
+    word on the sides when there is an image (:func:`torch_flatten.sides.image_side_evidence`:
+    a disagreement with the geometric vote makes the result suspect).  A suspect result
+    adds a warning to ``notes`` (and warns) that names the reasons."""
     h_edt = prepared.h if prepared.h_source != "given" else None
     report = qc.assess(res, voxel_size=prepared.voxel_min, h_edt_mm=h_edt)
+    ev = _side_evidence(prepared, res, imgv)
+    if ev is not None:
+        report.checks["image_side_contrast"] = ev["contrast"]
+        if ev["agrees"] is True and "side_margin_min" in report.failed:
+            # A close geometric vote that the image confirms is settled.
+            i = report.failed.index("side_margin_min")
+            del report.failed[i], report.reasons[i]
+            res.metrics["sides"]["settled_by"] = "image"
+            if not report.failed:
+                report.status = "ok"
+        if ev["agrees"] is False:
+            report.status = "suspect"
+            report.failed.append("image_side_evidence")
+            report.reasons.append(
+                f"the image disagrees with the side vote: just outside the fetal side it is "
+                f"darker ({ev['fetal_median']:.3g}) than outside the maternal side "
+                f"({ev['maternal_median']:.3g}), where amniotic fluid (bright) should face "
+                "the fetal side and the uterine wall the maternal; the placenta may be "
+                "upside down")
     if report.status != "ok":
         msg = ("suspect result, do not use it without a look at sides.png and preview.png: "
                + "; ".join(report.reasons))
@@ -560,8 +603,9 @@ def flatten_subject(seg, image=None, out_dir=None, *, label=None, threshold=None
     t0 = time.perf_counter()
     inp = prepared.solver_input()
     res = flatten_mesh(inp["verts"], inp["tets"], labels=None, h=inp.get("h"),
-                       h_init=inp.get("h_init"), lam=lam,
-                       voxel_size=inp["voxel_size"], device=device, **dict(solver_options or {}))
+                       h_init=inp.get("h_init"), lam=lam, voxel_size=inp["voxel_size"],
+                       rim_vertices=inp["rim_vertices"], device=device,
+                       **dict(solver_options or {}))
     t_flat = time.perf_counter() - t0
     return finish_subject(prepared, res, out_dir, device=device, voxel_size=voxel_size,
                           force=force, preview=preview, progress=progress,

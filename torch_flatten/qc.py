@@ -20,7 +20,7 @@ h > 0                         min +7.9 mm     max -7.9 mm (upside-down start)   
 h / reference h               0.99 - 1.16     0.33 / 3.0 (h fixed 3x off)           0.6-1.7
 distortion above minimum      max 0.029       min 0.15 (spur as the fetal side)     0.12
 template dist. all, median    max 0.093 vox   min 1.03 (h 3x too low)               0.5
-template dist. all, p95       max 1.35 vox    min 2.07 (spur)                       1.7
+template dist. all, p95       max 3.10 vox *  min 2.07 (spur)                       4.0
 rim outside the slab (share)  max 0.15        min 0.42 (h 3x too low)               0.3
 rim area share                max 0.62        min 0.82 (rim grown to 80 %)          0.70
 rim vertex share              max 0.62        min 0.82 (rim grown to 80 %)          0.70
@@ -29,6 +29,9 @@ fetal / maternal area share   min 0.148       max 0.012 (spur)                  
 iterations (newton)           max 11          9-145 (spur; measured saddle: 268)    60
 converged                     always          never (max_iter 2)                    True
 ============================  ==============  ====================================  =======
+
+(*) on the pipeline's lattice meshes: 1.54 on the demo fold at 6,500 tets, 3.10 at 800;
+1.35 on the phantom meshes.  The spur and the low h are caught by other checks.
 
 Not separable, and left alone: a rim grown to 40 % of the area (0.42-0.62, inside the
 good range: a 15 mm rim already holds 35-45 % of a full-size phantom's boundary).
@@ -64,8 +67,12 @@ DEFAULT_THRESHOLDS = {
     # Over all boundary vertices (voxels).  Median: good max 0.092; h fixed 3x too low
     # 1.03, spur 1.32, the measured crumpled saddle 1.39 (fetal + maternal only).
     "template_distance_median_vox_max": 0.5,
-    # p95: good max 1.35 (the small slab bowl); spur 2.07, h 3x too low 2.13.
-    "template_distance_p95_vox_max": 1.7,
+    # p95: good max 1.35 on the Kuhn-grid phantoms, but the pipeline's lattice meshes
+    # reach 1.54 (demo fold, 6,500 tets) and 3.10 (the same at 800 tets, otherwise
+    # plausible: sides median 0.10, distortion 0.003) where the free rim bulges past the
+    # planes; spur 2.07 and h 3x too low 2.13 are caught by the distortion, side-share
+    # and h checks as well, so the p95 bound only catches gross failures.
+    "template_distance_p95_vox_max": 4.0,
     # Rim vertices more than a voxel outside the slab |z| <= h: good max 0.15; h fixed 3x
     # too low 0.42.
     "rim_outside_share_max": 0.3,

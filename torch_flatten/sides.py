@@ -186,7 +186,7 @@ def hull_distance(points: np.ndarray, merge: float = 0.0, chunk: int = 4096) -> 
 
 
 def label_sides(mesh: TetMesh, rim_width: float, gamma: float = 20.0, ring: int = 3,
-                max_widen: int = 6, hull_tol: float | None = None):
+                max_widen: int = 6, hull_tol: float | None = None, forced_rim=None):
     """Vertex labels 0 interior, 1 fetal, 2 maternal, 3 rim.
 
     The boundary is split in two by the spectral clustering of its normals, taking the
@@ -207,6 +207,8 @@ def label_sides(mesh: TetMesh, rim_width: float, gamma: float = 20.0, ring: int 
         one piece.
     hull_tol : distance (mm) within which boundary area counts as on the convex hull
         (default ``rim_width / 5``, one voxel for the default rim).
+    forced_rim : (N,) bool over the mesh's vertices that are rim whatever the split says
+        (the faces cut by the field of view); they also take no part in the side vote.
 
     Returns
     -------
@@ -251,15 +253,18 @@ def label_sides(mesh: TetMesh, rim_width: float, gamma: float = 20.0, ring: int 
     seeds = np.unique(coo.row[cross])
     dist = (csgraph.dijkstra(lengths, directed=False, indices=seeds, min_only=True)
             if len(seeds) else np.full(len(bv), np.inf))
+    forced = (np.zeros(len(bv), bool) if forced_rim is None
+              else np.asarray(forced_rim, bool)[bv])
     width = rim_width
-    rim, absorbed = absorb_small_islands(adj, dist <= width, maternal, areas, ISLAND_SHARE)
+    rim, absorbed = absorb_small_islands(adj, (dist <= width) | forced, maternal, areas,
+                                         ISLAND_SHARE)
     base_share = float(areas[rim].sum()) / total
     cap_hit = False
     for _ in range(max_widen):
         if _sides_connected(adj, rim, maternal) or rim.all():
             break
-        wider, moved = absorb_small_islands(adj, dist <= width + 0.5 * rim_width, maternal,
-                                            areas, ISLAND_SHARE)
+        wider, moved = absorb_small_islands(adj, (dist <= width + 0.5 * rim_width) | forced,
+                                            maternal, areas, ISLAND_SHARE)
         # The widening may not take a rim that started thin beyond the cap: a bilobed
         # placenta's lobes are not to be joined by eating its sides.
         if float(areas[wider].sum()) / total > max(MAX_RIM_SHARE, base_share):
@@ -291,7 +296,8 @@ def label_sides(mesh: TetMesh, rim_width: float, gamma: float = 20.0, ring: int 
             "side_area_share": [float(areas[~rim & maternal].sum() / total),
                                 float(areas[~rim & ~maternal].sum() / total)],
             "rim_share": float(areas[rim].sum() / total), "rim_cap_hit": bool(cap_hit),
-            "pieces_to_rim": int(pieces), "verts_to_rim": int(verts_moved)}
+            "pieces_to_rim": int(pieces), "verts_to_rim": int(verts_moved),
+            "forced_rim": int(forced.sum())}
     if info["n_fetal"] == 0 or info["n_maternal"] == 0:
         raise ValueError("side labelling found no fetal or no maternal vertices outside "
                          f"the rim (rim width {width:.3g} mm is too wide for this mesh)")

@@ -13,7 +13,7 @@ __all__ = ["FETAL", "MATERNAL", "RIM", "INTERIOR", "template_targets",
            "template_density_reference", "template_density_backward_reference",
            "half_height_from_mesh"]
 
-# Vertex labels of FlattenResult.labels (DESIGN.md).
+# Vertex labels of FlattenResult.labels (docs/outputs.md).
 INTERIOR, FETAL, MATERNAL, RIM = 0, 1, 2, 3
 
 
