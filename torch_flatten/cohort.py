@@ -1665,8 +1665,9 @@ def _run_locked(args, dist, workers, out, device):
     if args.input is None:
         demo_dir = args.demo_dir
         if demo_dir is None:
-            demo_dir = (os.path.join(out, ".demo_input") if world > 1 else
-                        tempfile.mkdtemp(prefix="torch_flatten_demo_"))
+            # Inside the output folder: the results' metrics name these inputs, so they
+            # must outlive the run, and nothing is left in the temp folder.
+            demo_dir = os.path.join(out, ".demo_input")
         demo_dir = os.path.abspath(demo_dir)
         if rank == 0:
             if not args.quiet:
