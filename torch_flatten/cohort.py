@@ -48,7 +48,6 @@ import os
 import re
 import signal
 import sys
-import tempfile
 import time
 import traceback
 from dataclasses import dataclass, field
