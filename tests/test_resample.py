@@ -239,3 +239,105 @@ def test_sample_linear_masked_renormalises_and_falls_back_to_nearest_masked_voxe
     np.testing.assert_array_equal(out4[:, 1], -out)
     # An empty mask: nothing to fall back on.
     assert np.all(rs.sample_linear(vol, pts, mask=np.zeros_like(mask)).numpy() == 0)
+
+
+def _nearest_masked_reference(points, mask, values, reach):
+    """Brute force: the value of the masked voxel nearest each point (index space), or 0
+    when the nearest is farther than ``reach``; a point whose rounded voxel is masked
+    reads that voxel."""
+    ijk = np.stack(np.nonzero(mask), 1).astype(float)
+    d = np.linalg.norm(points[:, None, :] - ijk[None], axis=2)
+    best = d.argmin(1)
+    out = values[tuple(ijk[best].astype(int).T)]
+    return np.where(d.min(1) <= reach, out, 0)
+
+
+def test_sample_nearest_masked_reads_the_nearest_masked_voxel():
+    rng = np.random.default_rng(3)
+    vol = rng.integers(1, 50, size=(7, 6, 5)).astype(np.uint8)
+    mask = np.zeros(vol.shape, bool)
+    mask[2:5, 1:4, 1:4] = True
+    mask[3, 2, 2] = False                             # a hole: its points read a neighbour
+    pts = np.concatenate([rng.uniform(-1.5, 7.5, size=(400, 3)),
+                          [[3.1, 2.0, 1.9], [6.0, 5.0, 4.0], [2.2, 2.3, 1.6]]])
+    out = rs.sample_nearest(vol, torch.as_tensor(pts), mask=mask, reach=2.0).numpy()
+    assert out.dtype == np.uint8
+    ref = _nearest_masked_reference(pts, mask, vol, 2.0)
+    np.testing.assert_array_equal(out, ref)
+    assert out[-3] != vol[3, 2, 2] and out[-3] > 0    # the hole is not read
+    assert out[-2] == 0                               # beyond reach: fill
+    assert out[-1] == vol[2, 2, 2]                    # rounded voxel masked: plain nearest
+    assert (out > 0).sum() > 50 and (out == 0).sum() > 50
+    # 4D volumes read the same voxel in every frame; a mask on another grid is refused.
+    vol4 = np.stack([vol, vol + 100], -1)
+    out4 = rs.sample_nearest(vol4, torch.as_tensor(pts), mask=mask, fill=7).numpy()
+    np.testing.assert_array_equal(out4[:, 0], np.where(ref > 0, ref, 7))
+    np.testing.assert_array_equal(out4[:, 1], np.where(ref > 0, ref + 100, 7))
+    with pytest.raises(ValueError, match="mask grid"):
+        rs.sample_nearest(vol, torch.as_tensor(pts), mask=mask[:-1])
+
+
+def test_to_original_gives_every_mask_voxel_the_nearest_flat_label():
+    """Mask voxels at the surface (and a ring outside the mesh, extrapolated) map to
+    template points between the flat mask's rim voxels and the zeros outside it: each
+    must read the label of the flat-mask voxel nearest its coordinates, never 0."""
+    from scipy.spatial import cKDTree
+    import scipy.ndimage as ndi
+
+    res, A, t, c, image, in_aff, shape = _affine_case()
+    fm = rs.FlatMap.from_result(res, shape, in_aff, spacing=1.0)
+    src = rs.world_to_voxel(res.rest_verts, in_aff)
+    tet, _ = rs.locate_grid(src, res.tets, shape)
+    mask = ndi.binary_dilation((tet.numpy() >= 0).reshape(shape))
+    coords, info = fm.coords(mask)
+    assert info["extrapolated_voxels"] > 0
+    labels = fm.flat_labels()
+    flat_mask = fm.flat_mask()
+    taff = fm.template_affine
+    # Reference: nearest non-zero flat-label voxel centre in template mm.
+    nz = np.stack(np.nonzero(labels), 1)
+    tree = cKDTree(nz @ taff[:3, :3].T + taff[:3, 3])
+    _, idx = tree.query(coords[mask].astype(np.float64))
+    expect = labels[tuple(nz[idx].T)]
+    plain = fm.to_original(labels, coords, order=0, masked=False)
+    assert (plain[mask] == 0).sum() > 0.03 * mask.sum()    # what a plain read loses
+    back = fm.to_original(labels, coords, order=0)
+    assert back.dtype == np.uint8
+    assert np.all(back[mask] > 0)
+    assert np.mean(back[mask] == expect) >= 0.99
+    assert np.all(back[~mask] == 0)
+    np.testing.assert_array_equal(fm.to_original(flat_mask, coords, order=0)[mask], 1)
+    lin = fm.to_original(flat_mask.astype(np.float32), coords, order=1)
+    np.testing.assert_allclose(lin[mask], 1.0, atol=1e-6)
+    with pytest.raises(ValueError, match="template grid"):
+        fm.to_original(labels[:-1], coords)
+
+
+def test_map_to_original_masks_on_its_own_grid_and_warns_on_another():
+    res, A, t, c, image, in_aff, shape = _affine_case()
+    fm = rs.FlatMap.from_result(res, shape, in_aff, spacing=1.0)
+    src = rs.world_to_voxel(res.rest_verts, in_aff)
+    tet, _ = rs.locate_grid(src, res.tets, shape)
+    mask = (tet.numpy() >= 0).reshape(shape)
+    coords, _ = fm.coords(mask)
+    flat_mask = fm.flat_mask()
+    # The same grid up to float32 rounding of the affine still reads only the flat mask.
+    near = fm.template_affine + 2e-5
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        back = rs.map_to_original(fm, flat_mask, coords=coords, template_affine=near)
+    assert np.all(back[mask] == 1)
+    # Another grid (one voxel shift): sampled plainly, with a warning.
+    moved = fm.template_affine.copy()
+    moved[:3, 3] += 1.0
+    with pytest.warns(UserWarning, match="not on the result's template grid"):
+        rs.map_to_original(fm, flat_mask, coords=coords, template_affine=moved)
+    from torch_flatten.errors import ArgumentError
+    with pytest.raises(ArgumentError, match="order"):
+        rs.map_to_original(fm, flat_mask, order=2, coords=coords)
+    with pytest.raises(ArgumentError, match="reach_mm"):
+        rs.map_to_original(fm, flat_mask, coords=coords, reach_mm=float("nan"))
+    # reach_mm=0 keeps the plain nearest read inside the flat mask only.
+    strict = rs.map_to_original(fm, flat_mask, coords=coords, reach_mm=0)
+    assert set(np.unique(strict[mask])) <= {0, 1}

@@ -3,7 +3,7 @@
 Flatten one subject::
 
     torch-flatten SEG [--image IMG] --out DIR [--label N | --threshold T]
-                  [--device cpu|cuda] [--lam L] [--tets N] [--voxel-size MM]
+                  [--device cpu|cuda] [--lam L] [--tets N] [--template-voxel MM]
                   [--mesher lattice|ftetwild] [--mesh PATH] [--h MM] [--max-iter N]
                   [--swap-sides] [--force] [--no-preview] [--quiet]
 
@@ -43,7 +43,7 @@ PROG = "torch-flatten"
 EXIT_SUSPECT = 3
 # Python argument names (ArgumentError.name) -> the option a user typed.
 _OPTION = {"device": "--device", "lam": "--lam", "target_tets": "--tets",
-           "voxel_size": "--voxel-size", "h": "--h", "max_iter": "--max-iter",
+           "voxel_size": "--template-voxel", "h": "--h", "max_iter": "--max-iter",
            "label": "--label", "threshold": "--threshold", "out_dir": "--out",
            "swap_sides": "--swap-sides"}
 
@@ -108,8 +108,16 @@ def build_parser():
                    help="distortion weight, > 0 (default 1)")
     p.add_argument("--tets", type=_int_at_least(100), default=6500, metavar="N",
                    help="target number of tets (default 6500)")
-    p.add_argument("--voxel-size", type=_positive, default=None, metavar="MM",
-                   help="template voxel size (default: smallest input voxel size)")
+    # Two arguments on one dest (not one with two names) so that an error names the
+    # spelling that was typed.
+    p.add_argument("--template-voxel", dest="voxel_size", type=_positive, default=None,
+                   metavar="MM",
+                   help="spacing of the (isotropic) template grid of flat_image/flat_mask/"
+                        "flat_labels, mm, finite > 0 (default: the smallest input voxel "
+                        "size); finer than the input gives more slices through the "
+                        "thickness")
+    p.add_argument("--voxel-size", dest="voxel_size", type=_positive, default=None,
+                   metavar="MM", help="the same as --template-voxel")
     p.add_argument("--mesher", default="lattice", choices=("lattice", "ftetwild"),
                    help="tet mesher: lattice (default; deterministic, seconds) or ftetwild "
                         "(not reproducible, minutes on fine anisotropic grids)")
@@ -140,12 +148,23 @@ def build_unflatten_parser():
         prog=f"{PROG} unflatten",
         description="Map a template-space NIfTI volume (e.g. flat_labels.nii.gz, a drawn "
                     "landmark, a statistic map) back onto the original grid of a result "
-                    "folder, through its coords.nii.gz.")
+                    "folder, through its coords.nii.gz. Every voxel of the cleaned "
+                    "segmentation mask (finite coords) reads the volume at its template "
+                    "coordinates; the rest are 0. On the result's own template grid only "
+                    "voxels inside flat_mask are read: a mask voxel whose coordinates fall "
+                    "between the rim voxels and the zeros outside, or just beyond the "
+                    "planes (mask voxels outside the tet mesh, mapped by extrapolation), "
+                    "takes the nearest flat_mask voxel, so every mask voxel gets a value. "
+                    "A volume on another grid is sampled plainly (a warning says so).",
+        epilog="See docs/outputs.md. Exit status 0: written; 2: bad folder, volume or "
+               "option; 1: any other failure.")
     p.add_argument("result", metavar="RESULT_DIR", help="output folder of torch-flatten")
-    p.add_argument("volume", metavar="VOLUME", help="NIfTI volume in template space")
+    p.add_argument("volume", metavar="VOLUME", help="NIfTI volume in template space (3D or "
+                                                    "4D)")
     p.add_argument("--out", required=True, metavar="OUT", help="output NIfTI (input grid)")
     p.add_argument("--order", type=int, choices=(0, 1), default=None,
-                   help="0 nearest (labels; default for integer volumes), 1 trilinear")
+                   help="0 nearest (labels, landmarks; default for integer volumes), "
+                        "1 trilinear over flat_mask (default for float volumes)")
     p.add_argument("--force", action="store_true", help="overwrite OUT")
     return p
 
@@ -153,28 +172,39 @@ def build_unflatten_parser():
 def _unflatten(argv):
     import numpy as np
 
+    from .errors import ArgumentError
     from .imaging import InputError, load_nifti
     from .resample import map_to_original
 
     args = build_unflatten_parser().parse_args(argv)
-    try:
-        for name in ("coords.nii.gz", "flat_mask.nii.gz"):
-            path = os.path.join(args.result, name)
-            if not os.path.isfile(path):
-                raise InputError(args.result, f"not a torch-flatten result folder (no {name})")
-        vol = load_nifti(args.volume, "template volume")
-        if os.path.exists(args.out) and not args.force:
-            raise InputError(args.out, "output file exists (use --force)")
-        order = args.order
-        if order is None:
-            order = 0 if np.issubdtype(vol.data.dtype, np.integer) else 1
-        out = map_to_original(args.result, args.volume, order=order, out_path=args.out)
-    except InputError as exc:
-        _err(str(exc))
-        return 2
-    except Exception as exc:  # pragma: no cover - unexpected
-        _err(f"{args.volume}: {type(exc).__name__}: {exc}")
-        return 1
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        print(f"{PROG}: warning: {message}", file=sys.stderr, flush=True)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("always")
+        warnings.showwarning = show
+        try:
+            for name in ("coords.nii.gz", "flat_mask.nii.gz"):
+                path = os.path.join(args.result, name)
+                if not os.path.isfile(path):
+                    raise InputError(args.result, f"not a torch-flatten result folder (no {name})")
+            vol = load_nifti(args.volume, "template volume")
+            if os.path.exists(args.out) and not args.force:
+                raise InputError(args.out, "output file exists (use --force)")
+            order = args.order
+            if order is None:
+                order = 0 if np.issubdtype(vol.data.dtype, np.integer) else 1
+            out = map_to_original(args.result, args.volume, order=order, out_path=args.out)
+        except InputError as exc:
+            _err(str(exc))
+            return 2
+        except ArgumentError as exc:
+            _err(f"{args.volume}: {exc.problem}")
+            return 2
+        except Exception as exc:  # pragma: no cover - unexpected
+            _err(f"{args.volume}: {type(exc).__name__}: {exc}")
+            return 1
     nz = int(np.count_nonzero(np.nan_to_num(out)))
     print(f"wrote {args.out}: {out.shape}, {nz} non-zero voxels (order {order})")
     return 0

@@ -10,10 +10,13 @@ All of it is vectorised torch (runs on the solver's device) and deterministic.
   Barycentric coordinates are invariant under affine maps, so the search runs in the
   grid's voxel index space: anisotropic and oblique grids need nothing special.
 * :func:`sample_linear` / :func:`sample_nearest` sample a (X, Y, Z[, T]) volume at
-  points given in its voxel index space (all frames at once), 0 outside.
+  points given in its voxel index space (all frames at once), 0 outside; with ``mask=``
+  only masked voxels are read, and a point next to the mask reads the nearest masked
+  voxel within ``reach``.
 * :class:`FlatMap` holds one subject's map (rest mesh, flat mesh, both grids) and
   resamples either way: :meth:`FlatMap.to_template` (image -> template, Sec. 2 of the
-  paper) and :meth:`FlatMap.to_original` (a template-space volume -> input grid).
+  paper) and :meth:`FlatMap.to_original` (a template-space volume -> input grid, reading
+  only the flat mask, so every mask voxel gets a value).
 * :func:`map_to_original` is the one call for a saved result folder (the paper's Fig. 3:
   a landmark drawn in the template mapped back into the curved placenta).
 """
@@ -28,10 +31,13 @@ import torch
 __all__ = ["tet_inverse_matrices", "barycentric", "locate_grid", "locate_points",
            "sample_linear", "sample_nearest", "template_grid", "world_to_voxel",
            "FlatMap", "map_to_original", "boundary_face_labels", "label_template_voxels",
-           "LOCATE_TOL"]
+           "unflatten_reach_vox", "LOCATE_TOL", "UNFLATTEN_REACH"]
 
 # Barycentric tolerance of point location (points this far outside a tet still count).
 LOCATE_TOL = 1e-6
+# Mapping back: mask voxels whose template coordinates lie outside the flat mask read the
+# nearest flat-mask voxel within this many of the larger of (input voxel, template voxel).
+UNFLATTEN_REACH = 2.0
 # Voxel-tet candidate pairs per chunk of point location (bounds memory, ~100 B a pair).
 CHUNK_PAIRS = 1 << 21
 
@@ -281,9 +287,16 @@ def _nearest_masked_voxel(tree, points, reach):
     return out.to(points.device)
 
 
-def sample_nearest(volume, points_vox, fill=0):
+def sample_nearest(volume, points_vox, fill=0, *, mask=None, reach=2.0):
     """Nearest-voxel samples of ``volume`` (X, Y, Z[, T]) at (P, 3) voxel coordinates
-    (for label maps); ``fill`` outside the grid.  Keeps the volume's dtype."""
+    (for label maps); ``fill`` outside the grid.  Keeps the volume's dtype.
+
+    With ``mask`` (X, Y, Z bool), a point whose nearest voxel is outside the mask (or
+    outside the grid) reads the nearest masked voxel within ``reach`` voxels instead,
+    ``fill`` when there is none: points just past the mask's edge (mask voxels of the
+    input whose template coordinates fall between the flat mask's rim voxels) keep the
+    label next to them rather than the 0 outside.
+    """
     vol = volume if isinstance(volume, torch.Tensor) else torch.as_tensor(np.asarray(volume))
     pts = _t(points_vox, vol.device)
     shape = vol.shape[:3]
@@ -292,7 +305,20 @@ def sample_nearest(volume, points_vox, fill=0):
     dims = torch.tensor(shape, device=vol.device)
     valid = ((idx >= 0) & (idx < dims)).all(1)
     strides = torch.tensor([shape[1] * shape[2], shape[2], 1], device=vol.device)
-    out = flat[(idx * strides).sum(1).clamp(0, flat.shape[0] - 1)]
+    lin = (idx * strides).sum(1).clamp(0, flat.shape[0] - 1)
+    if mask is not None:
+        mflat = _t(mask, vol.device, torch.bool).reshape(-1)
+        if mflat.shape[0] != flat.shape[0]:
+            raise ValueError(f"mask grid {tuple(np.shape(mask))} is not the volume grid "
+                             f"{tuple(shape)}")
+        valid = valid & mflat[lin]
+        lost = torch.nonzero(~valid).squeeze(1)
+        if len(lost) and reach > 0:
+            near = _nearest_masked_voxel(_masked_voxel_tree(mflat, shape), pts[lost], reach)
+            hit = near >= 0
+            lin[lost[hit]] = near[hit]
+            valid[lost[hit]] = True
+    out = flat[lin]
     out = torch.where(valid[:, None], out, torch.as_tensor(fill, dtype=out.dtype, device=out.device))
     return out.reshape((len(pts),) + tuple(vol.shape[3:]))
 
@@ -506,20 +532,58 @@ class FlatMap:
                 "max_extrapolation_bary": extrap}
         return out.reshape(tuple(self.input_shape) + (3,)).cpu().numpy(), info
 
-    def to_original(self, template_volume, coords, order=0, fill=0, masked=True):
+    def to_original(self, template_volume, coords, order=0, fill=0, masked=True, reach_mm=None):
         """Map a volume on this map's template grid onto the input grid, given the
-        ``coords`` from :meth:`coords`.  ``order`` 0 nearest (labels), 1 trilinear (over
-        the flat mask only when ``masked``, see :func:`map_to_original`)."""
-        tmask = self.flat_mask() > 0 if masked and order == 1 else None
-        return _coords_to_original(coords, template_volume, self.template_affine, order, fill,
-                                   template_mask=tmask)
+        ``coords`` from :meth:`coords`.  ``order`` 0 nearest (labels), 1 trilinear; with
+        ``masked``, only voxels inside the flat mask are read and mask voxels whose
+        coordinates fall just outside it read the nearest one within ``reach_mm`` (see
+        :func:`map_to_original`)."""
+        vol = np.asarray(template_volume)
+        if vol.shape[:3] != tuple(self.template_shape):
+            from .errors import ArgumentError
+
+            raise ArgumentError("template_volume", f"grid {vol.shape[:3]} is not the "
+                                f"template grid {tuple(self.template_shape)}")
+        tmask = self.flat_mask() > 0 if masked else None
+        reach = unflatten_reach_vox(self.input_affine, self.template_affine, reach_mm)
+        return _coords_to_original(coords, vol, self.template_affine, order, fill,
+                                   template_mask=tmask, reach=reach)
+
+
+def unflatten_reach_vox(input_affine, template_affine, reach_mm=None):
+    """How far (template voxels) a mask voxel's template coordinates may lie from the
+    flat mask and still read its nearest voxel when mapping back.
+
+    Default: :data:`UNFLATTEN_REACH` times the larger of the largest input voxel size and
+    the template spacing.  Mask voxels outside the tet mesh are mapped by extrapolation up
+    to about one input voxel beyond the flat mesh, whose own rim voxels lie up to half a
+    template voxel diagonal inside it; only mask voxels are ever mapped, so a generous
+    reach cannot reach into another structure.
+    """
+    from .imaging import voxel_sizes
+
+    t = float(voxel_sizes(template_affine).min())
+    if reach_mm is None:
+        reach_mm = UNFLATTEN_REACH * max(float(voxel_sizes(input_affine).max()), t)
+    else:
+        from .errors import ArgumentError
+
+        try:
+            value = float(reach_mm)
+        except (TypeError, ValueError):
+            value = float("nan")
+        if not (np.isfinite(value) and value >= 0):
+            raise ArgumentError("reach_mm", f"must be a finite number >= 0 (got {reach_mm!r})")
+        reach_mm = value
+    return reach_mm / t
 
 
 def _coords_to_original(coords, template_volume, template_affine, order=0, fill=0,
-                        template_mask=None):
+                        template_mask=None, reach=2.0):
     """Sample a template volume at the template coordinates ``coords`` (X, Y, Z, 3; NaN
-    outside) of the input grid: nearest (``order=0``) or trilinear (``order=1``, only
-    over ``template_mask`` voxels when given, see :func:`sample_linear`)."""
+    outside) of the input grid: nearest (``order=0``) or trilinear (``order=1``), only
+    over ``template_mask`` voxels when given, with the nearest-masked-voxel fallback
+    within ``reach`` template voxels (see :func:`sample_nearest`, :func:`sample_linear`)."""
     coords = np.asarray(coords)
     vol = np.asarray(template_volume)
     shape = coords.shape[:3]
@@ -532,16 +596,19 @@ def _coords_to_original(coords, template_volume, template_affine, order=0, fill=
         vox = world_to_voxel(torch.as_tensor(flat[ok].astype(np.float64)), template_affine)
         vt = torch.as_tensor(np.ascontiguousarray(vol if order == 0 else vol.astype(np.float32)))
         if order == 0:
-            vals = sample_nearest(vt, vox, fill=fill)
+            vals = sample_nearest(vt, vox, fill=fill, mask=template_mask, reach=reach)
         else:
-            vals = sample_linear(vt, vox, mask=template_mask)
+            vals = sample_linear(vt, vox, mask=template_mask, reach=reach)
         out[ok] = vals.numpy().astype(dtype)
     return out.reshape(shape + frames)
 
 
 def map_to_original(source, template_volume, order=0, *, template_affine=None, fill=0,
-                    out_path=None, coords=None, masked=True):
+                    out_path=None, coords=None, masked=True, reach_mm=None):
     """Map a template-space volume back onto the original (input) grid.
+
+    Every voxel of the segmentation mask (the voxels with finite ``coords``) reads the
+    template volume at its template coordinates; the rest get ``fill``.
 
     Parameters
     ----------
@@ -556,23 +623,38 @@ def map_to_original(source, template_volume, order=0, *, template_affine=None, f
     fill : value outside the segmentation (0).
     out_path : when given, also write the result as NIfTI with the input header/affine.
     coords : with a :class:`FlatMap` source, its :meth:`FlatMap.coords` output.
-    masked : for ``order=1`` on the result's own template grid, interpolate only over
-        voxels inside ``flat_mask`` (renormalised weights), so values near the placenta's
-        surface are not pulled towards the zeros outside it.
+    masked : when ``template_volume`` is on the result's own template grid, read only
+        voxels inside ``flat_mask``: order 0 takes the nearest voxel when it is inside,
+        else the nearest voxel of ``flat_mask`` within ``reach_mm``; order 1 interpolates
+        over the flat-mask voxels only (renormalised weights) with the same fallback
+        (:func:`sample_linear`).  The segmentation's rim voxels map to template points at
+        or just past the flat mask's edge (between its rim voxels and the zeros outside,
+        or beyond the planes z = +-h for voxels outside the tet mesh); without this 12-15 %
+        of the mask voxels of a 3 mm phantom read the 0 outside.  On another grid the volume
+        is sampled plainly (a warning says so).
+    reach_mm : how far from the flat mask the fallback looks (mm); default
+        :data:`UNFLATTEN_REACH` times the larger of the largest input voxel size and
+        the template spacing (see :func:`unflatten_reach_vox`).
 
     Returns
     -------
     (X, Y, Z[, T]) numpy array on the input grid.
     """
+    import warnings
+
     import nibabel as nib
 
+    from .errors import ArgumentError
+
+    if order not in (0, 1):
+        raise ArgumentError("order", f"must be 0 (nearest) or 1 (trilinear) (got {order!r})")
     header = None
     if isinstance(source, FlatMap):
         if coords is None:
             raise ValueError("map_to_original(FlatMap, ...) needs coords= (from FlatMap.coords)")
         tmpl_aff = source.template_affine
         in_aff = source.input_affine
-        tmask = source.flat_mask() if masked and order == 1 else None
+        tmask = source.flat_mask() > 0 if masked else None
     else:
         d = os.fspath(source)
         cimg = nib.load(os.path.join(d, "coords.nii.gz"))
@@ -580,8 +662,9 @@ def map_to_original(source, template_volume, order=0, *, template_affine=None, f
         in_aff, header = cimg.affine, cimg.header
         mimg = nib.load(os.path.join(d, "flat_mask.nii.gz"))
         tmpl_aff = mimg.affine
-        tmask = np.asarray(mimg.dataobj) > 0 if masked and order == 1 else None
+        tmask = np.asarray(mimg.dataobj) > 0 if masked else None
     grid_aff, grid_shape = tmpl_aff, (tmask.shape if tmask is not None else None)
+    reach = unflatten_reach_vox(in_aff, grid_aff, reach_mm)
     if isinstance(template_volume, (str, os.PathLike)):
         timg = nib.load(os.fspath(template_volume))
         vol = np.asarray(timg.dataobj)
@@ -590,11 +673,17 @@ def map_to_original(source, template_volume, order=0, *, template_affine=None, f
         vol = np.asarray(template_volume)
         if template_affine is not None:
             tmpl_aff = np.asarray(template_affine, np.float64)
+    # A thousandth of a voxel: affines written and read back through NIfTI's float32
+    # fields by other tools still count as the same grid.
+    tol = 1e-3 * abs(float(grid_aff[0, 0]) or 1.0)
     if tmask is not None and (vol.shape[:3] != grid_shape
-                              or not np.allclose(tmpl_aff, grid_aff, atol=1e-6)):
-        tmask = None                     # another grid: plain trilinear
+                              or not np.allclose(tmpl_aff, grid_aff, atol=tol)):
+        warnings.warn(f"the template volume (grid {vol.shape[:3]}) is not on the result's "
+                      f"template grid {grid_shape}: sampled without the flat mask, so mask "
+                      "voxels near the rim may read 0", stacklevel=2)
+        tmask = None
     out = _coords_to_original(coords, vol, tmpl_aff, order=order, fill=fill,
-                              template_mask=tmask)
+                              template_mask=tmask, reach=reach)
     if out_path is not None:
         from .outputs import write_nifti
 
