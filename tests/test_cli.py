@@ -18,6 +18,9 @@ import torch_flatten
 from torch_flatten.cli import main
 
 AFF = np.diag([2.0, 2.0, 3.0, 1.0])
+# Exit statuses of a run that wrote its result: plausible (0), or flagged suspect (3), as
+# the few-iteration solves of these I/O tests are (not converged).
+WRITTEN = (0, 3)
 
 
 def _blob(shape=(30, 30, 16), box=((6, 24), (6, 24), (5, 11))):
@@ -72,7 +75,7 @@ def test_cli_success_progress_and_summary(small_run, capsys):
     rc = main([seg2_path, "--out", str(out), "--mesh", mesh,
                "--max-iter", "5", "--force", "--quiet"])
     cap = capsys.readouterr()
-    assert rc == 0
+    assert rc in WRITTEN
     assert "torch-flatten: warning:" in cap.err and "kept the largest" in cap.err
     assert "torch-flatten: solve" not in cap.err and "warning" in cap.out
     back = small_run["tmp"] / "labels_back.nii.gz"
@@ -91,7 +94,7 @@ def test_cli_success_progress_and_summary(small_run, capsys):
     rc = main([small_run["seg"], "--out", str(out2), "--mesh", mesh,
                "--max-iter", "5", "--swap-sides", "--quiet", "--no-preview"])
     cap = capsys.readouterr()
-    assert rc == 0, cap.err
+    assert rc in WRITTEN, cap.err
     assert "sides" in cap.out and "swapped by --swap-sides" in cap.out
     import json
     import pyvista as pv
@@ -353,15 +356,18 @@ def test_disk_full_while_writing_is_exit_1_with_the_file_and_cause(phantom_subje
     out = tmp_path / "out"
     argv = [s["seg"], "--mesh", s["mesh"], "--out", str(out), "--max-iter", "3",
             "--no-preview", "--quiet"]
-    assert main(argv) == 0
+    assert main(argv) in WRITTEN
     capsys.readouterr()
     before = _listing(out)
     monkeypatch.setattr(meshio.vtu, "write", full)
     rc = main(argv + ["--force"])
     err = capsys.readouterr().err
     assert rc == 1, err
-    assert err == (f"torch-flatten: error: {out / 'mesh_original.vtu'}: could not write: No "
-                   f"space left on device (ENOSPC); {out} was left as it was\n")
+    # The error is the last line (a suspect warning about this few-iteration solve may
+    # come before it).
+    assert err.splitlines()[-1] == (f"torch-flatten: error: {out / 'mesh_original.vtu'}: "
+                                    f"could not write: No space left on device (ENOSPC); "
+                                    f"{out} was left as it was")
     assert _listing(out) == before and os.listdir(tmp_path) == ["out"]
     m = json.load(open(out / "metrics.json"))
     assert m["torch_flatten"] == {"version": torch_flatten.__version__, "kind": "subject"}
@@ -384,7 +390,7 @@ def test_file_size_limit_in_a_real_process(phantom_subject, tmp_path):
     cmd = [sys.executable, "-m", "torch_flatten", s["seg"], "--image", s["image"],
            "--mesh", s["mesh_fine"], "--max-iter", "3", "--no-preview", "--quiet"]
     r = subprocess.run(cmd + ["--out", str(ref)], capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
+    assert r.returncode in WRITTEN, r.stderr
     size = _listing(ref)
     nifti = max(v for k, v in size.items() if k.endswith(".nii.gz"))
     vtu = min(size["mesh_original.vtu"], size["mesh_flat.vtu"])
@@ -395,6 +401,7 @@ def test_file_size_limit_in_a_real_process(phantom_subject, tmp_path):
     r = subprocess.run(cmd + ["--out", str(out)], capture_output=True, text=True,
                        preexec_fn=_limit_file_size((nifti + vtu) // 2))
     assert r.returncode == 1, (r.returncode, r.stderr)
-    assert r.stderr == (f"torch-flatten: error: {out / 'mesh_original.vtu'}: could not write: "
-                        "File too large (EFBIG); nothing was written\n")
+    assert r.stderr.splitlines()[-1] == (f"torch-flatten: error: {out / 'mesh_original.vtu'}: "
+                                         "could not write: File too large (EFBIG); nothing "
+                                         "was written")
     assert sorted(os.listdir(tmp_path)) == ["ref"]
