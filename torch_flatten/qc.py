@@ -22,8 +22,8 @@ distortion above minimum      max 0.029       min 0.15 (spur as the fetal side) 
 template dist. all, median    max 0.093 vox   min 1.03 (h 3x too low)               0.5
 template dist. all, p95       max 3.10 vox *  min 2.07 (spur)                       4.0
 rim outside the slab (share)  max 0.15        min 0.42 (h 3x too low)               0.3
-rim area share                max 0.62        min 0.82 (rim grown to 80 %)          0.70
-rim vertex share              max 0.62        min 0.82 (rim grown to 80 %)          0.70
+rim area share                max 0.64        min 0.82 (rim grown to 80 %)          0.78
+rim vertex share              max 0.71        min 0.82 (rim grown to 80 %)          0.78
 rim half width (voxels)       5 (always)      (the measured bilobed run: 34 mm)     6
 fetal / maternal area share   min 0.148       max 0.012 (spur)                      0.05
 iterations (newton)           max 11          9-145 (spur; measured saddle: 268)    60
@@ -77,11 +77,13 @@ DEFAULT_THRESHOLDS = {
     # too low 0.42.
     "rim_outside_share_max": 0.3,
     # Share of the boundary area in the rim: good 0.35-0.45 on full-size phantoms, up to
-    # 0.62 on the 12 x 8 cm slabs (a 15 mm rim is wide there); the rim grown to 80 %
-    # here 0.82, the measured bilobed failure 0.83 (of the vertices).
-    "rim_area_share_max": 0.70,
-    # The same by vertex count: good max 0.62, the rim grown to 80 %: 0.82.
-    "rim_vertex_share_max": 0.70,
+    # 0.62 on the 12 x 8 cm slabs and 0.64 on the half-size phantom families (the fixed
+    # 5-voxel rim is wide there); the rim grown to 80 % here 0.82, the measured bilobed
+    # failure 0.83 (of the vertices).
+    "rim_area_share_max": 0.78,
+    # The same by vertex count: good max 0.62 on the phantom meshes, 0.71 on a half-size
+    # lobulated phantom through the pipeline; the rim grown to 80 %: 0.82.
+    "rim_vertex_share_max": 0.78,
     # Rim half width the labelling ended at (voxels): 5 (the default rim_voxels) on every
     # good run; each widening (to keep a side in one piece) adds 2.5, the measured
     # bilobed failure ended at 34 mm.  Assumes rim_voxels=5.
