@@ -183,7 +183,7 @@ def test_bad_mesh_cache_entry_is_meshed_again_and_replaced(ref, tmp_path, capsys
     assert all(r["status"] == "ok" for r in _summary(out).values())
     for path in caches:
         v2, t2, info = cohort._load_cached_mesh(path)                 # replaced, valid
-        assert info.get("source") == "fTetWild" and np.abs(v2).max() < 5e3
+        assert info.get("source") == "lattice" and np.abs(v2).max() < 5e3
 
 
 # ---- item 11: report size and throughput -----------------------------------------------

@@ -219,6 +219,11 @@ def _mesh_bytes(case, tmp):
 
 @FUZZ
 @given(case=mesh_case())
+# Fractional indices in a .vtu (stored as written: cast to int64 by _mesh_bytes).
+@example(case={"suffix": ".vtu", "verts": np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0],
+                                                    [0, 0, 1], [1, 1, 1.0]]),
+               "tets": np.array([[0.5, 1.5, 2.5, 3.5], [1.5, 2.5, 3.5, 4.5]]),
+               "keys": ("verts", "tets"), "binary": False, "flips": [], "cut": None})
 def test_mesh_loader_never_crashes(case):
     with tempfile.TemporaryDirectory(prefix="tf_fuzz_") as tmp:
         path = os.path.join(tmp, "mesh" + case["suffix"])
@@ -234,8 +239,12 @@ def test_mesh_loader_never_crashes(case):
     assert np.isfinite(verts).all()
     if "verts" in case and not case["flips"] and case["cut"] is None:
         # An undamaged file loads as exactly what was stored (no silent rounding).
+        stored = np.asarray(case["tets"])
+        if case["suffix"] == ".vtu":
+            with np.errstate(invalid="ignore"):
+                stored = stored.astype(np.int64)    # _mesh_bytes writes .vtu cells as int64
         with np.errstate(invalid="ignore"):
-            assert np.array_equal(tets, np.asarray(case["tets"]).reshape(-1, 4))
+            assert np.array_equal(tets, stored.reshape(-1, 4))
             assert np.array_equal(verts, np.asarray(case["verts"]).reshape(-1, 3))
     try:
         m = TetMesh(verts, tets, allow_disconnected=True)
