@@ -4,6 +4,10 @@ The extension is built when torch is importable at build time (use
 ``pip install --no-build-isolation -e .``), with CUDA when a CUDA toolkit is found or
 ``FORCE_CUDA=1``, and never when ``TORCH_FLATTEN_NO_EXT=1``.  Without it the package runs
 on plain torch.
+
+The translation units compile in parallel with ninja (``pip install ninja``; ``MAX_JOBS``
+caps the jobs) and without debug information (``-g0``: Python's own CFLAGS carry ``-g``,
+which nearly doubled the compile time).  Set ``TORCH_FLATTEN_DEBUG=1`` to keep ``-g``.
 """
 import glob
 import os
@@ -28,7 +32,8 @@ if os.environ.get("TORCH_FLATTEN_NO_EXT", "") in ("", "0"):
                                       and os.environ.get("TORCH_FLATTEN_NO_CUDA", "0") != "1"
                                       and torch.version.cuda is not None))
         if cpp:
-            extra = {"cxx": ["-O3", "-std=c++17", "-fopenmp"]}
+            debug = os.environ.get("TORCH_FLATTEN_DEBUG", "0") not in ("", "0")
+            extra = {"cxx": ["-O3", "-std=c++17", "-fopenmp"] + ([] if debug else ["-g0"])}
             define = []
             sources = cpp
             Ext = ce.CppExtension
@@ -41,6 +46,11 @@ if os.environ.get("TORCH_FLATTEN_NO_EXT", "") in ("", "0"):
                                extra_compile_args=extra, define_macros=define,
                                extra_link_args=["-fopenmp"], py_limited_api=False)]
             cmdclass = {"build_ext": ce.BuildExtension.with_options(use_ninja=True)}
+            # pip shows this only with -v; the README gives the measured times.
+            print(f"torch_flatten: compiling torch_flatten._C ({len(sources)} files"
+                  f"{', CUDA' if with_cuda else ''}, "
+                  f"{'ninja' if ce.is_ninja_available() else 'no ninja: one file at a time'}); "
+                  "TORCH_FLATTEN_NO_EXT=1 skips it")
 
 setup(
     name="torch_flatten",
@@ -52,7 +62,11 @@ setup(
     # pytetwild imports are an extra (``pip install ".[ftetwild]"``).
     install_requires=["torch>=2.4", "numpy", "scipy", "trimesh", "nibabel", "scikit-image",
                       "matplotlib", "meshio"],
+    # The pipeline adapters (torch_flatten.integrations.monai / .torchio) import their
+    # library only when used.
     extras_require={"ftetwild": ["pytetwild", "pyvista"],
+                    "monai": ["monai>=1.3"],
+                    "torchio": ["torchio>=0.19"],
                     "test": ["pytest", "hypothesis", "pytetwild", "pyvista"],
                     "bench": ["libigl"]},
     entry_points={"console_scripts": ["torch-flatten=torch_flatten.cli:main"]},

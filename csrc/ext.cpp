@@ -4,6 +4,8 @@
 // in <op>/<op>.cu (compiled when built WITH_CUDA).  torch_flatten/ops.py wraps them in the
 // Python custom ops torch.ops.torch_flatten.* (fake tensors, autograd, reference fallback).
 // Importing the module (an empty Python module, see PyInit__C) runs the registrations.
+// Method operators only (no ATen/Functions.h): keeps the compile light.
+#define TORCH_ASSERT_ONLY_METHOD_OPERATORS
 #include <Python.h>
 #include <torch/library.h>
 

@@ -1088,10 +1088,38 @@ def _md_num(v, fmt):
     return "" if v is None else format(v, fmt)
 
 
+def _one_line(text) -> str:
+    """``text`` with every run of whitespace (line breaks included) as one space."""
+    return " ".join(str(text).split())
+
+
+def _shorten(text, width) -> str:
+    """``text`` on one line, cut to at most ``width`` characters at a word boundary with
+    ``...`` (mid-word only when a single word is longer than half the width)."""
+    text = _one_line(text)
+    if len(text) <= width:
+        return text
+    room = max(width - 3, 1)
+    cut = text.rfind(" ", 0, room + 1)
+    head = text[:cut] if cut >= room // 2 else text[:room]
+    return head.rstrip(" ,;:") + "..."
+
+
+def _md_cell(text) -> str:
+    """``text`` as one Markdown table cell: ``|`` escaped, line breaks as ``<br>``."""
+    text = str(text).replace("\r\n", "\n").replace("\r", "\n")
+    return "<br>".join(line.replace("|", "\\|") for line in text.split("\n"))
+
+
 def write_report(out, records, meta):
     """``report.md`` (Markdown table + run statistics) and ``report.png`` (template
     distance, distortion, iterations and seconds per stage: per subject up to
-    :data:`REPORT_BARS_MAX` subjects, as distributions beyond)."""
+    :data:`REPORT_BARS_MAX` subjects, as distributions beyond).
+
+    The table has every subject's warnings in full and its error cut to
+    :data:`REPORT_ERROR_CHARS` characters (both escaped for Markdown).  Distortion above
+    the minimum is a fraction (0.012 = 1.2 %), as in summary.csv; the paper evaluation
+    (``scripts/evaluate.py``) gives it in percent."""
     from .outputs import atomic_path
 
     records = sorted(records, key=lambda r: r["id"])
@@ -1105,11 +1133,14 @@ def write_report(out, records, meta):
         share = ", ".join(f"{k} {100 * v:.0f}%" for k, v in st["stage_share"].items()
                           if v >= 0.005)
         lines += [f"Time per stage (summed over processed subjects): {share}.", ""]
-    lines += ["| id | status | template distance median (vox) | p95 (vox) | distortion above "
-              "min | flipped | iterations | tets | seconds | error |",
-              "|---|---|---:|---:|---:|---:|---:|---:|---:|---|"]
+    lines += ["Distortion above min is a fraction (0.012 = 1.2 %), as in summary.csv's "
+              "`distortion_above_min`.", "",
+              "| id | status | template distance median (vox) | p95 (vox) | distortion above "
+              "min (fraction) | flipped | iterations | tets | seconds | error | warnings |",
+              "|---|---|---:|---:|---:|---:|---:|---:|---:|---|---|"]
     for r in records:
-        err = (r["error"] or "").replace("|", "\\|")[:120]
+        err = _md_cell(_shorten(r["error"] or "", REPORT_ERROR_CHARS))
+        warn = _md_cell("; ".join(str(w) for w in r.get("warnings") or []))
         lines.append(
             f"| {r['id']} | {r['status']}{' (reused)' if r['reused'] else ''} | "
             f"{_md_num(r['template_distance_median_vox'], '.3f')} | "
@@ -1118,7 +1149,7 @@ def write_report(out, records, meta):
             f"{'' if r['flipped_tets'] is None else r['flipped_tets']} | "
             f"{'' if r['iterations'] is None else r['iterations']} | "
             f"{'' if r['n_tets'] is None else r['n_tets']} | "
-            f"{_md_num((r['seconds'] or {}).get('total'), '.1f')} | {err} |")
+            f"{_md_num((r['seconds'] or {}).get('total'), '.1f')} | {err} | {warn} |")
     with atomic_path(os.path.join(out, "report.md")) as tmp:
         with open(tmp, "w") as fh:
             fh.write("\n".join(lines) + "\n")
@@ -1127,8 +1158,10 @@ def write_report(out, records, meta):
 
 # Up to this many subjects report.png draws one bar per subject; beyond, aggregates.
 REPORT_BARS_MAX = 40
+# Errors can hold a whole exception text; report.md keeps this much (summary.csv all).
+REPORT_ERROR_CHARS = 120
 _REPORT_PANELS = (("template_distance_median_vox", "template distance, median (voxels)"),
-                  ("distortion_above_min", "distortion above minimum"),
+                  ("distortion_above_min", "distortion above minimum (fraction)"),
                   ("iterations", "solver iterations"))
 
 
@@ -1235,16 +1268,32 @@ def _report_aggregate(plt, records):
     return fig
 
 
-def _first_warning(rec):
+def _first_warning(rec, width=None):
+    """``"warning: <first> (+N more)"`` (empty without warnings); with ``width``, the
+    first warning is cut at a word boundary so that the whole fits in ``width``
+    characters and the ``(+N more)`` count stays."""
     w = rec.get("warnings") or []
-    return f"warning: {w[0]}" + (f" (+{len(w) - 1} more)" if len(w) > 1 else "") if w else ""
+    if not w:
+        return ""
+    head, more = "warning: ", (f" (+{len(w) - 1} more)" if len(w) > 1 else "")
+    first = _one_line(w[0])
+    if width is not None:
+        first = _shorten(first, max(width - len(head) - len(more), 8))
+    return head + first + more
+
+
+# Width of the error / warning column of the final table.
+TABLE_NOTE_CHARS = 60
 
 
 def format_table(records, meta, max_rows=30):
-    """The final one-screen table (stdout)."""
+    """The final one-screen table (stdout).  ``distort frac`` is distortion above the
+    minimum as a fraction (summary.csv's ``distortion_above_min``); errors and warnings
+    are cut at a word boundary (``...``) to :data:`TABLE_NOTE_CHARS` characters, in full
+    in summary.csv and report.md."""
     records = sorted(records, key=lambda r: r["id"])
     w = max([len(r["id"]) for r in records] + [2])
-    head = (f"{'id':<{w}}  {'status':<7} {'dist med':>8} {'distort':>8} {'iters':>5} "
+    head = (f"{'id':<{w}}  {'status':<7} {'dist med':>8} {'distort frac':>12} {'iters':>5} "
             f"{'tets':>6} {'sec':>6}  error / warning")
     lines = [head, "-" * len(head)]
     shown = records
@@ -1254,12 +1303,13 @@ def format_table(records, meta, max_rows=30):
         shown = sorted(failed_first[:max_rows], key=lambda r: r["id"])
     for r in shown:
         f = lambda v, fmt: "" if v is None else format(v, fmt)  # noqa: E731
+        note = (_shorten(r["error"], TABLE_NOTE_CHARS) if r["error"]
+                else _first_warning(r, TABLE_NOTE_CHARS))
         lines.append(f"{r['id']:<{w}}  {r['status'] + ('*' if r['reused'] else ''):<7} "
                      f"{f(r['template_distance_median_vox'], '8.3f'):>8} "
-                     f"{f(r['distortion_above_min'], '8.4f'):>8} "
+                     f"{f(r['distortion_above_min'], '12.4f'):>12} "
                      f"{f(r['iterations'], 'd'):>5} {f(r['n_tets'], 'd'):>6} "
-                     f"{f((r['seconds'] or {}).get('total'), '6.1f'):>6}  "
-                     f"{(r['error'] or _first_warning(r))[:60]}")
+                     f"{f((r['seconds'] or {}).get('total'), '6.1f'):>6}  {note}")
     if len(records) > max_rows:
         lines.append(f"... {len(records) - max_rows} more rows in summary.csv")
     lines.append(_stats_line(meta))
@@ -1537,7 +1587,8 @@ def build_parser(prog="flatten_cohort.py"):
                    help="binarise a probability-map segmentation at T > 0 (voxels >= T; "
                         "default: the segmentation is a label map; not with --label); part "
                         "of the options resume checks")
-    p.add_argument("--voxel-size", type=pos_float, default=None, metavar="MM",
+    p.add_argument("--template-voxel", "--voxel-size", dest="voxel_size", type=pos_float,
+                   default=None, metavar="MM",
                    help="template voxel size (default: smallest input voxel size)")
     p.add_argument("--h", type=pos_float, default=None, metavar="MM",
                    help="template half height for every subject (default: per subject)")

@@ -1,7 +1,7 @@
 // Deterministic per-vertex gather of per-(tet, corner) contributions on CPU.
 #pragma once
 
-#include <ATen/ATen.h>
+#include <ATen/core/Tensor.h>
 #include <ATen/Parallel.h>
 #include <algorithm>
 #include <cstdint>

@@ -1,8 +1,11 @@
 // CUDA kernel of the per-tet flip-free step (see flip_free_step.h): one thread per tet,
 // float64 arithmetic, the cubic of common/tet_math.h, on the current stream.
+// Method operators only (no ATen/Functions.h): keeps the compile light.
+#define TORCH_ASSERT_ONLY_METHOD_OPERATORS
 #include "flip_free_step/flip_free_step.h"
 
 #include <ATen/Dispatch.h>
+#include <ATen/ops/empty.h>
 // c10/cuda/CUDAStream.h, not ATen/cuda/CUDAContext.h: the stream is all we need, and the
 // latter pulls in the cuBLAS/cuSPARSE/cuSOLVER headers (absent from a bare toolkit).
 #include <c10/cuda/CUDAStream.h>

@@ -12,7 +12,7 @@
 // positive, 0 where d0 <= 0 (tet already inverted or collapsed).
 #pragma once
 
-#include <ATen/ATen.h>
+#include <ATen/core/Tensor.h>
 
 namespace torch_flatten {
 

@@ -1,8 +1,11 @@
 // CPU kernel of the per-tet flip-free step (see flip_free_step.h).
+// Method operators only (no ATen/Functions.h): keeps the compile light.
+#define TORCH_ASSERT_ONLY_METHOD_OPERATORS
 #include "flip_free_step/flip_free_step.h"
 
 #include <ATen/Dispatch.h>
 #include <ATen/Parallel.h>
+#include <ATen/ops/empty.h>
 
 #include "common/gather.h"
 #include "common/tet_math.h"

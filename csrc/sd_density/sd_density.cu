@@ -4,9 +4,13 @@
 // but its last bits may differ run to run (summation order).  The energy is reduced per
 // block into float64 partials whose grid depends only on K, then summed by at::sum, so it
 // is reproducible.
+// Method operators only (no ATen/Functions.h): keeps the compile light.
+#define TORCH_ASSERT_ONLY_METHOD_OPERATORS
 #include "sd_density/sd_density.h"
 
 #include <ATen/Dispatch.h>
+#include <ATen/ops/empty.h>
+#include <ATen/ops/zeros.h>
 // c10/cuda/CUDAStream.h, not ATen/cuda/CUDAContext.h: the stream is all we need, and the
 // latter pulls in the cuBLAS/cuSPARSE/cuSOLVER headers (absent from a bare toolkit).
 #include <c10/cuda/CUDAStream.h>

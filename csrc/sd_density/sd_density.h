@@ -24,7 +24,7 @@
 // last bits, may vary run to run); the energy is reduced deterministically.
 #pragma once
 
-#include <ATen/ATen.h>
+#include <ATen/core/Tensor.h>
 #include <tuple>
 
 namespace torch_flatten {

@@ -1,9 +1,13 @@
 // CPU kernels of the symmetric Dirichlet density (see sd_density.h for shapes).
 // One pass per tet with at::parallel_for; deterministic gathers and reductions.
+// Method operators only (no ATen/Functions.h): keeps the compile light.
+#define TORCH_ASSERT_ONLY_METHOD_OPERATORS
 #include "sd_density/sd_density.h"
 
 #include <ATen/Dispatch.h>
 #include <ATen/Parallel.h>
+#include <ATen/ops/empty.h>
+#include <ATen/ops/scalar_tensor.h>
 
 #include <vector>
 

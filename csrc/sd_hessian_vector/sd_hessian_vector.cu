@@ -1,9 +1,12 @@
 // CUDA kernel of the projected symmetric Dirichlet Hessian-vector product (see
 // sd_hessian_vector.h).  One thread per tet (grid-stride) on the current stream; the
 // corner values are scattered with atomicAdd, so the last bits may differ run to run.
+// Method operators only (no ATen/Functions.h): keeps the compile light.
+#define TORCH_ASSERT_ONLY_METHOD_OPERATORS
 #include "sd_hessian_vector/sd_hessian_vector.h"
 
 #include <ATen/Dispatch.h>
+#include <ATen/ops/zeros.h>
 // c10/cuda/CUDAStream.h, not ATen/cuda/CUDAContext.h (see sd_density.cu).
 #include <c10/cuda/CUDAStream.h>
 #include <c10/cuda/CUDAException.h>

@@ -24,7 +24,7 @@
 // the corners are scattered with atomicAdd (last bits may vary run to run).
 #pragma once
 
-#include <ATen/ATen.h>
+#include <ATen/core/Tensor.h>
 
 #include "common/tet_math.h"
 

@@ -1,10 +1,13 @@
 // CPU kernel of the projected symmetric Dirichlet Hessian-vector product (see
 // sd_hessian_vector.h).  One pass over the tets with at::parallel_for writing per-(tet,
 // corner) values, then the deterministic per-vertex gather of common/gather.h.
+// Method operators only (no ATen/Functions.h): keeps the compile light.
+#define TORCH_ASSERT_ONLY_METHOD_OPERATORS
 #include "sd_hessian_vector/sd_hessian_vector.h"
 
 #include <ATen/Dispatch.h>
 #include <ATen/Parallel.h>
+#include <ATen/ops/empty.h>
 
 #include "common/gather.h"
 #include "common/tet_math.h"
