@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 
 import numpy as np
+import pytest
 
 
 def rotation(ax, ay, az):
@@ -129,3 +130,11 @@ def pytest_configure(config):
     config.addinivalue_line(
         "markers", "slow: seconds-to-minutes tests (meshing, subprocess cohorts, signals, "
                    "long plain descents); the quick suite is pytest -m 'not slow'")
+
+
+def pytest_collection_modifyitems(config, items):
+    # The session cohort ``ref`` (tests/cohort_fixtures.py) is a whole cohort run,
+    # 30-60 s on 2 shared cores: every test that needs it is slow.
+    for item in items:
+        if "ref" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.slow)

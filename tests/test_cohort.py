@@ -188,8 +188,9 @@ def test_subject_warnings_reach_summary_and_table(tmp_path):
     assert "warning: sides ambiguous" in buf.getvalue() and "warning: two pieces" in buf.getvalue()
 
 
-def test_resume_skips_complete_subjects(ref, capsys):
-    out = ref["out"]
+def test_resume_skips_complete_subjects(ref, tmp_path, capsys):
+    out = str(tmp_path / "resumed")               # a copy: ref["out"] stays as written
+    shutil.copytree(ref["out"], out)
     mt = {s: os.path.getmtime(os.path.join(out, s, "metrics.json")) for s in ref["ids"]}
     assert main([ref["in"], "--out", out, "--workers", "0", *OPTS]) == 0
     rows = _summary(out)
@@ -314,29 +315,59 @@ def test_torchrun_two_cpu_ranks(ref, tmp_path):
         assert os.path.exists(cohort._rank_file(out, rk, 2))
 
 
+@pytest.mark.slow
 def test_sigint_stops_cleanly(ref, tmp_path):
+    """SIGINT sent as soon as the first subject's progress line appears (two of three
+    subjects still to do): the run stops after the subject being written, exits 130,
+    and the summary lists the others as not run."""
+    import queue
+    import threading
+
     out = _with_cache(ref, tmp_path / "int")
     cmd = [sys.executable, SCRIPT, ref["in"], "--out", out, "--workers", "0",
-           "--batch-size", "1", *OPTS[:4], "--quiet"]
+           "--batch-size", "1", *OPTS[:4]]                 # not quiet: progress lines
     proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
-    first = os.path.join(out, ref["ids"][0], "metrics.json")
-    t0 = time.time()
-    while not os.path.exists(first) and proc.poll() is None and time.time() - t0 < 120:
-        time.sleep(0.05)
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=120)
+    lines = queue.Queue()
+
+    def pump():
+        for line in proc.stderr:
+            lines.put(line)
+        lines.put(None)
+
+    threading.Thread(target=pump, daemon=True).start()
+    err, t0 = [], time.time()
+    while time.time() - t0 < 120:
+        try:
+            line = lines.get(timeout=1.0)
+        except queue.Empty:
+            continue
+        if line is None:
+            break
+        err.append(line)
+        if f" 1/{N} " in line:
+            proc.send_signal(signal.SIGINT)
+            break
+    else:
+        proc.kill()
+    proc.stdout.read()
+    proc.wait(timeout=120)
+    while (line := lines.get(timeout=10)) is not None:
+        err.append(line)
+    err = "".join(err)
+    assert f" 1/{N} " in err, err[-2000:]
+    assert proc.returncode == cohort.EXIT_INTERRUPTED, err[-2000:]
+    assert "interrupted" in err
     rows = {r["id"]: r for r in _summary(out)}
     assert set(rows) == set(ref["ids"])                 # the summary covers everyone
     assert rows[ref["ids"][0]]["status"] == "ok"
-    if proc.returncode == cohort.EXIT_INTERRUPTED:       # else it had already finished
-        assert "interrupted" in err
-        assert any(r["error"] == cohort.NOT_RUN for r in rows.values())
-    else:
-        assert proc.returncode == 0
+    not_run = [sid for sid, r in rows.items() if r["error"] == cohort.NOT_RUN]
+    assert not_run and ref["ids"][0] not in not_run
     for sid, r in rows.items():                          # what is there is complete
         if r["status"] == "ok":
             assert set(OUTPUT_FILES) <= set(os.listdir(os.path.join(out, sid)))
+        else:
+            assert not os.path.exists(os.path.join(out, sid))
     assert not [n for n in os.listdir(out) if ".partial-" in n]
 
 

@@ -8,6 +8,7 @@ folder resumes without solving, so most tests here take about a second.
 import csv
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -302,7 +303,8 @@ def test_bad_numeric_options_are_refused_naming_the_option(tmp_path, capsys, opt
     out = tmp_path / "out"
     assert main([str(d), "--out", str(out), opt, value]) == cohort.EXIT_USAGE
     err = capsys.readouterr().err
-    assert f"argument {opt}" in err and value in err
+    # argparse names an option by all its spellings: "argument --template-voxel/--voxel-size"
+    assert re.search(rf"argument (\S+/)*{re.escape(opt)}\b", err) and value in err
     assert not out.exists()
 
 

@@ -8,9 +8,12 @@ import os
 import numpy as np
 import pytest
 
-from torch_flatten import phantoms as P
 from torch_flatten import baseline2d as B
+from torch_flatten import evaluation as ev
+from torch_flatten import phantoms as P
 
+# The script itself, for its cohort driver (run, summarize, tables, figures); the
+# ground-truth metrics live in torch_flatten.evaluation.
 _HERE = os.path.dirname(os.path.abspath(__file__))
 _spec = importlib.util.spec_from_file_location(
     "evaluate_script", os.path.join(_HERE, "..", "scripts", "evaluate.py"))
@@ -24,16 +27,34 @@ def test_similarity_2d_recovers_similarity_with_reflection():
     th = 0.7
     r = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]]) @ np.diag([1, -1])
     y = 1.3 * x @ r.T + [4.0, -2.0]
-    s, rr, t, al = E.similarity_2d(x, y)
+    s, rr, t, al = ev.similarity_2d(x, y)
     assert abs(s - 1.3) < 1e-9 and np.allclose(rr, r) and np.allclose(al, y)
-    err = E.inplane_error(x, y + rng.normal(scale=0.3, size=y.shape), voxel=3.0)
+    err = ev.inplane_error(x, y + rng.normal(scale=0.3, size=y.shape), voxel=3.0)
     assert err["reflected"] and err["median"] < 0.2
+
+
+def test_similarity_2d_without_reflection_keeps_a_rotation():
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=(100, 2)) * [20, 5]
+    y = x * [1.0, -1.0]                               # a mirror image
+    _, r, _, al = ev.similarity_2d(x, y, reflection=False)
+    assert np.linalg.det(r) == pytest.approx(1.0)
+    assert np.abs(al - y).max() > 1.0                 # a rotation cannot undo the mirror
+    _, r, _, al = ev.similarity_2d(x, y)
+    assert np.linalg.det(r) == pytest.approx(-1.0) and np.allclose(al, y)
+
+
+def test_volume_weights_by_hand():
+    unit = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1.0]])
+    rest = np.concatenate([unit, 2 * unit + 5])       # volumes 1/6 and 8/6
+    tets = np.array([[0, 1, 2, 3], [4, 6, 5, 7]])     # the second one wound backwards
+    np.testing.assert_allclose(ev.volume_weights(rest, tets), [1 / 9, 8 / 9])
 
 
 def test_side_label_accuracy_ignores_rims():
     pred = np.array([1, 1, 2, 3, 3, 0, 2])
     true = np.array([1, 2, 2, 1, 3, 0, 3])
-    out = E.side_label_accuracy(pred, true)
+    out = ev.side_label_accuracy(pred, true)
     assert out["n"] == 3 and out["accuracy"] == pytest.approx(2 / 3)
     assert out["true_side_in_rim"] == pytest.approx(1 / 4)
 
@@ -81,6 +102,7 @@ def test_harmonic_disc_map_of_a_disc_is_near_identity():
     assert d["areal"] < 0.05 and d["metric"] < 0.05 and d["flipped"] == 0
 
 
+@pytest.mark.slow
 def test_baseline_comparison_on_the_true_map():
     # With the true flattening, the volumetric map is exact on a flat placenta (0) and the
     # fixed-boundary disc maps are not; on a bowl both distort, the disc maps more.
@@ -110,6 +132,7 @@ def small_run():
     return rows, per, E.summarize(rows)
 
 
+@pytest.mark.slow          # whole evaluation runs (meshing, solves, figures)
 def test_small_run_table_and_figures(small_run, tmp_path):
     rows, per, s = small_run
     assert s["n_subjects"] == 3 and set(s["families"]) == {"bowl", "wrap", "fold"}
@@ -122,6 +145,7 @@ def test_small_run_table_and_figures(small_run, tmp_path):
         assert os.path.getsize(tmp_path / f) > 0
 
 
+@pytest.mark.slow          # whole evaluation runs (meshing, solves, figures)
 def test_small_run_meets_solver_independent_targets(small_run):
     """Targets that depend on labelling and injectivity (not on solver convergence)."""
     rows, _, s = small_run
@@ -133,6 +157,7 @@ def test_small_run_meets_solver_independent_targets(small_run):
     assert t["volumetric beats 2D baseline (metric, every subject)"]["met"]
 
 
+@pytest.mark.slow          # whole evaluation runs (meshing, solves, figures)
 def test_small_run_meets_accuracy_targets(small_run):
     _, _, s = small_run
     t = s["targets"]
@@ -144,6 +169,7 @@ def test_small_run_meets_accuracy_targets(small_run):
     assert s["converged"] == s["n_subjects"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("shape", ["bowl", "wrap", "fold"])
 def test_constant_thickness_meets_paper_template_distance(shape):
     # On the uneven phantoms the lam = 1 optimum sits at ~0.13 voxel (a thickness
@@ -158,6 +184,7 @@ def test_constant_thickness_meets_paper_template_distance(shape):
     assert r.metrics["distortion_above_min"] < 0.039
 
 
+@pytest.mark.slow          # whole evaluation runs (meshing, solves, figures)
 def test_cli_quick_run(tmp_path):
     s = E.run(E.parse_args(["--n", "2", "--spacing", "12", "--out", str(tmp_path),
                             "--no-sweep", "--max-iter", "50"]))
@@ -166,6 +193,7 @@ def test_cli_quick_run(tmp_path):
         assert (tmp_path / f).exists()
 
 
+@pytest.mark.slow          # whole evaluation runs (meshing, solves, figures)
 def test_pipeline_mode_one_demo_subject(tmp_path):
     """NIfTI phantom -> flatten_subject -> voxel-level truth comparisons."""
     pytest.importorskip("pytetwild")

@@ -162,6 +162,7 @@ def _counting(fn, calls):
     return wrapped
 
 
+@pytest.mark.slow          # three whole Newton solves
 def test_newton_same_iterates_with_and_without_kernel(monkeypatch):
     """The Newton solve (fixed h) with the compiled kernels against the same solve with
     only the HVP kernel off (same iterates to 1e-9: on this mesh they are bitwise equal)

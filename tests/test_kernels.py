@@ -154,13 +154,12 @@ def rel_close(actual, expected, rtol, what=""):
             f"{what}: max rel err {(err / scale.clamp_min(1e-300)).max().item():.3e}")
 
 
-def rtol_for(kind, dtype):
-    """One tolerance for every kind: measured errors are ~1e-15 (float64) and ~5e-7
-    (float32) even on the near-degenerate, inverted and 1e4-aspect tets."""
-    return RTOL[dtype]
-
-
 # ---- sd_density ---------------------------------------------------------------------------
+# One tolerance per dtype, whatever the kind: kernel and reference run the same
+# operations in the same order, so they differ by rounding alone, a few ulps even on
+# near-degenerate (det ~1e-6), inverted and 1e4-aspect tets (measured: <= 6.6e-16 in
+# float64, <= 5e-7 in float32, densities and gradients).  Conditioning enters the error
+# against exact arithmetic, not the parity; RTOL leaves 1000x (float64) / 20x headroom.
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("dtype", DTYPES)
 @pytest.mark.parametrize("kind", KINDS)
@@ -168,7 +167,7 @@ def test_sd_density_matches_reference(kind, dtype, device):
     x, tets, ri = make_case(kind, dtype, device)
     got = C.sd_density(x, tets, ri)
     assert got.dtype == dtype and got.shape == (tets.shape[0],) and got.device == x.device
-    rel_close(got, sd_density_reference(x, tets, ri), rtol_for(kind, dtype), "sd_density")
+    rel_close(got, sd_density_reference(x, tets, ri), RTOL[dtype], "sd_density")
     if kind == "inverted":
         assert torch.isinf(got[::2]).all() and torch.isfinite(got[1::2]).all()
 
@@ -187,7 +186,7 @@ def test_sd_density_backward_matches_reference(kind, dtype, device):
     # Vertex sums: compare against the scale of the whole field (sums of mixed signs).
     err = (got - exp).abs().max().item()
     scale = exp.abs().max().item()
-    assert err <= rtol_for(kind, dtype) * scale, f"max err {err:.3e} vs scale {scale:.3e}"
+    assert err <= RTOL[dtype] * scale, f"max err {err:.3e} vs scale {scale:.3e}"
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -361,6 +360,7 @@ def test_bad_arguments_raise():
 
 
 # ---- the Python custom ops with the extension active -------------------------------------
+@pytest.mark.slow          # opcheck of five ops, 10-20 s; the quick suite has test_ops
 @pytest.mark.parametrize("device", DEVICES)
 def test_opcheck_custom_ops_with_extension(device):
     assert _ext.backend(device) in ("cpp", "cuda")

@@ -50,6 +50,7 @@ CASES = [("bowl", 3.0, False), ("fold", 3.0, False), ("wrap", (1.5, 1.5, 4.0), F
          ("saddle", (2.0, 2.0, 4.0), True)]
 
 
+@pytest.mark.slow          # one lattice mesh per case: 5-10 s each on a shared core
 @pytest.mark.parametrize("shape,vox,oblique", CASES)
 def test_lattice_mesh_is_valid_and_follows_the_surface(shape, vox, oblique):
     ph, mask, affine, back = _case(shape, vox, oblique=oblique)

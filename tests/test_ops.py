@@ -11,6 +11,8 @@ from torch_flatten import ops
 from torch_flatten.mesh import TetMesh
 from torch_flatten.step_bound import smallest_positive_root
 
+from kernel_params import BACKENDS, use_backend
+
 DTYPES = [torch.float64, torch.float32]
 UNIT = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1.0]])
 
@@ -89,10 +91,150 @@ def test_gradcheck_template_density():
     assert torch.allclose(ops.template_density(x, target, weight), expect)
 
 
-def test_sd_energy_matches_sum():
-    x, tets, rinv, _ = random_mesh(k=30)
-    w = torch.rand(30, dtype=torch.float64)
-    assert torch.allclose(ops.sd_energy(x, tets, rinv, w), (w * ops.sd_density(x, tets, rinv)).sum())
+# ---- energies against their definition by singular values -----------------------------
+def _rotation(g, det=1.0):
+    q, _ = torch.linalg.qr(torch.randn(3, 3, generator=g, dtype=torch.float64))
+    if float(torch.linalg.det(q)) * det < 0:
+        q[:, 0] = -q[:, 0]
+    return q
+
+
+def known_deformation(sigmas, seed=0, reflected_frames=False):
+    """Disjoint tets, tet k mapped by ``F_k = U_k diag(sigmas[k]) V_k^T`` plus a
+    translation.  With ``reflected_frames`` U_k and V_k are both reflections (det F is
+    still > 0), the case where an SVD must move the signs into a singular value.
+
+    Returns ``(x, tets, rinv)``; the density of tet k is ``sum_i s_i^2 + s_i^-2``.
+    """
+    g = torch.Generator().manual_seed(seed)
+    sig = torch.as_tensor(sigmas, dtype=torch.float64)
+    k = sig.shape[0]
+    x0, tets, rinv, rest = random_mesh(k=k, seed=seed)
+    rest = rest.reshape(k, 4, 3)
+    d = -1.0 if reflected_frames else 1.0
+    f = torch.stack([_rotation(g, d) @ torch.diag(s) @ _rotation(g, d).T for s in sig])
+    x = rest @ f.transpose(1, 2) + torch.randn(k, 1, 3, generator=g, dtype=torch.float64)
+    return x.reshape(-1, 3), tets, rinv
+
+
+def sd_energy_by_hand(x, tets, rinv, w):
+    """``sum_k w_k (||F_k||^2 + ||F_k^-1||^2)`` written out with plain torch ops."""
+    e = (x[tets[:, 1:]] - x[tets[:, :1]]).transpose(1, 2)
+    f = e @ rinv
+    return (w * ((f ** 2).sum((1, 2)) + (torch.linalg.inv(f) ** 2).sum((1, 2)))).sum()
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_sd_energies_match_singular_value_definition(backend, monkeypatch):
+    dev = use_backend(backend, monkeypatch)
+    g = torch.Generator().manual_seed(2)
+    sig = 0.4 + 1.8 * torch.rand(30, 3, generator=g, dtype=torch.float64)
+    x, tets, rinv = (t.to(dev) for t in known_deformation(sig))
+    w = torch.rand(30, generator=g, dtype=torch.float64)
+    expect = float((w * (sig ** 2 + sig ** -2).sum(1)).sum())
+    w = w.to(dev)
+    assert float(ops.sd_energy(x, tets, rinv, w)) == pytest.approx(expect, rel=1e-12)
+    assert float(ops.sd_energy_fused(x, tets, rinv, w)) == pytest.approx(expect, rel=1e-12)
+    assert float(ops.sd_energy_and_grad(x, tets, rinv, w)[0]) == pytest.approx(expect, rel=1e-12)
+    # An inverted tet of weight 0 adds exactly nothing to the fused energy; one of
+    # nonzero weight makes it infinite.
+    xi = x.clone()
+    xi[tets[0, 3]] = 2 * xi[tets[0, 0]] - xi[tets[0, 3]]           # apex through the base
+    w0 = w.clone()
+    w0[0] = 0
+    exp0 = expect - float(w[0]) * float((sig[0] ** 2 + sig[0] ** -2).sum())
+    assert float(ops.sd_energy_fused(xi, tets, rinv, w0)) == pytest.approx(exp0, rel=1e-12)
+    assert math.isinf(float(ops.sd_energy_fused(xi, tets, rinv, w)))
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_fused_energy_ops_opcheck_and_gradcheck(backend, monkeypatch):
+    dev = use_backend(backend, monkeypatch)
+    x, tets, rinv, _ = random_mesh(k=10, seed=6)
+    x, tets, rinv = x.to(dev), tets.to(dev), rinv.to(dev)
+    w = torch.rand(10, dtype=torch.float64, device=dev)
+    torch.library.opcheck(ops.sd_energy_fused, (x.clone().requires_grad_(), tets, rinv,
+                                                w.clone().requires_grad_()))
+    torch.library.opcheck(ops.sd_energy_and_grad, (x, tets, rinv, w))
+    torch.autograd.gradcheck(lambda v, ww: ops.sd_energy_fused(v, tets, rinv, ww),
+                             (x.clone().requires_grad_(), w.clone().requires_grad_()))
+    # The one-pass gradient is the gradient of the energy written out by hand.
+    e, g = ops.sd_energy_and_grad(x, tets, rinv, w)
+    xx = x.clone().requires_grad_()
+    ref = sd_energy_by_hand(xx, tets, rinv, w)
+    (gref,) = torch.autograd.grad(ref, xx)
+    assert float(e) == pytest.approx(float(ref.detach()), rel=1e-12)
+    torch.testing.assert_close(g, gref, rtol=1e-10, atol=1e-10 * float(gref.abs().max()))
+
+
+# ---- the projected Hessian against the true one ------------------------------------------
+def _dense(matvec, n):
+    """(3n, 3n) matrix of a matrix-free product on (n, 3) vectors."""
+    eye = torch.eye(3 * n, dtype=torch.float64)
+    return torch.stack([matvec(eye[i].reshape(n, 3)).reshape(-1) for i in range(3 * n)], 1)
+
+
+def _projected_and_true_hessians(x, tets, rinv, w, dev):
+    from torch_flatten.symmetric_dirichlet import sd_projected_hessian_frames
+    n = x.shape[0]
+    frames = sd_projected_hessian_frames(x.to(dev), tets.to(dev), rinv.to(dev), w.to(dev))
+    hp = _dense(lambda v: ops.sd_hessian_vector(v.to(dev), tets.to(dev), *frames).cpu(), n)
+    ht = torch.autograd.functional.hessian(
+        lambda v: sd_energy_by_hand(v.reshape(n, 3), tets, rinv, w), x.reshape(-1))
+    return hp, ht, [f.cpu() for f in frames]
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_projected_hessian_is_the_true_hessian_where_nothing_is_clamped(backend, monkeypatch):
+    dev = use_backend(backend, monkeypatch)
+    g = torch.Generator().manual_seed(8)
+    # Singular values >= 1.2: every twist eigenvalue 2 - 2(si^2 - si sj + sj^2)/(si sj)^3
+    # is positive, so the projection changes nothing.
+    sig = 1.2 + 0.8 * torch.rand(8, 3, generator=g, dtype=torch.float64)
+    x, tets, rinv = known_deformation(sig, seed=8)
+    w = 0.5 + torch.rand(8, generator=g, dtype=torch.float64)
+    hp, ht, frames = _projected_and_true_hessians(x, tets, rinv, w, dev)
+    off = ~torch.eye(3, dtype=torch.bool)
+    assert bool((frames[3][:, off] > 0).all())                     # nothing clamped
+    torch.testing.assert_close(hp, ht, rtol=0, atol=1e-10 * float(ht.abs().max()))
+
+
+@pytest.mark.parametrize("reflected_frames", [False, True])
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_projected_hessian_is_psd_projection_on_compressed_tets(backend, reflected_frames,
+                                                                monkeypatch):
+    """Compressed tets (singular values 0.4-0.9) have negative twist curvature: the true
+    Hessian is indefinite, the projected one is positive semi-definite, and per tet it is
+    the true Hessian in F with its negative eigenvalues set to zero, pulled back to x."""
+    dev = use_backend(backend, monkeypatch)
+    g = torch.Generator().manual_seed(9)
+    k = 8
+    sig = 0.4 + 0.5 * torch.rand(k, 3, generator=g, dtype=torch.float64)
+    x, tets, rinv = known_deformation(sig, seed=9, reflected_frames=reflected_frames)
+    w = 0.5 + torch.rand(k, generator=g, dtype=torch.float64)
+    hp, ht, frames = _projected_and_true_hessians(x, tets, rinv, w, dev)
+    assert bool((frames[3] == 0).any())                            # the clamp is exercised
+    scale = float(ht.abs().max())
+    assert float(torch.linalg.eigvalsh(ht).min()) < -1e-3 * scale
+    assert float(torch.linalg.eigvalsh(hp).min()) >= -1e-10 * scale
+    v = torch.randn(200, hp.shape[0], generator=g, dtype=torch.float64)
+    assert bool((((v @ hp) * v).sum(1) >= -1e-10 * scale * (v * v).sum(1)).all())
+    for t in range(k):
+        # d vec(F) / d x of tet t (the map is linear), and the 9x9 Hessian of its density.
+        idx = (3 * tets[t][:, None] + torch.arange(3)).reshape(-1)
+        def f_of(xt, t=t):
+            xx = x.clone()
+            xx[tets[t]] = xt.reshape(4, 3)
+            return ((xx[tets[t, 1:]] - xx[tets[t, :1]]).T @ rinv[t]).reshape(-1)
+        dfdx = torch.autograd.functional.jacobian(f_of, x[tets[t]].reshape(-1))
+        f = f_of(x[tets[t]].reshape(-1)).reshape(3, 3)
+        hf = torch.autograd.functional.hessian(
+            lambda ff: (ff ** 2).sum() + (torch.linalg.inv(ff.reshape(3, 3)) ** 2).sum(),
+            f.reshape(-1))
+        lam, q = torch.linalg.eigh(hf)
+        hf_plus = q @ torch.diag(lam.clamp_min(0)) @ q.T
+        torch.testing.assert_close(hp[idx][:, idx], w[t] * dfdx.T @ hf_plus @ dfdx,
+                                   rtol=0, atol=1e-9 * scale)
 
 
 @pytest.mark.parametrize("dtype", DTYPES)

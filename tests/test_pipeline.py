@@ -17,6 +17,9 @@ import torch_flatten
 from torch_flatten import pipeline, resample
 from torch_flatten.pipeline import flatten_subject
 
+# Every test here runs, or reads, a whole pipeline run (meshing, solve, outputs).
+pytestmark = pytest.mark.slow
+
 PHANTOM = dict(zooms=(3.0, 3.0, 4.0), semi_axes=(80.0, 60.0), half_thickness=10.0,
                radius=130.0)
 SOLVER = {"max_iter": 150}

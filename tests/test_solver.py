@@ -39,6 +39,7 @@ def test_converges_flip_free_and_monotone(bowl, method):
     assert r.verts[r.labels == FETAL, 2].mean() > 0 > r.verts[r.labels == MATERNAL, 2].mean()
 
 
+@pytest.mark.slow          # plain descent to 1e-5: thousands of iterations
 def test_preconditioned_and_plain_descent_agree(bowl):
     v, t, truth = bowl
     pre = tf.flatten_mesh(v, t, voxel_size=2.0, method="preconditioned", tol=1e-7, fit_h=False)
@@ -50,6 +51,7 @@ def test_preconditioned_and_plain_descent_agree(bowl):
     assert np.abs(pre.verts - gd.verts).max() < 0.05 * SMALL["spacing"]
 
 
+@pytest.mark.slow          # solves to 1e-7
 @pytest.mark.parametrize("method", ["lbfgs", "newton"])
 def test_stronger_directions_reach_the_reference_minimum(bowl, method):
     v, t, _ = bowl
