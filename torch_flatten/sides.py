@@ -357,19 +357,24 @@ def keep_largest_pieces(adj, rim, side, areas):
     """
     rim = rim.copy()
     pieces = moved = 0
+    for keep, comp, piece_area in list(_split_pieces(adj, rim, side, areas)):
+        lost = keep[comp != np.argmax(piece_area)]
+        rim[lost] = True
+        pieces += len(piece_area) - 1
+        moved += len(lost)
+    return rim, pieces, moved
+
+
+def _split_pieces(adj, rim, side, areas):
+    """For each side (``side`` and its complement) that the rim cuts into several pieces:
+    ``(keep, comp, piece_area)``, its vertices, their piece index and the pieces' areas."""
     for s in (side, ~side):
         keep = np.flatnonzero(s & ~rim)
         if len(keep) == 0:
             continue
         n, comp = csgraph.connected_components(adj[keep][:, keep], directed=False)
-        if n < 2:
-            continue
-        piece_area = np.bincount(comp, weights=areas[keep], minlength=n)
-        lost = keep[comp != np.argmax(piece_area)]
-        rim[lost] = True
-        pieces += n - 1
-        moved += len(lost)
-    return rim, pieces, moved
+        if n >= 2:
+            yield keep, comp, np.bincount(comp, weights=areas[keep], minlength=n)
 
 
 def swap_sides(labels):
@@ -399,14 +404,7 @@ def absorb_small_islands(adj, rim, side, areas, share):
     """
     rim = rim.copy()
     moved = 0
-    for s in (side, ~side):
-        keep = np.flatnonzero(s & ~rim)
-        if len(keep) == 0:
-            continue
-        n, comp = csgraph.connected_components(adj[keep][:, keep], directed=False)
-        if n < 2:
-            continue
-        piece_area = np.bincount(comp, weights=areas[keep], minlength=n)
+    for keep, comp, piece_area in list(_split_pieces(adj, rim, side, areas)):
         small = piece_area < share * piece_area.max()
         lost = keep[small[comp]]
         rim[lost] = True
