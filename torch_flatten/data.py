@@ -145,11 +145,13 @@ def load_sample(subject_dir, sid=None, *, coords=False, shape=None, coords_shape
 def _status(d):
     """``ok`` or ``suspect`` from a subject folder's metrics.json (unreadable: ``ok``, so
     that the read error surfaces when the sample is loaded, naming the file)."""
+    from .cohort import _status_of
     try:
         with open(os.path.join(d, "metrics.json")) as fh:
-            return "suspect" if json.load(fh).get("status") == "suspect" else "ok"
-    except (OSError, ValueError, AttributeError):
+            metrics = json.load(fh)
+    except (OSError, ValueError):
         return "ok"
+    return _status_of(metrics if isinstance(metrics, dict) else {})
 
 
 def _complete(d, coords):
