@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """The whole pipeline (NIfTI in) on every phantom family over several seeds, with truth.
 
-    python scripts/evaluate_families.py [--seeds 5] [--families spur bilobed ...]
+    python scripts/evaluate_families.py [--seeds 5] [--first-seed 0] [--families spur ...]
                                         [--out families_out] [--mesher lattice]
 
 Each subject is written by :func:`torch_flatten.phantoms.write_phantom` (images with
@@ -93,13 +93,14 @@ def main(argv=None):
     from torch_flatten.phantoms import FAMILIES
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seeds", type=int, default=5)
+    p.add_argument("--first-seed", type=int, default=0, help="seeds first-seed, first-seed+1, ...")
     p.add_argument("--families", nargs="*", default=list(FAMILIES), choices=FAMILIES)
     p.add_argument("--out", default="families_out")
     p.add_argument("--mesher", default="lattice", choices=("lattice", "ftetwild"))
     a = p.parse_args(argv)
     rows = []
     for f in a.families:
-        for seed in range(a.seeds):
+        for seed in range(a.first_seed, a.first_seed + a.seeds):
             try:
                 row = run_one(f, seed, a.out, a.mesher)
             except Exception as exc:       # a refused or failed subject is a result too
