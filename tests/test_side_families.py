@@ -160,7 +160,7 @@ def test_bilobed_rim_stays_thin_under_a_wide_rim():
     # stray pieces are moved and reported, and the sides stay right.
     ph, r, mesh, labels, info, rim_width = _label_family("bilobed", 0, rim_voxels=5.0)
     acc, rim, _ = _score(ph, r, mesh, labels)
-    assert info["rim_width"] == rim_width and acc >= MIN_ACCURACY
+    assert info["rim_width"] <= rim_width and acc >= MIN_ACCURACY   # never widened
     assert info["n_fetal"] > 0 and info["n_maternal"] > 0
     for side in (FETAL, MATERNAL):                    # each side is one piece
         keep = np.flatnonzero(labels == side)

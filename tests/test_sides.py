@@ -132,6 +132,36 @@ def test_spectral_split_of_a_sharp_edged_slab_matches_dense_eigenvector():
             or (split[bottom].all() and not split[top].any()))
     labels, info = label_sides(mesh, rim_width=15.0)  # used to widen the rim until it failed
     side = (labels == FETAL) | (labels == MATERNAL)
-    assert info["rim_width"] == 15.0 and side.sum() > 100
+    assert info["rim_width"] <= 15.0 and side.sum() > 100   # never widened
     agree = (labels[side] == truth["labels"][side]).mean()
     assert max(agree, 1.0 - agree) == 1.0             # flat: either way up, never mixed
+
+
+def test_a_rim_too_wide_for_the_placenta_is_narrowed_and_the_sides_stay_right():
+    # A 9 mm rim suits this bowl; 60 mm would cover the whole boundary.  Narrowed, the
+    # band holds NARROW_RIM_SHARE of the boundary area and the sides keep the truth.
+    from torch_flatten.sides import NARROW_RIM_SHARE
+
+    v, t, truth = curved_slab_mesh(shape="bowl", radius=60.0)
+    mesh = TetMesh(v, t)
+    labels, info = label_sides(mesh, rim_width=60.0)
+    assert info["rim_narrowed"] and info["rim_width"] < 60.0
+    assert abs(info["rim_share"] - NARROW_RIM_SHARE) < 0.08
+    side = (labels == FETAL) | (labels == MATERNAL)
+    assert (labels[side] == truth["labels"][side]).mean() >= 0.95
+    normal, info9 = label_sides(mesh, rim_width=9.0)
+    assert not info9["rim_narrowed"] and info9["rim_width"] == 9.0
+
+
+def test_a_side_wholly_cut_by_the_field_of_view_is_a_side_label_error():
+    # Forcing one whole side (and the wall) into the rim, as a field-of-view cut through
+    # it would, leaves one side only: refused with the cut share, never labelled.
+    from torch_flatten.errors import MeshError, SideLabelError
+
+    v, t, truth = curved_slab_mesh(shape="bowl", radius=60.0)
+    mesh = TetMesh(v, t)
+    forced = truth["labels"][:mesh.n_verts] != MATERNAL
+    forced &= truth["labels"][:mesh.n_verts] > 0
+    with pytest.raises(SideLabelError, match="field of view") as err:
+        label_sides(mesh, rim_width=9.0, forced_rim=forced)
+    assert isinstance(err.value, MeshError) and 0.3 < err.value.cut_share < 0.8

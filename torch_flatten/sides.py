@@ -25,13 +25,14 @@ import scipy.sparse.csgraph as csgraph
 import scipy.sparse.linalg as spla
 from scipy.spatial import ConvexHull
 
+from .errors import SideLabelError
 from .mesh import TetMesh
 from .template import FETAL, INTERIOR, MATERNAL, RIM
 
 __all__ = ["boundary_adjacency", "spectral_bipartition", "spectral_vectors", "smooth_normals",
            "label_sides", "swap_sides", "absorb_small_islands", "keep_largest_pieces",
            "image_side_evidence", "SIDE_MARGIN", "ISLAND_SHARE", "MIN_SIDE_SHARE",
-           "MAX_RIM_SHARE", "EVIDENCE_CONTRAST"]
+           "MAX_RIM_SHARE", "NARROW_RIM_SHARE", "EVIDENCE_CONTRAST"]
 
 # Below this difference of hull-area shares (maternal minus fetal, out of 1) the choice of
 # the maternal side is flagged as ambiguous.  Phantom caps, wraps and folds scored 0.76-1.0,
@@ -51,6 +52,13 @@ MIN_SIDE_SHARE = 0.2
 # boundary area; a rim that starts above it is not widened at all.  Half-size phantoms
 # with a 3-voxel rim start at 0.25-0.64 (the side wall alone is ~0.2 of their boundary).
 MAX_RIM_SHARE = 0.3
+
+# A rim band that would hold more than this share of the boundary area (outside the
+# field-of-view cut) is narrowed to hold just this share: on a small or thin placenta a
+# width fixed in voxels would otherwise swallow a side.  Half-size phantoms with the
+# 5-voxel rim hold 0.43-0.65 (family medians), bilobed ones 0.82-0.91 with 3-4 % left
+# for the fetal side.
+NARROW_RIM_SHARE = 0.7
 
 # Eigenvectors tried for the split, in order (the 2nd, 3rd and 4th).
 SPLIT_CANDIDATES = 3
@@ -193,7 +201,9 @@ def label_sides(mesh: TetMesh, rim_width: float, gamma: float = 20.0, ring: int 
     first of the 2nd to 4th eigenvectors whose two parts each hold at least
     :data:`MIN_SIDE_SHARE` of the boundary area in one connected piece, else the same on
     normals smoothed over about half a rim width (:func:`smooth_normals`), else the split
-    by the normals' sign along the thinnest principal axis.  The rim is widened (by ``rim_width / 2``, at
+    by the normals' sign along the thinnest principal axis.  The rim starts at ``rim_width``
+    (narrowed where that band would hold more than :data:`NARROW_RIM_SHARE` of the
+    boundary area) and is widened (by half its start width, at
     most ``max_widen`` times, and never beyond :data:`MAX_RIM_SHARE` of the boundary area
     when it starts below that) until each side is in one piece; if a side is still in
     several, its largest piece is kept and the others join the rim.
@@ -203,7 +213,7 @@ def label_sides(mesh: TetMesh, rim_width: float, gamma: float = 20.0, ring: int 
     mesh : the rest mesh.
     rim_width : geodesic half width of the rim along the boundary (mm), e.g. 5 voxels.
     gamma, ring : spectral clustering parameters.
-    max_widen : how many times the rim may grow by ``rim_width / 2`` to keep each side in
+    max_widen : how many times the rim may grow by half its start width to keep each side in
         one piece.
     hull_tol : distance (mm) within which boundary area counts as on the convex hull
         (default ``rim_width / 5``, one voxel for the default rim).
@@ -255,7 +265,8 @@ def label_sides(mesh: TetMesh, rim_width: float, gamma: float = 20.0, ring: int 
             if len(seeds) else np.full(len(bv), np.inf))
     forced = (np.zeros(len(bv), bool) if forced_rim is None
               else np.asarray(forced_rim, bool)[bv])
-    width = rim_width
+    width, narrowed = _rim_width_for(rim_width, dist, forced, areas, edge)
+    step = 0.5 * width
     rim, absorbed = absorb_small_islands(adj, (dist <= width) | forced, maternal, areas,
                                          ISLAND_SHARE)
     base_share = float(areas[rim].sum()) / total
@@ -263,14 +274,14 @@ def label_sides(mesh: TetMesh, rim_width: float, gamma: float = 20.0, ring: int 
     for _ in range(max_widen):
         if _sides_connected(adj, rim, maternal) or rim.all():
             break
-        wider, moved = absorb_small_islands(adj, (dist <= width + 0.5 * rim_width) | forced,
+        wider, moved = absorb_small_islands(adj, (dist <= width + step) | forced,
                                             maternal, areas, ISLAND_SHARE)
         # The widening may not take a rim that started thin beyond the cap: a bilobed
         # placenta's lobes are not to be joined by eating its sides.
         if float(areas[wider].sum()) / total > max(MAX_RIM_SHARE, base_share):
             cap_hit = True
             break
-        rim, absorbed, width = wider, moved, width + 0.5 * rim_width
+        rim, absorbed, width = wider, moved, width + step
     else:
         cap_hit = not _sides_connected(adj, rim, maternal)
     rim, pieces, verts_moved = keep_largest_pieces(adj, rim, maternal, areas)
@@ -287,7 +298,8 @@ def label_sides(mesh: TetMesh, rim_width: float, gamma: float = 20.0, ring: int 
     labels = np.full(mesh.n_verts, INTERIOR, np.int64)
     labels[bv] = np.where(rim, RIM, np.where(maternal, MATERNAL, FETAL))
     margin = float(share[0] - share[1])
-    info = {"rim_width": float(width), "islands_to_rim": int(absorbed),
+    info = {"rim_width": float(width), "rim_narrowed": bool(narrowed),
+            "islands_to_rim": int(absorbed),
             "hull_area_share": [float(x) for x in share], "side_margin": margin,
             "ambiguous": bool(margin < SIDE_MARGIN),
             "n_fetal": int((labels == FETAL).sum()),
@@ -299,9 +311,33 @@ def label_sides(mesh: TetMesh, rim_width: float, gamma: float = 20.0, ring: int 
             "pieces_to_rim": int(pieces), "verts_to_rim": int(verts_moved),
             "forced_rim": int(forced.sum())}
     if info["n_fetal"] == 0 or info["n_maternal"] == 0:
-        raise ValueError("side labelling found no fetal or no maternal vertices outside "
-                         f"the rim (rim width {width:.3g} mm is too wide for this mesh)")
+        cut = float(areas[forced].sum()) / total
+        raise SideLabelError(
+            "side labelling found no fetal or no maternal surface outside the rim "
+            f"(rim {info['rim_share']:.0%} of the boundary, {cut:.0%} of it cut by the "
+            f"field of view, rim width {width:.3g} mm): the placenta is too small, too "
+            "thin or too much of it lies outside the field of view to tell its sides",
+            cut_share=cut)
     return labels, info
+
+
+def _rim_width_for(rim_width, dist, forced, areas, edge):
+    """The rim half width to use, and whether it was narrowed.
+
+    ``rim_width`` unless the band it gives would hold more than :data:`NARROW_RIM_SHARE`
+    of the boundary area outside the ``forced`` rim, as on a small or thin placenta
+    where a fixed width in voxels swallows the sides; then the width whose band holds
+    :data:`NARROW_RIM_SHARE` of it (the area-weighted quantile of the distance to the split),
+    but never under one mean boundary edge.
+    """
+    free = ~forced & np.isfinite(dist)
+    total = float(areas[~forced].sum())
+    if float(areas[free & (dist <= rim_width)].sum()) <= NARROW_RIM_SHARE * total:
+        return float(rim_width), False
+    order = np.argsort(dist[free], kind="stable")
+    cdf = np.cumsum(areas[free][order]) / total
+    k = min(int(np.searchsorted(cdf, NARROW_RIM_SHARE)), len(order) - 1)
+    return float(max(dist[free][order][k], edge)), True
 
 
 def _robust_split(points, normals, adj, areas, gamma, ring):
