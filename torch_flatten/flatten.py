@@ -6,6 +6,7 @@ import math
 import numbers
 import time
 from dataclasses import dataclass, field
+from typing import Optional
 
 import numpy as np
 import torch
@@ -14,14 +15,16 @@ from . import _ext
 from .align import template_frame
 from .energy import FlattenEnergy, per_mesh_sum
 from .errors import ArgumentError
+from .frame import (InPlaneFrame, LandmarkLocation, check_landmark, in_plane_frame,
+                    locate_landmark)
 from .mesh import MeshError, TetMesh
 from .metrics import count_flipped, map_metrics
 from .optim import DIRECTIONS, FlipFreeGD, make_direction
 from .sides import label_sides, swap_sides as _swap_sides
 from .template import FETAL, INTERIOR, MATERNAL, RIM, half_height_from_mesh, template_targets
 
-__all__ = ["FlattenResult", "flatten_mesh", "flatten_batch", "relax", "RelaxResult",
-           "check_positive", "check_nonnegative", "check_max_iter", "check_method",
+__all__ = ["FlattenResult", "PreparedMesh", "flatten_mesh", "flatten_batch", "relax",
+           "RelaxResult", "check_positive", "check_nonnegative", "check_max_iter", "check_method",
            "check_dtype", "check_device", "check_labels", "check_solver_args"]
 
 log = logging.getLogger("torch_flatten")
@@ -98,7 +101,8 @@ def check_device(device, name="device"):
     try:
         dev = torch.device(device)
     except (RuntimeError, TypeError, ValueError):
-        raise ArgumentError(name, f"not a device: {device!r}; use 'cpu' or 'cuda[:n]'") from None
+        raise ArgumentError(name, f"{device!r} is not a device; use 'cpu' or "
+                                  "'cuda[:n]'") from None
     if dev.type == "cpu":
         return dev
     if dev.type != "cuda":
@@ -177,7 +181,7 @@ def check_solver_args(*, lam=1.0, voxel_size=1.0, h=None, h_init=None, tol=0.0, 
             "device": check_device(device)}
 
 
-_OVERRIDES = ("labels", "h", "h_init", "voxel_size", "lam", "swap_sides")
+_OVERRIDES = ("labels", "h", "h_init", "voxel_size", "lam", "swap_sides", "landmark")
 
 
 def _check_item(item, i):
@@ -188,6 +192,8 @@ def _check_item(item, i):
     for key in ("h", "h_init"):
         if key in item:
             item[key] = check_positive(f"meshes[{i}][{key!r}]", item[key], optional=True)
+    if "landmark" in item:
+        item["landmark"] = check_landmark(item["landmark"], f"meshes[{i}]['landmark']")
     if item.get("rim_vertices") is not None:
         r = np.asarray(item["rim_vertices"])
         n = len(item["verts"])
@@ -215,7 +221,10 @@ class FlattenResult:
         flip-free bound).
     metrics : the metrics dict of docs/outputs.md.
     per_tet_distortion, log2_detJ : (K,); log2_edge_ratio : (K, 6).
-    center, rotation : the rigid alignment used as the start, ``(rest - center) @ rotation.T``.
+    center, rotation : the rigid pose the solve started from, in the framed template
+        coordinates of ``verts``: ``(rest_verts - center) @ rotation.T`` (rotation proper).
+    frame : the in-plane rigid motion applied after the solve
+        (:class:`~torch_flatten.frame.InPlaneFrame`, docs/frame.md); ``metrics["frame"]``.
     """
 
     verts: np.ndarray
@@ -235,6 +244,7 @@ class FlattenResult:
     log2_edge_ratio: np.ndarray
     center: np.ndarray
     rotation: np.ndarray
+    frame: Optional[InPlaneFrame] = None
     extra: dict = field(default_factory=dict)
 
 
@@ -250,10 +260,66 @@ def _unpack(item):
     return {"verts": verts, "tets": tets}
 
 
+@dataclass
+class PreparedMesh:
+    """One mesh ready for the solver (:func:`flatten_batch`): labelled, posed, weighted.
+
+    Attributes
+    ----------
+    mesh : the :class:`~torch_flatten.mesh.TetMesh` (world mm, tets positively oriented).
+    labels : (N,) 0 interior, 1 fetal, 2 maternal, 3 rim; label_info : how they were
+        chosen (:func:`~torch_flatten.sides.label_sides`'s info, ``given``, ``swapped``).
+    t_labels : seconds spent labelling.
+    h : half height (mm), the given value or the start of the fit; h0 : the same in
+        solver units; fit_h : h is solved for.
+    center, rotation : the start pose, ``(verts - center) @ rotation.T``
+        (:func:`~torch_flatten.align.template_frame`).
+    voxel_size : solver unit (mm); lam : distortion weight.
+    rest : (N, 3) the start pose in solver units; tets : (K, 4) int64.
+    tet_weight : (K,) ``lam`` times the normalised volumes; target, vert_weight : (N,)
+        template heights and weights; side_sign : (N,) +1 fetal, -1 maternal, 0 else.
+    landmark : (3,) world mm, or None: fixes the in-plane frame (:mod:`torch_flatten.frame`).
+    landmark_location : where it lies on ``mesh`` (located before the solve, so that a
+        landmark off the placenta fails fast).
+    landmark_name : the landmark's argument name in errors.
+    """
+
+    mesh: TetMesh
+    labels: np.ndarray
+    label_info: dict
+    t_labels: float
+    h: float
+    h0: float
+    fit_h: bool
+    center: np.ndarray
+    rotation: np.ndarray
+    voxel_size: float
+    lam: float
+    rest: np.ndarray
+    tets: np.ndarray
+    tet_weight: np.ndarray
+    target: np.ndarray
+    vert_weight: np.ndarray
+    side_sign: np.ndarray
+    landmark: Optional[np.ndarray] = None
+    landmark_location: Optional[LandmarkLocation] = None
+    landmark_name: str = "landmark"
+
+    def energy_part(self) -> dict:
+        """The mesh entry of :meth:`FlattenEnergy.concatenate` (its documented keys)."""
+        return {"rest": self.rest, "tets": self.tets, "tet_weight": self.tet_weight,
+                "target": self.target, "vert_weight": self.vert_weight, "fit_h": self.fit_h,
+                "h0": self.h0, "side_sign": self.side_sign}
+
+
 def _prepare(item, *, labels, h, lam, voxel_size, dtype, rim_voxels, h_init=None, fit_h=None,
-             swap_sides=False, labels_name="labels"):
+             swap_sides=False, labels_name="labels", landmark=None,
+             landmark_name="landmark") -> PreparedMesh:
     t0 = time.perf_counter()
     mesh = TetMesh(item["verts"], item["tets"], dtype=dtype)
+    loc = (None if landmark is None else
+           locate_landmark(landmark, mesh.verts, mesh.tets, mesh.boundary_faces,
+                           name=landmark_name))
     if labels is not None:
         labels = check_labels(labels, mesh, labels_name)
         label_info = {"given": True}
@@ -280,12 +346,13 @@ def _prepare(item, *, labels, h, lam, voxel_size, dtype, rim_voxels, h_init=None
     center, rot = template_frame(mesh, labels)
     rest = (mesh.verts - center) @ rot.T / voxel_size
     target, weight = template_targets(labels, mesh.normalized_boundary_areas(), h / voxel_size)
-    return {"mesh": mesh, "labels": labels, "h": h, "center": center, "rotation": rot,
-            "voxel_size": float(voxel_size), "label_info": label_info,
-            "t_labels": t_labels, "rest": rest, "tets": mesh.tets, "lam": float(lam),
-            "tet_weight": lam * mesh.normalized_volumes(), "target": target,
-            "vert_weight": weight, "fit_h": fit, "h0": h / voxel_size,
-            "side_sign": np.where(labels == FETAL, 1.0, np.where(labels == MATERNAL, -1.0, 0.0))}
+    return PreparedMesh(
+        mesh=mesh, labels=labels, label_info=label_info, t_labels=t_labels, h=h,
+        h0=h / voxel_size, fit_h=bool(fit), center=center, rotation=rot,
+        voxel_size=float(voxel_size), lam=float(lam), rest=rest, tets=mesh.tets,
+        tet_weight=lam * mesh.normalized_volumes(), target=target, vert_weight=weight,
+        side_sign=np.where(labels == FETAL, 1.0, np.where(labels == MATERNAL, -1.0, 0.0)),
+        landmark=landmark, landmark_location=loc, landmark_name=landmark_name)
 
 
 def _side_metrics(info):
@@ -360,16 +427,16 @@ def _split_history(history, b):
 def flatten_batch(meshes, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
                   method="newton", tol=1e-4, rtol=0.0, max_iter=None, device=None,
                   dtype=torch.float64, rim_voxels=5.0, h_init=None, fit_h=None,
-                  swap_sides=False, callback=None, progress=False):
+                  swap_sides=False, landmark=None, callback=None, progress=False):
     """Flatten several meshes in one solver run (concatenated, per-mesh convergence).
 
     Parameters
     ----------
     meshes : list of ``(verts, tets)`` pairs, :class:`TetMesh` or dicts with ``verts``,
         ``tets`` and optionally ``labels``, ``h``, ``h_init``, ``voxel_size``, ``lam``,
-        ``swap_sides`` overriding the shared keyword arguments for that mesh, and
-        ``rim_vertices`` ((M,) indices of input vertices that must be rim: the faces cut
-        by the field of view).
+        ``swap_sides``, ``landmark`` overriding the shared keyword arguments for that mesh,
+        and ``rim_vertices`` ((M,) indices of input vertices that must be rim: the faces
+        cut by the field of view).
     Other parameters : as :func:`flatten_mesh`, shared by all meshes.
 
     Returns
@@ -390,6 +457,7 @@ def flatten_batch(meshes, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
     lam, voxel_size, h, h_init = args["lam"], args["voxel_size"], args["h"], args["h_init"]
     tol, rtol, max_iter, rim_voxels = args["tol"], args["rtol"], args["max_iter"], args["rim_voxels"]
     device = args["device"]
+    landmark = check_landmark(landmark)
     if len(meshes) == 0:
         return []
     t0 = time.perf_counter()
@@ -407,8 +475,12 @@ def flatten_batch(meshes, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
                               swap_sides=item.get("swap_sides", swap_sides),
                               # The paper's plain descent keeps h fixed (as the paper
                               # does): its unit-norm steps barely move the h row.
-                              fit_h=fit_h if fit_h is not None else method_name != "gd"))
-    energy = FlattenEnergy.concatenate(parts, device=device, dtype=dtype)
+                              fit_h=fit_h if fit_h is not None else method_name != "gd",
+                              landmark=item["landmark"] if "landmark" in item else landmark,
+                              landmark_name=(f"meshes[{i}]['landmark']" if "landmark" in item
+                                             else "landmark")))
+    energy = FlattenEnergy.concatenate([p.energy_part() for p in parts], device=device,
+                                       dtype=dtype)
     t_prep = time.perf_counter() - t0
     t1 = time.perf_counter()
     x, opt, gnorm, final = _run(energy, energy.rest, method=method, tol=tol, rtol=rtol,
@@ -418,38 +490,48 @@ def flatten_batch(meshes, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
     vm = energy.vert_mesh.cpu().numpy()
     results = []
     for b, part in enumerate(parts):
-        mesh, vs = part["mesh"], part["voxel_size"]
+        mesh, vs = part.mesh, part.voxel_size
         flat = x[vm == b] * vs
-        if part["fit_h"]:                     # the last row is the fitted h
-            part["h"], flat = float(flat[-1, 2]), flat[:-1]
-        metrics, per_tet = map_metrics(mesh.verts, flat, mesh.tets, part["labels"],
-                                       part["h"], vs)
+        h_b = part.h
+        if part.fit_h:                        # the last row is the fitted h
+            h_b, flat = float(flat[-1, 2]), flat[:-1]
+        # The energy is blind to in-plane rigid motions: fix the pose (docs/frame.md).
+        frame = in_plane_frame(mesh.verts, flat, mesh.tets, mesh.boundary_faces,
+                               part.landmark, location=part.landmark_location,
+                               name=part.landmark_name)
+        flat = frame.apply(flat)
+        metrics, per_tet = map_metrics(mesh.verts, flat, mesh.tets, part.labels, h_b, vs)
         if metrics["flipped_tets"] != 0:      # the line search makes this impossible
             raise RuntimeError(f"solver returned {metrics['flipped_tets']} inverted tets")
         metrics.update(iterations=int(opt.iterations[b]), converged=bool(opt.converged[b]),
                        stop_reason=opt.stop_reason[b], grad_norm=float(gnorm[b]),
-                       energy=float(final[b]), method=method_name, lam=part["lam"],
+                       energy=float(final[b]), method=method_name, lam=part.lam,
                        mesh_reoriented=bool(mesh.reoriented),
-                       h_fitted=bool(part["fit_h"]), h_start_mm=float(part["h0"] * vs),
-                       backend=_ext.backend(device), sides=_side_metrics(part["label_info"]),
-                       seconds={"labels": part["t_labels"], "prepare": t_prep,
+                       h_fitted=bool(part.fit_h), h_start_mm=float(part.h0 * vs),
+                       backend=_ext.backend(device), sides=_side_metrics(part.label_info),
+                       frame=frame.to_metrics(),
+                       seconds={"labels": part.t_labels, "prepare": t_prep,
                                 "solve": t_solve, "total": time.perf_counter() - t0})
+        # The start pose in the framed coordinates: (rest - center) @ rotation.T.
+        center = part.center + frame.shift @ part.rotation
+        rotation = frame.rotation @ part.rotation
         results.append(FlattenResult(
             verts=flat, tets=mesh.tets.copy(), rest_verts=mesh.verts.copy(),
-            vertex_map=mesh.vertex_map.copy(), labels=part["labels"], h=part["h"],
+            vertex_map=mesh.vertex_map.copy(), labels=part.labels, h=h_b,
             iterations=int(opt.iterations[b]), converged=bool(opt.converged[b]),
             stop_reason=opt.stop_reason[b], grad_norm=float(gnorm[b]),
             history=_split_history(opt.history, b), metrics=metrics,
             per_tet_distortion=per_tet["distortion"], log2_detJ=per_tet["log2_detJ"],
-            log2_edge_ratio=per_tet["log2_edge_ratio"], center=part["center"],
-            rotation=part["rotation"], extra={"label_info": part["label_info"]}))
+            log2_edge_ratio=per_tet["log2_edge_ratio"], center=center,
+            rotation=rotation, frame=frame, extra={"label_info": part.label_info}))
     return results
 
 
 def flatten_mesh(verts, tets, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
                  method="newton", tol=1e-4, rtol=0.0, max_iter=None, device=None,
                  dtype=torch.float64, rim_voxels=5.0, h_init=None, fit_h=None,
-                 swap_sides=False, rim_vertices=None, callback=None, progress=False):
+                 swap_sides=False, rim_vertices=None, landmark=None, callback=None,
+                 progress=False):
     """Flatten one placenta tet mesh onto the two-plane template.
 
     Parameters
@@ -482,12 +564,17 @@ def flatten_mesh(verts, tets, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
     rim_vertices : (M,) indices of input vertices that are rim whatever the labelling
         finds, e.g. the boundary cut by the field of view
         (:func:`torch_flatten.meshing.field_of_view_cut`); ignored with ``labels``.
+    landmark : (3,) a point in world mm (same space as ``verts``), e.g. the cord
+        insertion: the flat map is turned about z so that its flat position lies on the
+        +x axis seen from the map's centre.  Without it, the patient's superior axis
+        points along +y (docs/frame.md).  It must lie within 20 mm of the mesh.
     callback : ``callback(iteration, x, optimizer)`` after every iteration.
 
     Returns
     -------
     FlattenResult
-        ``metrics["mesh_reoriented"]`` is True when every input tet was negatively
+        In its in-plane frame (docs/frame.md; ``metrics["frame"]`` says which rule fixed
+        it).  ``metrics["mesh_reoriented"]`` is True when every input tet was negatively
         oriented (a mirrored mesh) and the mesh was turned over as a whole.
 
     Raises
@@ -496,13 +583,14 @@ def flatten_mesh(verts, tets, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
         A bad argument value: ``lam``, ``voxel_size``, ``rim_voxels`` must be finite and
         > 0, ``h`` / ``h_init`` finite and > 0 when given, ``tol`` and ``rtol`` finite and
         >= 0, ``max_iter`` an integer >= 1, ``method`` a known name, ``dtype`` float32 or
-        float64, ``device`` one that exists; ``labels`` as :func:`check_labels` says.
+        float64, ``device`` one that exists; ``labels`` as :func:`check_labels` says;
+        ``landmark`` not three finite numbers or farther than 20 mm from the mesh.
     MeshError
         A mesh that cannot be flattened: tets of both orientations (a tangled mesh),
         degenerate tets, several pieces, ... (see :class:`~torch_flatten.mesh.TetMesh`).
     """
     return flatten_batch([{"verts": verts, "tets": tets, "rim_vertices": rim_vertices}],
-                         labels=labels, h=h, lam=lam,
+                         labels=labels, h=h, lam=lam, landmark=landmark,
                          voxel_size=voxel_size, method=method, tol=tol, rtol=rtol,
                          max_iter=max_iter, device=device, dtype=dtype, rim_voxels=rim_voxels,
                          h_init=h_init, fit_h=fit_h, swap_sides=swap_sides,
