@@ -183,7 +183,7 @@ def test_non_empty_output_and_device(tmp_path, capsys):
         err = capsys.readouterr().err
         assert rc == 2
         assert err == ("torch-flatten: error: --device: 'cuda' requested but CUDA is not "
-                       "available here\n")
+                       "available here; use 'cpu'\n")
     rc = main([good, "--out", str(tmp_path / "o"), "--device", "gpu"])
     err = capsys.readouterr().err
     assert rc == 2 and err.startswith("torch-flatten: error: --device: 'gpu' is not a device")

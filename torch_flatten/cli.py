@@ -5,7 +5,8 @@ Flatten one subject::
     torch-flatten SEG [--image IMG] --out DIR [--label N | --threshold T]
                   [--device cpu|cuda] [--lam L] [--tets N] [--template-voxel MM]
                   [--mesher lattice|ftetwild] [--mesh PATH] [--h MM] [--max-iter N]
-                  [--swap-sides] [--force] [--no-preview] [--quiet]
+                  [--swap-sides] [--landmark X,Y,Z | --landmark-mask FILE]
+                  [--force] [--no-preview] [--quiet]
 
 Flatten a cohort (the options of ``scripts/flatten_cohort.py``)::
 
@@ -16,7 +17,8 @@ original grid of a flattened subject::
 
     torch-flatten unflatten RESULT_DIR VOLUME --out OUT.nii.gz [--order 0|1]
 
-The output files are described in docs/outputs.md.  A line goes to stderr when each stage
+The output files are described in docs/outputs.md, the flat map's in-plane frame (and
+``--landmark``) in docs/frame.md.  A line goes to stderr when each stage
 starts (``torch-flatten: tets ...``) and when it ends (with its seconds), a one-screen
 summary at the end to stdout.
 
@@ -45,7 +47,7 @@ EXIT_SUSPECT = 3
 _OPTION = {"device": "--device", "lam": "--lam", "target_tets": "--tets",
            "voxel_size": "--template-voxel", "h": "--h", "max_iter": "--max-iter",
            "label": "--label", "threshold": "--threshold", "out_dir": "--out",
-           "swap_sides": "--swap-sides"}
+           "swap_sides": "--swap-sides", "landmark": "--landmark"}
 
 
 def _err(msg):
@@ -64,6 +66,18 @@ def _positive(text):
     if not (math.isfinite(v) and v > 0):
         raise argparse.ArgumentTypeError(f"must be a finite number > 0 (got {text})")
     return v
+
+
+def _point(text):
+    parts = text.replace(" ", "").split(",")
+    try:
+        v = [float(x) for x in parts]
+    except ValueError:
+        v = []
+    if len(v) != 3 or not all(math.isfinite(x) for x in v):
+        raise argparse.ArgumentTypeError(f"must be three finite numbers X,Y,Z (world mm), "
+                                         f"got {text!r}")
+    return tuple(v)
 
 
 def _int_at_least(low):
@@ -134,6 +148,15 @@ def build_parser():
                    help="exchange the fetal and maternal sides of the automatic labelling "
                         "(for a placenta that came out upside down; pair it with --mesh "
                         "OLD_OUT/mesh.npz and a new --out to keep the same mesh)")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--landmark", type=_point, default=None, metavar="X,Y,Z",
+                       help="a point in world mm (the segmentation's space, e.g. the cord "
+                            "insertion) within 20 mm of the placenta: the flat map is "
+                            "turned so that it lies on the template +x axis (default: the "
+                            "patient's superior direction along +y; see docs/frame.md)")
+    where.add_argument("--landmark-mask", metavar="FILE", default=None,
+                       help="a NIfTI mask (any grid) whose non-zero voxels' world centroid "
+                            "is the landmark")
     p.add_argument("--force", action="store_true",
                    help="replace an output folder that holds a previous torch-flatten "
                         "result (and nothing else)")
@@ -220,6 +243,16 @@ def _sides_line(sides):
             + (", swapped by --swap-sides" if sides.get("swapped") else ""))
 
 
+def _frame_line(frame):
+    if not frame:
+        return "n/a"
+    if frame["rule"] == "landmark":
+        return (f"landmark on +x (turned {frame['angle_deg']:+.1f} deg, "
+                f"{frame['landmark_distance_mm']:.1f} mm outside the mesh)")
+    return (f"{frame['rule']} along +y (turned {frame['angle_deg']:+.1f} deg, in-plane "
+            f"share {frame['axis_projection'][frame['rule']]:.2f})")
+
+
 def _summary(out):
     m = out["metrics"]
     s = m["seconds"]
@@ -237,6 +270,7 @@ def _summary(out):
         f"  distortion  above min {m['distortion_above_min']:.4f}, log2 detJ mean "
         f"{m['log2_detJ']['mean']:+.3f} std {m['log2_detJ']['std']:.3f}, flipped {m['flipped_tets']}",
         f"  sides       {_sides_line(m.get('sides', {}))}",
+        f"  frame       {_frame_line(m.get('frame') or {})}",
         f"  coords      {m['coords']['voxels']} voxels, {m['coords']['extrapolated_voxels']} "
         "outside the mesh (extrapolated)",
         f"  status      {m.get('status', 'ok').upper()}"
@@ -285,19 +319,27 @@ def main(argv=None) -> int:
         warnings.simplefilter("always")
         warnings.showwarning = show
         try:
-            from .pipeline import flatten_subject
+            from .pipeline import flatten_subject, landmark_from_mask
 
+            landmark = args.landmark
+            if args.landmark_mask is not None:
+                landmark = landmark_from_mask(args.landmark_mask)
             out = flatten_subject(args.seg, args.image, args.out, label=args.label,
                                   threshold=args.threshold, device=args.device, lam=args.lam,
                                   target_tets=args.tets, voxel_size=args.voxel_size,
                                   force=args.force, mesh=args.mesh, h=args.h,
                                   progress=progress, solver_options=opts,
-                                  preview=not args.no_preview, mesher=args.mesher)
+                                  preview=not args.no_preview, mesher=args.mesher,
+                                  landmark=landmark)
         except InputError as exc:           # OutputDirError included
             _err(str(exc))
             return 2
         except ArgumentError as exc:
-            _err(f"{_OPTION.get(exc.name, exc.name)}: {exc.problem}")
+            if exc.name == "landmark" and args.landmark_mask is not None:
+                _err(f"{args.landmark_mask}: the centroid of this landmark mask, "
+                     f"{exc.problem}")
+            else:
+                _err(f"{_OPTION.get(exc.name, exc.name)}: {exc.problem}")
             return 2
         except OutputWriteError as exc:
             _err(str(exc))

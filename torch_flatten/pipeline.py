@@ -23,8 +23,12 @@ For cohorts the work is split in stages that can run in different places:
 :func:`prepare_subject` (load .. tets: CPU-bound, returns a picklable
 :class:`PreparedSubject`, run it in a process pool), the solve (one
 :func:`torch_flatten.flatten_batch` over many prepared subjects on the device) and
-:func:`finish_subject` (resample + write).  :func:`flatten_subject` is exactly
+:func:`finish_subject` (:func:`resample_subject`, the quality check,
+:func:`subject_metrics`, :func:`write_subject`).  :func:`flatten_subject` is exactly
 ``prepare_subject`` + ``flatten_mesh`` + ``finish_subject``.
+
+A ``landmark`` (world mm, e.g. the cord insertion; :func:`landmark_from_mask` turns a mask
+into one) fixes the flat map's in-plane rotation (docs/frame.md).
 """
 from __future__ import annotations
 
@@ -39,6 +43,8 @@ import torch
 
 from . import imaging, meshing, qc
 from .errors import ArgumentError, InputError
+from .flatten import check_device
+from .frame import LANDMARK_REACH_MM, check_landmark
 from .outputs import (OUTPUT_FILES, RESULT_KEY, check_output_dir, remove_stale_stages,
                       result_marker, staged_output_dir, write_json, write_nifti,
                       write_preview, write_vtu)
@@ -47,23 +53,13 @@ from .preview import write_side_preview
 from .sides import image_side_evidence
 from .resample import FlatMap
 
-__all__ = ["flatten_subject", "prepare_subject", "finish_subject", "PreparedSubject",
-           "STAGES", "OUTPUT_FILES"]
+__all__ = ["flatten_subject", "prepare_subject", "finish_subject", "resample_subject",
+           "subject_metrics", "write_subject", "landmark_from_mask", "PreparedSubject",
+           "ResampledSubject", "STAGES", "OUTPUT_FILES"]
 
 STAGES = ("load", "mask", "surface", "tets", "labels", "solve", "resample", "write")
 # flat_labels voxel values (docs/outputs.md); the solver's vertex labels are 0..3.
 VOXEL_LABELS = {"fetal": 1, "maternal": 2, "rim": 3, "interior": 4}
-
-
-def _check_device(device):
-    try:
-        dev = torch.device(device)
-    except (RuntimeError, TypeError, ValueError) as exc:
-        raise ArgumentError("device", f"{device!r} is not a device (expected cpu or "
-                                      f"cuda[:n]): {exc}") from None
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ArgumentError("device", f"{device!r} requested but CUDA is not available here")
-    return str(dev)
 
 
 class _Progress:
@@ -163,6 +159,7 @@ class PreparedSubject:
         field-of-view cut (they become rim); empty when the volume does not cut it.
     fov_cut : :func:`torch_flatten.imaging.fov_cut` of the mask (``voxels``,
         ``area_mm2``, ``share``).
+    landmark : (3,) world mm that fixes the in-plane frame (docs/frame.md), or None.
     """
 
     seg_path: str
@@ -187,6 +184,7 @@ class PreparedSubject:
     threshold: object = None
     cut_vertices: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     fov_cut: dict = field(default_factory=dict)
+    landmark: object = None
 
     @property
     def zooms(self) -> np.ndarray:
@@ -204,17 +202,21 @@ class PreparedSubject:
 
     def solver_input(self) -> dict:
         """The mesh entry for :func:`torch_flatten.flatten_batch` (``verts``, ``tets``,
-        ``h``, ``voxel_size``), exactly what :func:`flatten_subject` solves."""
+        ``h``, ``voxel_size``, ``rim_vertices`` and ``landmark`` when there is one),
+        exactly what :func:`flatten_subject` solves."""
         # A given h is used as is; the distance-transform estimate only starts the fit
         # (h is solved for jointly with the vertices).
         key = "h" if self.h_source == "given" else "h_init"
-        return {"verts": self.verts, "tets": self.tets, key: self.h,
-                "voxel_size": self.voxel_min, "rim_vertices": self.cut_vertices}
+        inp = {"verts": self.verts, "tets": self.tets, key: self.h,
+               "voxel_size": self.voxel_min, "rim_vertices": self.cut_vertices}
+        if self.landmark is not None:
+            inp["landmark"] = self.landmark
+        return inp
 
 
 def prepare_subject(seg, image=None, *, label=None, threshold=None, target_tets=6500,
                     mesh=None, h=None, progress=None, mesh_options=None, keep_image=True,
-                    mesher=meshing.DEFAULT_METHOD):
+                    mesher=meshing.DEFAULT_METHOD, landmark=None):
     """Load, validate, clean the mask and mesh one subject (the CPU-bound stages).
 
     Parameters are those of :func:`flatten_subject` (``mesher`` and ``mesh_options`` go
@@ -228,7 +230,10 @@ def prepare_subject(seg, image=None, *, label=None, threshold=None, target_tets=
     Raises
     ------
     InputError : a problem with an input file (names the file).
+    ArgumentError : ``landmark`` not three finite numbers, or farther than 20 mm from the
+        cleaned mask (checked before meshing).
     """
+    landmark = check_landmark(landmark)
     seconds = {}
     notes = []
     prog = _Progress(progress)
@@ -257,6 +262,8 @@ def prepare_subject(seg, image=None, *, label=None, threshold=None, target_tets=
     notes.extend(prep.warnings)
     h_source = "given" if h is not None else "edt_p95"
     h_mm = float(h) if h is not None else imaging.half_height_from_mask(prep.mask, zooms)
+    if landmark is not None:
+        _check_landmark_near(landmark, prep.mask, segv.affine, segv.path)
     report("mask", t0, f"{int(prep.mask.sum())} voxels, {prep.n_components} piece(s), "
                        f"h = {h_mm:.2f} mm")
     # ---- surface + tets ----------------------------------------------------------
@@ -297,7 +304,43 @@ def prepare_subject(seg, image=None, *, label=None, threshold=None, target_tets=
         tets=np.asarray(tets, np.int64), mesh_info=mesh_info, seconds=seconds, notes=notes,
         image=imgv if keep_image else None,
         image_frames=(imgv.n_frames if imgv is not None else 0), threshold=threshold,
-        cut_vertices=cut, fov_cut=dict(prep.cut))
+        cut_vertices=cut, fov_cut=dict(prep.cut), landmark=landmark)
+
+
+def _check_landmark_near(landmark, mask, affine, seg_path):
+    """Refuse, before meshing, a landmark far from the cleaned mask (the solver refuses
+    one more than 20 mm from the mesh; the mask's voxel centres lie within a voxel of it)."""
+    world = np.argwhere(mask) @ affine[:3, :3].T + affine[:3, 3]
+    d = float(np.sqrt(((world - landmark) ** 2).sum(1)).min())
+    reach = LANDMARK_REACH_MM + float(imaging.voxel_sizes(affine).max())
+    if d > reach:
+        raise ArgumentError("landmark", f"{np.round(landmark, 1).tolist()} (world mm) lies "
+                                        f"{d:.1f} mm from the placenta in {seg_path}; a "
+                                        f"landmark must be within {LANDMARK_REACH_MM:g} mm "
+                                        "of it (world mm, the segmentation's space)")
+
+
+def landmark_from_mask(path) -> np.ndarray:
+    """(3,) world mm: the centroid of the non-zero voxels of a NIfTI mask (any grid).
+
+    Raises
+    ------
+    InputError
+        The file cannot be read as a 3D volume (:func:`torch_flatten.imaging.load_nifti`),
+        has several frames, or has no non-zero finite voxel.
+    """
+    vol = imaging.load_nifti(path, "landmark mask")
+    data = np.asarray(vol.data)
+    if data.ndim == 4:
+        if data.shape[3] != 1:
+            raise InputError(vol.path, f"landmark mask has {data.shape[3]} frames; a 3D mask "
+                                       "is needed")
+        data = data[..., 0]
+    on = np.isfinite(data) & (data != 0)
+    if not on.any():
+        raise InputError(vol.path, "landmark mask has no non-zero voxel")
+    ijk = np.argwhere(on).mean(0)
+    return ijk @ vol.affine[:3, :3].T + vol.affine[:3, 3]
 
 
 def _given_mesh_cut(verts, tets, segv, where):
@@ -321,59 +364,58 @@ def _swap_sides_command(prepared, out_dir):
             f"--mesh {os.path.join(out, 'mesh.npz')}")
 
 
-def finish_subject(prepared, result, out_dir, *, device="cpu", voxel_size=None, force=False,
-                   preview=True, progress=None, solve_seconds=None, extra_metrics=None,
-                   swap_hint=None, _t_start=None):
-    """Resample and write one solved subject (the last stages of :func:`flatten_subject`).
+@dataclass
+class ResampledSubject:
+    """A solved subject resampled (:func:`resample_subject`): what the write step writes.
+
+    Attributes
+    ----------
+    map : the :class:`~torch_flatten.resample.FlatMap` (input grid <-> template grid).
+    spacing : template grid spacing (mm).
+    image : the image :class:`~torch_flatten.imaging.Volume` resampled, or None (then
+        the cleaned mask was).
+    flat_image : (X', Y', Z'[, T]) float32; flat_mask, flat_labels : (X', Y', Z') uint8
+        (docs/outputs.md).
+    coords : (X, Y, Z, 3) float32 template mm of the input voxels (NaN outside the mask);
+        coords_info : ``voxels``, ``extrapolated_voxels``, ``max_extrapolation_bary``.
+    seconds : time spent.
+    """
+
+    map: FlatMap
+    spacing: float
+    image: object
+    flat_image: np.ndarray
+    flat_mask: np.ndarray
+    flat_labels: np.ndarray
+    coords: np.ndarray
+    coords_info: dict
+    seconds: float
+
+
+def resample_subject(prepared, result, *, device="cpu", voxel_size=None) -> ResampledSubject:
+    """Resample a solved subject: image, mask and labels on the template grid; template
+    coordinates on the input grid.
 
     Parameters
     ----------
-    prepared : :class:`PreparedSubject` from :func:`prepare_subject`.
-    result : its :class:`~torch_flatten.FlattenResult` (from ``flatten_mesh`` or one entry
-        of ``flatten_batch`` over ``prepared.solver_input()``).
-    out_dir, device, voxel_size, force, preview, progress : as :func:`flatten_subject`.
-    solve_seconds : seconds of labels + solve charged to this subject (default: the
-        solver's own total; in a batch pass this subject's share).
-    extra_metrics : dict merged into metrics.json (e.g. a cohort's bookkeeping).
-    swap_hint : what the ambiguous-sides warning tells the user to do (default: the
-        ``torch-flatten ... --swap-sides --mesh`` command for this subject).
+    prepared : :class:`PreparedSubject`; result : its
+        :class:`~torch_flatten.FlattenResult`.
+    device : where the resampling runs; voxel_size : template spacing (mm), default the
+        smallest input voxel size.
 
     Returns
     -------
-    dict as :func:`flatten_subject`.
+    :class:`ResampledSubject`
     """
-    t_fin = time.perf_counter()
-    device = _check_device(device)
-    inputs = prepared.input_files()
-    remove_stale_stages(out_dir)
-    check_output_dir(out_dir, force, inputs)
-    prog = _Progress(progress)
-    res = result
-    seconds = dict(prepared.seconds)
-    notes = list(prepared.notes)
-    sides = res.metrics.get("sides", {})
-    vox_min = prepared.voxel_min
-    s_solver = dict(res.metrics.get("seconds", {}))
-    t_flat = float(solve_seconds) if solve_seconds is not None else float(s_solver.get("total", 0.0))
-    seconds["labels"] = float(s_solver.get("labels", 0.0))
-    seconds["solve"] = max(t_flat - seconds["labels"], 0.0)
-    if progress is not None:
-        counts = np.bincount(np.asarray(res.labels), minlength=4)
-        prog.end("labels", seconds["labels"], f"{counts[1]} fetal, {counts[2]} maternal, "
-                                              f"{counts[3]} rim vertices")
-        prog.end("solve", seconds["solve"], f"{res.iterations} iterations, "
-                 f"{'converged' if res.converged else 'NOT converged'} "
-                 f"({res.metrics.get('stop_reason', '')}), |grad| {res.grad_norm:.2g}")
-    # ---- resample ------------------------------------------------------------------
-    prog.start("resample", "template image, mask and labels; coordinates on the input grid")
     t0 = time.perf_counter()
+    device = str(check_device(device))
     imgv = prepared.image
     if imgv is None and prepared.image_path is not None:
         ref = imaging.Volume(np.zeros(prepared.shape3, np.uint8), prepared.affine,
                              prepared.header, prepared.seg_path)
         imgv = imaging.load_image(prepared.image_path, ref)
-    spacing = float(voxel_size) if voxel_size is not None else vox_min
-    fmap = FlatMap.from_result(res, prepared.shape3, prepared.affine, spacing=spacing,
+    spacing = float(voxel_size) if voxel_size is not None else prepared.voxel_min
+    fmap = FlatMap.from_result(result, prepared.shape3, prepared.affine, spacing=spacing,
                                device=device)
     flat_mask = fmap.flat_mask()
     source = imgv.data if imgv is not None else prepared.mask.astype(np.float32)
@@ -383,35 +425,27 @@ def finish_subject(prepared, result, out_dir, *, device="cpu", voxel_size=None, 
                                   mask=prepared.mask if imgv is not None else None)
     flat_labels = fmap.flat_labels()
     coords, cinfo = fmap.coords(prepared.mask)
-    report_t = time.perf_counter() - t0
-    seconds["resample"] = report_t
-    if progress is not None:
-        prog.end("resample", report_t, f"template {fmap.template_shape} at {spacing:g} mm, "
-                                       f"{int(flat_mask.sum())} voxels inside; "
-                                       f"{cinfo['extrapolated_voxels']} of {cinfo['voxels']} "
-                                       "input voxels extrapolated")
-    # ---- quality control -----------------------------------------------------------
-    if (sides.get("ambiguous") and not sides.get("swapped")
-            and not _image_settles(prepared, res, imgv)):
-        msg = (f"the fetal/maternal choice is ambiguous (convex-hull area share "
-               f"{sides['maternal_hull_share']:.2f} maternal vs {sides['fetal_hull_share']:.2f} "
-               "fetal): check sides.png; if the placenta is upside down, "
-               + (swap_hint or "rerun " + _swap_sides_command(prepared, out_dir)))
-        notes.append(msg)
-        warnings.warn(f"{prepared.seg_path}: {msg}", stacklevel=2)
-    report = _quality(prepared, res, imgv, notes)
-    # ---- write ---------------------------------------------------------------------
-    prog.start("write", f"to {out_dir}")
-    t0 = time.perf_counter()
-    metrics = {RESULT_KEY: result_marker("subject"), "status": report.status, **res.metrics}
-    metrics["solver_seconds"] = s_solver
-    zooms = prepared.zooms
+    return ResampledSubject(map=fmap, spacing=spacing, image=imgv, flat_image=flat_image,
+                            flat_mask=flat_mask, flat_labels=flat_labels, coords=coords,
+                            coords_info=cinfo, seconds=time.perf_counter() - t0)
+
+
+def subject_metrics(prepared, result, resampled, report, *, device, notes,
+                    extra_metrics=None) -> dict:
+    """The ``metrics.json`` of a subject (docs/outputs.md), ``seconds`` not yet included.
+
+    ``report`` is the :class:`~torch_flatten.qc.QCReport` of the result; ``notes`` the
+    warnings collected.
+    """
+    imgv, fmap = resampled.image, resampled.map
+    metrics = {RESULT_KEY: result_marker("subject"), "status": report.status, **result.metrics}
+    metrics["solver_seconds"] = dict(result.metrics.get("seconds", {}))
     metrics.update({
         "inputs": {"segmentation": os.path.abspath(prepared.seg_path),
                    "image": os.path.abspath(imgv.path) if imgv is not None else None,
                    "label": prepared.label, "threshold": prepared.threshold,
                    "shape": list(prepared.shape3),
-                   "voxel_size_mm": zooms.tolist(), "affine": prepared.affine.tolist(),
+                   "voxel_size_mm": prepared.zooms.tolist(), "affine": prepared.affine.tolist(),
                    "frames": imgv.n_frames if imgv is not None else 0},
         "mask": {"voxels": int(prepared.mask.sum()), "raw_voxels": prepared.raw_voxels,
                  "components": prepared.n_components,
@@ -420,24 +454,53 @@ def finish_subject(prepared, result, out_dir, *, device="cpu", voxel_size=None, 
         # A distance-transform h only starts the joint fit (solver's h_fitted / h_start_mm).
         "h_source": (f"fitted from {prepared.h_source} {prepared.h:.2f} mm"
                      if result.metrics.get("h_fitted") else prepared.h_source),
-        "template": {"shape": list(fmap.template_shape), "spacing_mm": spacing,
+        "template": {"shape": list(fmap.template_shape), "spacing_mm": resampled.spacing,
                      "affine": fmap.template_affine.tolist(),
-                     "voxels_inside": int(flat_mask.sum())},
-        "coords": cinfo, "qc": report.to_dict(), "warnings": notes,
+                     "voxels_inside": int(resampled.flat_mask.sum())},
+        "coords": resampled.coords_info, "qc": report.to_dict(), "warnings": notes,
     })
     metrics["mesh"]["fov_cut"] = dict(prepared.fov_cut)
     if extra_metrics:
         metrics.update(extra_metrics)
+    return metrics
+
+
+def write_subject(prepared, result, resampled, metrics, out_dir, *, force=False,
+                  preview=True, seconds=None, started_at=None):
+    """Write a resampled subject's outputs (docs/outputs.md) into ``out_dir``, staged.
+
+    Parameters
+    ----------
+    prepared, result, resampled : the subject (:class:`PreparedSubject`, its
+        :class:`~torch_flatten.FlattenResult`, :class:`ResampledSubject`).
+    metrics : :func:`subject_metrics`; ``metrics["seconds"]`` is added here, from
+        ``seconds`` (per stage) with ``write``, ``mesh`` and ``total`` filled in.
+    out_dir, force, preview : as :func:`flatten_subject`.
+    started_at : ``time.perf_counter()`` when the subject's work began (for
+        ``seconds.total``); default: now, less the stage times in ``seconds``.
+
+    Returns
+    -------
+    dict as :func:`flatten_subject` (without ``result`` and ``map``).
+    """
+    t0 = time.perf_counter()
+    seconds = dict(seconds or {})
+    if started_at is None:
+        started_at = t0 - sum(float(seconds.get(k, 0.0)) for k in STAGES[:-1])
+    res, fmap, imgv = result, resampled.map, resampled.image
+    sides = res.metrics.get("sides", {})
     tr = None
     if imgv is not None and imgv.data.ndim == 4:
         z = imgv.header.get_zooms()
         tr = float(z[3]) if len(z) > 3 else None
-    with staged_output_dir(out_dir, force, inputs) as stage:
+    with staged_output_dir(out_dir, force, prepared.input_files()) as stage:
         p = lambda name: os.path.join(stage, name)  # noqa: E731
-        write_nifti(p("flat_image.nii.gz"), flat_image, fmap.template_affine, tr=tr)
-        write_nifti(p("flat_mask.nii.gz"), flat_mask, fmap.template_affine, dtype=np.uint8)
-        write_nifti(p("flat_labels.nii.gz"), flat_labels, fmap.template_affine, dtype=np.uint8)
-        write_nifti(p("coords.nii.gz"), coords, prepared.affine, prepared.header,
+        write_nifti(p("flat_image.nii.gz"), resampled.flat_image, fmap.template_affine, tr=tr)
+        write_nifti(p("flat_mask.nii.gz"), resampled.flat_mask, fmap.template_affine,
+                    dtype=np.uint8)
+        write_nifti(p("flat_labels.nii.gz"), resampled.flat_labels, fmap.template_affine,
+                    dtype=np.uint8)
+        write_nifti(p("coords.nii.gz"), resampled.coords, prepared.affine, prepared.header,
                     intent="vector")
         point = {"labels": np.asarray(res.labels, np.int32)}
         cell = {"distortion": np.asarray(res.per_tet_distortion, np.float64),
@@ -452,31 +515,109 @@ def finish_subject(prepared, result, out_dir, *, device="cpu", voxel_size=None, 
                      f"{metrics['iterations']} it, distortion above min "
                      f"{metrics['distortion_above_min']:.3f}, template distance p95 "
                      f"{metrics['template_distance_vox']['p95']:.2f} vox")
-            write_preview(p("preview.png"), flat_image, flat_mask, flat_labels,
-                          fmap.template_affine, res.h, res.per_tet_distortion,
-                          res.log2_detJ, title=title, mask_only=imgv is None)
-            stamp = ("SUSPECT" if report.status == "suspect" else
+            write_preview(p("preview.png"), resampled.flat_image, resampled.flat_mask,
+                          resampled.flat_labels, fmap.template_affine, res.h,
+                          res.per_tet_distortion, res.log2_detJ, title=title,
+                          mask_only=imgv is None)
+            status = metrics.get("status", "ok")
+            stamp = ("SUSPECT" if status == "suspect" else
                      "AMBIGUOUS" if sides.get("ambiguous") and not sides.get("swapped")
                      and sides.get("settled_by") != "image" else None)
             write_side_preview(p("sides.png"), imgv.data if imgv is not None else None,
                                prepared.mask, prepared.affine, res.rest_verts,
                                boundary_faces(res.tets), res.labels, stamp=stamp,
                                title=f"{os.path.basename(prepared.seg_path)}: sides on the "
-                                     f"input grid ({report.status})")
+                                     f"input grid ({status})")
         seconds["write"] = time.perf_counter() - t0
         seconds["mesh"] = seconds["mask"] + seconds.get("surface", 0.0) + seconds["tets"]
-        if _t_start is not None:
-            seconds["total"] = time.perf_counter() - _t_start
-        else:
-            seconds["total"] = (sum(float(seconds.get(k, 0.0)) for k in STAGES[:4])
-                                + t_flat + time.perf_counter() - t_fin)
+        seconds["total"] = time.perf_counter() - started_at
         metrics["seconds"] = {k: float(seconds.get(k, 0.0)) for k in
                               STAGES + ("mesh", "total")}
         write_json(p("metrics.json"), metrics)
         files = sorted(f for f in os.listdir(stage) if f in OUTPUT_FILES)
-    prog.end("write", seconds["write"], f"{len(files)} files in {out_dir}")
     return {"out_dir": os.path.abspath(out_dir), "files": files, "metrics": metrics,
-            "seconds": metrics["seconds"], "warnings": notes, "result": res, "map": fmap}
+            "seconds": metrics["seconds"], "warnings": metrics.get("warnings", [])}
+
+
+def finish_subject(prepared, result, out_dir, *, device="cpu", voxel_size=None, force=False,
+                   preview=True, progress=None, solve_seconds=None, extra_metrics=None,
+                   swap_hint=None, started_at=None):
+    """Resample, check and write one solved subject (the last stages of
+    :func:`flatten_subject`): :func:`resample_subject`, the quality check,
+    :func:`subject_metrics` and :func:`write_subject`.
+
+    Parameters
+    ----------
+    prepared : :class:`PreparedSubject` from :func:`prepare_subject`.
+    result : its :class:`~torch_flatten.FlattenResult` (from ``flatten_mesh`` or one entry
+        of ``flatten_batch`` over ``prepared.solver_input()``).
+    out_dir, device, voxel_size, force, preview, progress : as :func:`flatten_subject`.
+    solve_seconds : seconds of labels + solve charged to this subject (default: the
+        solver's own total; in a batch pass this subject's share).
+    extra_metrics : dict merged into metrics.json (e.g. a cohort's bookkeeping).
+    swap_hint : what the ambiguous-sides warning tells the user to do (default: the
+        ``torch-flatten ... --swap-sides --mesh`` command for this subject).
+    started_at : ``time.perf_counter()`` when the subject's work began (for
+        ``seconds.total``); default: the stage times added up.
+
+    Returns
+    -------
+    dict as :func:`flatten_subject`.
+    """
+    t_fin = time.perf_counter()
+    device = str(check_device(device))
+    remove_stale_stages(out_dir)
+    check_output_dir(out_dir, force, prepared.input_files())
+    prog = _Progress(progress)
+    res = result
+    seconds = dict(prepared.seconds)
+    notes = list(prepared.notes)
+    sides = res.metrics.get("sides", {})
+    s_solver = dict(res.metrics.get("seconds", {}))
+    t_flat = float(solve_seconds) if solve_seconds is not None else float(s_solver.get("total", 0.0))
+    seconds["labels"] = float(s_solver.get("labels", 0.0))
+    seconds["solve"] = max(t_flat - seconds["labels"], 0.0)
+    if started_at is None:
+        started_at = t_fin - sum(float(seconds.get(k, 0.0)) for k in STAGES[:4]) - t_flat
+    if progress is not None:
+        counts = np.bincount(np.asarray(res.labels), minlength=4)
+        prog.end("labels", seconds["labels"], f"{counts[1]} fetal, {counts[2]} maternal, "
+                                              f"{counts[3]} rim vertices")
+        prog.end("solve", seconds["solve"], f"{res.iterations} iterations, "
+                 f"{'converged' if res.converged else 'NOT converged'} "
+                 f"({res.metrics.get('stop_reason', '')}), |grad| {res.grad_norm:.2g}")
+    # ---- resample ------------------------------------------------------------------
+    prog.start("resample", "template image, mask and labels; coordinates on the input grid")
+    rs = resample_subject(prepared, res, device=device, voxel_size=voxel_size)
+    seconds["resample"] = rs.seconds
+    cinfo = rs.coords_info
+    prog.end("resample", rs.seconds, f"template {rs.map.template_shape} at {rs.spacing:g} mm, "
+                                     f"{int(rs.flat_mask.sum())} voxels inside; "
+                                     f"{cinfo['extrapolated_voxels']} of {cinfo['voxels']} "
+                                     "input voxels extrapolated")
+    # ---- quality control -----------------------------------------------------------
+    imgv = rs.image
+    if (sides.get("ambiguous") and not sides.get("swapped")
+            and not _image_settles(prepared, res, imgv)):
+        msg = (f"the fetal/maternal choice is ambiguous (convex-hull area share "
+               f"{sides['maternal_hull_share']:.2f} maternal vs {sides['fetal_hull_share']:.2f} "
+               "fetal): check sides.png; if the placenta is upside down, "
+               + (swap_hint or "rerun " + _swap_sides_command(prepared, out_dir)))
+        notes.append(msg)
+        warnings.warn(f"{prepared.seg_path}: {msg}", stacklevel=2)
+    frame_note = (res.metrics.get("frame") or {}).get("note")
+    if frame_note:
+        notes.append(frame_note)
+        warnings.warn(f"{prepared.seg_path}: {frame_note}", stacklevel=2)
+    report = _quality(prepared, res, imgv, notes)
+    # ---- write ---------------------------------------------------------------------
+    prog.start("write", f"to {out_dir}")
+    metrics = subject_metrics(prepared, res, rs, report, device=device, notes=notes,
+                              extra_metrics=extra_metrics)
+    out = write_subject(prepared, res, rs, metrics, out_dir, force=force, preview=preview,
+                        seconds=seconds, started_at=started_at)
+    prog.end("write", out["seconds"]["write"], f"{len(out['files'])} files in {out_dir}")
+    return {**out, "warnings": notes, "result": res, "map": rs.map}
 
 
 def _side_evidence(prepared, res, imgv):
@@ -534,7 +675,7 @@ def _quality(prepared, res, imgv, notes):
 def flatten_subject(seg, image=None, out_dir=None, *, label=None, threshold=None,
                     device="cpu", lam=1.0, target_tets=6500, voxel_size=None, force=False,
                     mesh=None, h=None, progress=None, solver_options=None, mesh_options=None,
-                    preview=True, mesher=meshing.DEFAULT_METHOD):
+                    preview=True, mesher=meshing.DEFAULT_METHOD, landmark=None):
     """Flatten one subject: segmentation (+ image) NIfTI in, the outputs of
     docs/outputs.md in ``out_dir``.
 
@@ -572,6 +713,10 @@ def flatten_subject(seg, image=None, out_dir=None, *, label=None, threshold=None
     mesh_options : extra keyword arguments for :func:`torch_flatten.meshing.mesh_mask`
         (lattice: ``sigma_mm``, ``spacing_mm``; ftetwild: ``num_threads``, ``epsilon``).
     preview : write ``preview.png``.
+    landmark : (x, y, z) world mm (the segmentation's world space), e.g. the cord
+        insertion: it fixes the flat map's in-plane rotation (its flat position lies on
+        +x); without it the patient's superior axis points along +y (docs/frame.md).
+        Within 20 mm of the placenta.
 
     Returns
     -------
@@ -582,7 +727,7 @@ def flatten_subject(seg, image=None, out_dir=None, *, label=None, threshold=None
     ------
     InputError : a problem with an input file (names the file), including an output
         folder that cannot be used (``OutputDirError``, also a ``ValueError``).
-    ArgumentError : a bad argument value (``device``, ...).
+    ArgumentError : a bad argument value (``device``, ``landmark``, ...).
     OutputWriteError : writing an output file failed (an ``OSError``: disk full, ...);
         nothing was written.
     MeshError / RuntimeError : meshing or solving failed.
@@ -592,21 +737,23 @@ def flatten_subject(seg, image=None, out_dir=None, *, label=None, threshold=None
     if out_dir is None:
         raise ArgumentError("out_dir", "an output folder is required")
     t_start = time.perf_counter()
-    device = _check_device(device)
+    device = str(check_device(device))
+    landmark = check_landmark(landmark)
     remove_stale_stages(out_dir)
     check_output_dir(out_dir, force, _inputs(seg, image, mesh))   # fail fast, before any work
     prepared = prepare_subject(seg, image, label=label, threshold=threshold,
                                target_tets=target_tets, mesh=mesh, h=h, progress=progress,
-                               mesh_options=mesh_options, keep_image=True, mesher=mesher)
+                               mesh_options=mesh_options, keep_image=True, mesher=mesher,
+                               landmark=landmark)
     _Progress(progress).start("solve", f"labels and solve, {len(prepared.tets)} tets on "
                                        f"{device}")
     t0 = time.perf_counter()
     inp = prepared.solver_input()
     res = flatten_mesh(inp["verts"], inp["tets"], labels=None, h=inp.get("h"),
                        h_init=inp.get("h_init"), lam=lam, voxel_size=inp["voxel_size"],
-                       rim_vertices=inp["rim_vertices"], device=device,
-                       **dict(solver_options or {}))
+                       rim_vertices=inp["rim_vertices"], landmark=inp.get("landmark"),
+                       device=device, **dict(solver_options or {}))
     t_flat = time.perf_counter() - t0
     return finish_subject(prepared, res, out_dir, device=device, voxel_size=voxel_size,
                           force=force, preview=preview, progress=progress,
-                          solve_seconds=t_flat, _t_start=t_start)
+                          solve_seconds=t_flat, started_at=t_start)
