@@ -2,8 +2,9 @@
 
 - a landmark fixes the frame: the same mesh under random rigid motions gives the same flat
   map, where the solver's own pose (principal axes) does not for a round placenta;
-- without a landmark the superior axis does: the same world object on two scanner grids
-  gives the same flat map (the same world points land on the same flat points);
+- without a landmark an anatomical axis does (for the conftest phantom the anterior one:
+  its plane is within 25 deg of perpendicular to superior): the same world object on two
+  scanner grids gives the same flat map (the same world points on the same flat points);
 - the framing is exact: energy and every distortion metric unchanged, rotation proper,
   fetal side still +z; the anterior axis takes over when superior is the thickness axis;
 - the command line's --landmark / --landmark-mask, and their bad inputs.
@@ -120,10 +121,14 @@ def test_landmark_frame_is_the_same_under_rigid_motions(moved):
         np.testing.assert_allclose(r.center, ref.center @ q.T + t, atol=1e-6)
 
 
-@pytest.mark.slow
-def test_framing_changes_pose_only(moved):
-    verts, tets, labels = moved["verts"], moved["tets"], moved["labels"]
-    for r in moved["results"][:2]:
+def test_framing_changes_pose_only():
+    verts, tets, labels = round_bowl(n=4)
+    side = np.flatnonzero(labels == 3)
+    results = torch_flatten.flatten_batch(
+        [(verts, tets), {"verts": verts, "tets": tets, "landmark": verts[side[0]]}],
+        labels=labels, **{**SOLVE, "max_iter": 6})      # converged or not: exact framing
+    assert [r.metrics["frame"]["rule"] for r in results] == ["anterior", "landmark"]
+    for r in results:
         rot = r.frame.rotation
         assert np.linalg.det(rot) == pytest.approx(1.0, abs=1e-12)
         np.testing.assert_array_equal(rot[2], [0.0, 0.0, 1.0])
@@ -292,7 +297,7 @@ def test_two_scanner_grids_give_the_same_flat_map(tmp_path):
         flats.append((_flat_of(_interior_world_points(semi), res), res))
         zooms.append(prep.voxel_min)
     (fa, ra), (fb, rb) = flats
-    assert ra.metrics["frame"]["rule"] == rb.metrics["frame"]["rule"]
+    assert ra.metrics["frame"]["rule"] == rb.metrics["frame"]["rule"] == "anterior"
     vox = min(zooms)
     gap = np.linalg.norm(fa[:, :2] - fb[:, :2], axis=1) / vox
     assert gap.max() < 1.0, gap
