@@ -130,3 +130,18 @@ def test_field_of_view_cut_is_flattened_with_the_cut_as_rim(tmp_path):
     img = nib.load(files["seg"])
     cut, _ = field_of_view_cut(res.rest_verts, res.tets, img.affine, img.shape)
     assert len(cut) == m["sides"]["cut_rim_vertices"] and np.all(res.labels[cut] == 3)
+
+
+def test_a_placenta_mostly_outside_the_field_of_view_is_refused_with_exit_2(tmp_path, capsys):
+    # fov_cut seed 7: an 8-voxel strip with 40 % of its surface on the volume border,
+    # where no fetal or maternal side survives the rim.  A clear input error naming the
+    # segmentation (exit 2), and nothing written.
+    from torch_flatten import phantoms
+    ph = phantoms.make_family("fov_cut", seed=7)
+    files = phantoms.write_phantom(ph, str(tmp_path / "in"), "c")
+    out = tmp_path / "out"
+    rc = main([files["seg"], "--out", str(out), "--no-preview", "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert files["seg"] in err and "field of view" in err and "sides" in err
+    assert not out.exists() or not os.listdir(out)

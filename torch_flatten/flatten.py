@@ -364,6 +364,7 @@ def _side_metrics(info):
             "fetal_hull_share": float(share[1]), "margin": float(info["side_margin"]),
             "ambiguous": bool(info["ambiguous"]), "swapped": info["swapped"],
             "rim_width_mm": float(info["rim_width"]),
+            "rim_narrowed": bool(info.get("rim_narrowed", False)),
             # The safeguards of label_sides: which split was taken and how the rim grew.
             "split": int(info.get("split", 2)), "split_share": info.get("split_share"),
             "maternal_area_share": (info.get("side_area_share") or [None, None])[0],

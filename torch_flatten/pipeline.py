@@ -42,7 +42,7 @@ import numpy as np
 import torch
 
 from . import imaging, meshing, qc
-from .errors import ArgumentError, InputError
+from .errors import ArgumentError, InputError, SideLabelError
 from .flatten import check_device
 from .frame import LANDMARK_REACH_MM, check_landmark
 from .outputs import (OUTPUT_FILES, RESULT_KEY, check_output_dir, remove_stale_stages,
@@ -672,6 +672,16 @@ def _quality(prepared, res, imgv, notes):
     return report
 
 
+def refuse_clipped(exc, seg):
+    """Raise :class:`InputError` for ``seg`` when side labelling failed on a scan clipped
+    by the field of view (``exc.cut_share > 0``): the input, not the mesh, is the
+    problem.  Returns otherwise."""
+    if exc.cut_share > 0:
+        raise InputError(seg, f"too little of the placenta lies inside the field of view "
+                              f"({exc.cut_share:.0%} of its surface is cut by the volume's "
+                              f"border) to tell its fetal and maternal sides; {exc}") from exc
+
+
 def flatten_subject(seg, image=None, out_dir=None, *, label=None, threshold=None,
                     device="cpu", lam=1.0, target_tets=6500, voxel_size=None, force=False,
                     mesh=None, h=None, progress=None, solver_options=None, mesh_options=None,
@@ -726,7 +736,8 @@ def flatten_subject(seg, image=None, out_dir=None, *, label=None, threshold=None
     Raises
     ------
     InputError : a problem with an input file (names the file), including an output
-        folder that cannot be used (``OutputDirError``, also a ``ValueError``).
+        folder that cannot be used (``OutputDirError``, also a ``ValueError``) and a
+        placenta so clipped by the field of view that its sides cannot be told apart.
     ArgumentError : a bad argument value (``device``, ``landmark``, ...).
     OutputWriteError : writing an output file failed (an ``OSError``: disk full, ...);
         nothing was written.
@@ -749,10 +760,14 @@ def flatten_subject(seg, image=None, out_dir=None, *, label=None, threshold=None
                                        f"{device}")
     t0 = time.perf_counter()
     inp = prepared.solver_input()
-    res = flatten_mesh(inp["verts"], inp["tets"], labels=None, h=inp.get("h"),
-                       h_init=inp.get("h_init"), lam=lam, voxel_size=inp["voxel_size"],
-                       rim_vertices=inp["rim_vertices"], landmark=inp.get("landmark"),
-                       device=device, **dict(solver_options or {}))
+    try:
+        res = flatten_mesh(inp["verts"], inp["tets"], labels=None, h=inp.get("h"),
+                           h_init=inp.get("h_init"), lam=lam, voxel_size=inp["voxel_size"],
+                           rim_vertices=inp["rim_vertices"], landmark=inp.get("landmark"),
+                           device=device, **dict(solver_options or {}))
+    except SideLabelError as exc:
+        refuse_clipped(exc, seg)
+        raise
     t_flat = time.perf_counter() - t0
     return finish_subject(prepared, res, out_dir, device=device, voxel_size=voxel_size,
                           force=force, preview=preview, progress=progress,
