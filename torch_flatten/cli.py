@@ -259,6 +259,9 @@ def main(argv=None) -> int:
     if argv and argv[0] == "cohort":
         from .cohort import main as cohort_main
         return cohort_main(argv[1:], prog=f"{PROG} cohort")
+    if argv and argv[0] == "atlas":
+        from .atlas_cli import main as atlas_main
+        return atlas_main(argv[1:], prog=f"{PROG} atlas")
     args = build_parser().parse_args(argv)
 
     from .errors import ArgumentError, InputError, MeshError

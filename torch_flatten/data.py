@@ -175,12 +175,22 @@ class FlattenedCohort(torch.utils.data.Dataset):
     coords_shape : fixed crop / pad of ``coords``.
     image : serve ``image`` (False: masks and labels only, faster).
     transform : callable applied to each sample dict.
+    grid : a common :class:`~torch_flatten.atlas.AtlasGrid` (``build_atlas(...).grid``,
+        :func:`~torch_flatten.atlas.common_grid` or ``AtlasGrid.load(atlas_dir)``): serve
+        every subject resampled onto it, as :func:`torch_flatten.atlas.load_aligned`
+        (same shape for all, aligned in its frame, the values of the atlas stack;
+        docs/atlas.md); not with ``shape`` / ``coords_shape``.
 
     ``ds[i]`` is the sample dict of the module docstring.
     """
 
     def __init__(self, root, ids=None, *, coords=False, shape=None, coords_shape=None,
-                 image=True, transform=None, include_suspect=False):
+                 image=True, transform=None, include_suspect=False, grid=None):
+        if grid is not None and (shape is not None or coords_shape is not None):
+            from .errors import ArgumentError
+            raise ArgumentError("grid", "not with shape / coords_shape: the grid fixes "
+                                        "the shape")
+        self.grid = grid
         self.root = os.path.abspath(os.fspath(root))
         if not os.path.isdir(self.root):
             raise FileNotFoundError(f"{self.root}: no such cohort folder")
@@ -211,8 +221,14 @@ class FlattenedCohort(torch.utils.data.Dataset):
 
     def __getitem__(self, i):
         sid = self.ids[i]
-        s = load_sample(os.path.join(self.root, sid), sid, coords=self.coords,
-                        shape=self.shape, coords_shape=self.coords_shape, image=self.image)
+        if self.grid is not None:
+            from .atlas import load_aligned
+            s = load_aligned(os.path.join(self.root, sid), self.grid, sid,
+                             coords=self.coords, image=self.image)
+        else:
+            s = load_sample(os.path.join(self.root, sid), sid, coords=self.coords,
+                            shape=self.shape, coords_shape=self.coords_shape,
+                            image=self.image)
         return self.transform(s) if self.transform is not None else s
 
     def metrics(self, i):
