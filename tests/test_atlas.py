@@ -102,6 +102,9 @@ def test_mean_std_count_by_hand_on_shifted_grids_and_spacings(boxes):
     np.testing.assert_allclose(atlas.mean, mean.reshape(shape), rtol=1e-6, equal_nan=True)
     np.testing.assert_allclose(atlas.std, std.reshape(shape), rtol=1e-5, equal_nan=True)
     np.testing.assert_array_equal(atlas.stack, vals.reshape((3,) + shape).astype(np.float32))
+    again = build_atlas(boxes)                              # deterministic
+    assert all(np.array_equal(getattr(atlas, k), getattr(again, k), equal_nan=True)
+               for k in ("mean", "std", "count", "stack"))
 
 
 def test_identity_when_grids_coincide(tmp_path):
@@ -210,7 +213,7 @@ def test_radius_frame_puts_scaled_copies_on_each_other(tmp_path):
     assert z[covered].min() == pytest.approx(-1, abs=0.2) and \
         z[covered].max() == pytest.approx(1, abs=0.2)
     # In template mm the same two placentas do not line up.
-    mm = build_atlas(root, frame="mm")
+    mm = build_atlas(root, frame="mm", spacing=2.0)
     assert (mm.count == 1).sum() > (mm.count == 2).sum()
 
 
@@ -280,9 +283,9 @@ def _run(capsys, *argv):
 
 def test_cli_writes_the_atlas_and_reports_left_out(boxes, tmp_path, capsys):
     out = tmp_path / "atlas"
-    rc, so, se = _run(capsys, boxes, "--out", out, "--frame", "radius")
+    rc, so, se = _run(capsys, boxes, "--out", out, "--frame", "radius", "--no-picture")
     assert rc == 0, se
-    assert sorted(os.listdir(out)) == sorted(ATLAS_FILES)
+    assert sorted(os.listdir(out)) == sorted(set(ATLAS_FILES) - {"atlas.png"})
     assert se.count("resampled") == 3                      # progress per subject
     meta = json.loads((out / "atlas.json").read_text())
     assert meta["torch_flatten"]["kind"] == "atlas" and meta["grid"]["frame"] == "radius"
@@ -347,7 +350,7 @@ def test_bad_arguments():
 
 
 @pytest.mark.slow
-def test_atlas_of_a_flattened_phantom_cohort(ref):
+def test_atlas_of_a_flattened_phantom_cohort(ref, tmp_path, capsys):
     atlas = build_atlas(ref["out"], frame="radius")
     ids = FlattenedCohort(ref["out"]).ids
     assert [s.id for s in atlas.subjects] == ids and ids
@@ -364,3 +367,10 @@ def test_atlas_of_a_flattened_phantom_cohort(ref):
         lab = smp["labels"][0].numpy()
         assert z[lab == 1].mean() > 0.5 > -0.5 > z[lab == 2].mean()
     assert np.array_equal(atlas.count, np.isfinite(atlas.stack).sum(0))
+    # The command line on it, with the picture (a PNG of the three maps).
+    out = tmp_path / "atlas"
+    rc, so, se = _run(capsys, ref["out"], "--out", out, "--frame", "radius")
+    assert rc == 0, se
+    assert sorted(os.listdir(out)) == sorted(ATLAS_FILES)
+    assert (out / "atlas.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    np.testing.assert_array_equal(np.load(out / "stack.npy"), atlas.stack)

@@ -241,8 +241,8 @@ def resample_subject(sample, frame, grid, *, image=True) -> Resampled:
     grid : the common :class:`AtlasGrid`.
     image : also resample the image.
 
-    Memory: the subject's own volumes, plus about 40 bytes per common voxel and 4 bytes
-    per common voxel and frame.
+    Memory: the subject's own volumes, plus about 100 bytes per common voxel and 24 per
+    common voxel and frame (transient).
     """
     import torch
 
@@ -607,9 +607,9 @@ def build_atlas(cohort_out, *, frame="mm", spacing=None, grid=None, include_susp
 
     Memory: subjects are streamed (read twice: once to check and measure, once to
     resample), so at most one subject's volumes are held at a time, plus the accumulators
-    (count int32, mean and M2 float64: about 20 + 16 T bytes per common voxel), one
-    resampled subject (about 45 + 8 T bytes per voxel) and, with ``keep_stack`` and no
-    ``stack_path``, the stack (4 S T bytes per voxel).
+    (count int32, mean and M2 float64: 4 + 16 T bytes per common voxel), the resampling
+    of one subject (about 100 + 24 T bytes per common voxel, transient) and, with
+    ``keep_stack`` and no ``stack_path``, the stack (4 S T bytes per voxel).
 
     Raises
     ------
@@ -947,7 +947,7 @@ def write_picture(path, atlas):
               aff[2, 3] - sp[2] / 2, aff[2, 3] + sp[2] * (g.shape[2] - 0.5)]
     u = "mm" if g.frame == "mm" else "radii"
     uz = "mm" if g.frame == "mm" else "h"
-    fig, axes = plt.subplots(2, 3, figsize=(13, 7.5))
+    fig, axes = plt.subplots(2, 3, figsize=(13, 7.5), layout="constrained")
     finite = np.isfinite(mean)
     vmin, vmax = (np.percentile(mean[finite], [1, 99]) if finite.any() else (0.0, 1.0))
     smax = float(np.nanpercentile(std, 99)) if np.isfinite(std).any() else 1.0
@@ -976,7 +976,6 @@ def write_picture(path, atlas):
     frames = "" if atlas.frames is None else f", frame 1 of {atlas.frames}"
     fig.suptitle(f"atlas of {len(atlas.subjects)} subjects ({g.frame} frame{frames}); "
                  f"{len(atlas.left_out)} left out")
-    fig.subplots_adjust(wspace=0.35, hspace=0.35)
     try:
         with atomic_path(path) as tmp:
             fig.savefig(tmp, dpi=PICTURE_DPI, format="png")
