@@ -367,6 +367,10 @@ def test_atlas_of_a_flattened_phantom_cohort(ref, tmp_path, capsys):
         lab = smp["labels"][0].numpy()
         assert z[lab == 1].mean() > 0.5 > -0.5 > z[lab == 2].mean()
     assert np.array_equal(atlas.count, np.isfinite(atlas.stack).sum(0))
+    # coords (input grid, template mm) come in frame coordinates: z in units of h.
+    c = FlattenedCohort(ref["out"], grid=atlas.grid, coords=True, image=False)[0]["coords"]
+    zc = c[2].numpy()[np.isfinite(c[2].numpy())]
+    assert zc.size and np.percentile(np.abs(zc), 99) < 1.3
     # The command line on it, with the picture (a PNG of the three maps).
     out = tmp_path / "atlas"
     rc, so, se = _run(capsys, ref["out"], "--out", out, "--frame", "radius")
