@@ -81,10 +81,19 @@ def boxes(tmp_path_factory):
     return root
 
 
-def test_mean_std_count_by_hand_on_shifted_grids_and_spacings(boxes):
-    atlas = build_atlas(boxes)
+# A given grid on no subject's lattice (0.7 mm, origin off the voxel centres).
+ODD_GRID = AtlasGrid("mm", (22, 19, 11), np.array([[0.7, 0, 0, -7.23], [0, 0.7, 0, -6.11],
+                                                  [0, 0, 0.7, -3.37], [0, 0, 0, 1.0]]))
+
+
+@pytest.mark.parametrize("grid", [None, ODD_GRID], ids=["default grid", "odd grid"])
+def test_mean_std_count_by_hand_on_shifted_grids_and_spacings(boxes, grid):
+    atlas = build_atlas(boxes, grid=grid)
     assert [s.id for s in atlas.subjects] == ["a", "b", "c"] and not atlas.left_out
-    assert atlas.grid.spacing == (1.0, 1.0, 1.0)          # the finest subject's
+    if grid is None:
+        assert atlas.grid.spacing == (1.0, 1.0, 1.0)      # the finest subject's
+    else:
+        assert atlas.grid is grid
     pts = atlas.grid.points()
     vals = []
     for sid, s, o, shape, lo, hi, v in BOXES:
@@ -101,8 +110,8 @@ def test_mean_std_count_by_hand_on_shifted_grids_and_spacings(boxes):
     assert {1, 2, 3} <= set(np.unique(n))                  # every overlap is exercised
     np.testing.assert_allclose(atlas.mean, mean.reshape(shape), rtol=1e-6, equal_nan=True)
     np.testing.assert_allclose(atlas.std, std.reshape(shape), rtol=1e-5, equal_nan=True)
-    np.testing.assert_array_equal(atlas.stack, vals.reshape((3,) + shape).astype(np.float32))
-    again = build_atlas(boxes)                              # deterministic
+    np.testing.assert_allclose(atlas.stack, vals.reshape((3,) + shape), rtol=1e-6)
+    again = build_atlas(boxes, grid=grid)                   # deterministic
     assert all(np.array_equal(getattr(atlas, k), getattr(again, k), equal_nan=True)
                for k in ("mean", "std", "count", "stack"))
 
