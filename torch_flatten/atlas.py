@@ -47,7 +47,8 @@ from .errors import ArgumentError, InputError, OutputDirError
 
 __all__ = ["AtlasGrid", "SubjectFrame", "AtlasSubject", "LeftOut", "Atlas", "Resampled",
            "build_atlas", "common_grid", "list_subjects", "subject_frame",
-           "resample_subject", "load_aligned", "write_atlas", "check_atlas_dir",
+           "resample_subject", "load_aligned", "write_atlas", "write_picture",
+           "check_atlas_dir", "staged_atlas_dir",
            "FRAMES", "COVER", "STD_DDOF", "ATLAS_FILES"]
 
 #: The common frames.
@@ -618,6 +619,7 @@ def build_atlas(cohort_out, *, frame="mm", spacing=None, grid=None, include_susp
     ArgumentError : a bad ``frame``, ``spacing`` or ``grid``.
     """
     from .data import load_sample
+    from .outputs import atomic_path
 
     if grid is not None:
         if not isinstance(grid, AtlasGrid):
@@ -646,7 +648,7 @@ def build_atlas(cohort_out, *, frame="mm", spacing=None, grid=None, include_susp
     stack = None
     with contextlib.ExitStack() as es:
         if stack_path is not None:
-            tmp = es.enter_context(_atomic(stack_path))
+            tmp = es.enter_context(atomic_path(stack_path))
             stack = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float32,
                                               shape=(len(subjects),) + grid.shape + tail)
         elif keep_stack:
@@ -688,14 +690,6 @@ def _any_4d(subjects):
     import nibabel as nib
 
     return len(nib.load(os.path.join(subjects[0].dir, "flat_image.nii.gz")).shape) == 4
-
-
-@contextlib.contextmanager
-def _atomic(path):
-    from .outputs import atomic_path
-
-    with atomic_path(path) as tmp:
-        yield tmp
 
 
 # ---------------------------------------------------------------------------------------
