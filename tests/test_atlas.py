@@ -334,7 +334,7 @@ def test_cli_refusals(boxes, tmp_path, capsys):
     foreign.mkdir()
     (foreign / "notes.txt").write_text("mine")
     rc, _, se = _run(capsys, boxes, "--out", foreign, "--force")
-    assert rc == 2 and "not atlas outputs (notes.txt)" in se
+    assert rc == 2 and "not torch_flatten outputs (notes.txt)" in se and "previous atlas" in se
     assert os.listdir(foreign) == ["notes.txt"]
     fake = tmp_path / "fake"
     fake.mkdir()

@@ -36,14 +36,13 @@ import io
 import json
 import math
 import os
-import shutil
-import tempfile
 from collections import Counter
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import ArgumentError, InputError, OutputDirError
+from . import outputs
+from .errors import ArgumentError, InputError
 
 __all__ = ["AtlasGrid", "SubjectFrame", "AtlasSubject", "LeftOut", "Atlas", "Resampled",
            "build_atlas", "common_grid", "list_subjects", "subject_frame",
@@ -60,6 +59,8 @@ STD_DDOF = 1
 #: The files of an atlas folder (what ``--force`` may replace).
 ATLAS_FILES = ("mean.nii.gz", "std.nii.gz", "count.nii.gz", "stack.npy", "subjects.csv",
                "atlas.json", "atlas.png")
+#: What an atlas folder is, for the output-folder checks of :mod:`torch_flatten.outputs`.
+ATLAS_OUTPUT = outputs.OutputKind("atlas", ATLAS_FILES, "atlas.json", "atlas")
 #: The largest common grid accepted (voxels), against a spacing typed in the wrong unit.
 MAX_GRID_VOXELS = 1 << 26
 _SUBJECT_FILES = ("flat_image.nii.gz", "flat_mask.nii.gz", "flat_labels.nii.gz",
@@ -695,119 +696,26 @@ def _any_4d(subjects):
 # ---------------------------------------------------------------------------------------
 # Writing an atlas folder
 # ---------------------------------------------------------------------------------------
-def _is_atlas(folder):
-    try:
-        with open(os.path.join(folder, "atlas.json")) as fh:
-            m = json.load(fh)
-    except (OSError, ValueError):
-        return False
-    from .outputs import RESULT_KEY
-    rec = m.get(RESULT_KEY) if isinstance(m, dict) else None
-    return isinstance(rec, dict) and rec.get("kind") == "atlas"
-
-
 def check_atlas_dir(out_dir, force=False, cohort=None):
     """Check, before any work, that ``out_dir`` can receive an atlas: absent or empty,
     or with ``force`` a previous atlas (its ``atlas.json`` carries the torch_flatten
     marker of kind ``atlas`` and it holds nothing but :data:`ATLAS_FILES`); never a
-    folder that is or holds the cohort or the current working directory.
+    folder that is or holds the cohort or the current working directory
+    (:func:`torch_flatten.outputs.check_output_dir` with :data:`ATLAS_OUTPUT`).
 
     Raises
     ------
     OutputDirError : naming ``out_dir`` as given and what is in the way.
     """
-    from . import outputs
-
-    given = os.fspath(out_dir)
-    out = os.path.abspath(given)
-    if os.path.lexists(out) and not os.path.isdir(out):
-        raise OutputDirError(given, "output path exists and is not a folder")
-    if not os.path.isdir(out):
-        outputs._check_creatable(given, out)
-        return
-    outputs._check_not_protected(given, out, {"cohort": cohort})
-    entries = sorted(os.listdir(out))
-    if entries:
-        if not force:
-            raise OutputDirError(given, "output folder is not empty (use --force / "
-                                        "force=True to replace a previous atlas)")
-        foreign = [e for e in entries if e not in ATLAS_FILES]
-        if foreign:
-            more = f" and {len(foreign) - 5} more" if len(foreign) > 5 else ""
-            raise OutputDirError(given, "refusing to replace the output folder: it holds "
-                                        f"files that are not atlas outputs "
-                                        f"({', '.join(foreign[:5])}{more}); --force only "
-                                        "replaces a previous atlas")
-        if not _is_atlas(out):
-            raise OutputDirError(given, "refusing to replace the output folder: its "
-                                        "atlas.json does not mark it as a torch_flatten "
-                                        "atlas; --force only replaces a previous atlas")
-    parent = os.path.dirname(out)
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise OutputDirError(given, f"cannot write the output folder: its parent folder "
-                                    f"{parent} is not writable")
+    outputs.check_output_dir(out_dir, force, {"cohort": cohort}, ATLAS_OUTPUT)
 
 
-@contextlib.contextmanager
 def staged_atlas_dir(out_dir, force=False, cohort=None):
-    """Yield a hidden staging folder beside ``out_dir``; on success it replaces
-    ``out_dir`` (checked by :func:`check_atlas_dir` before and at the end).  On failure
-    it is removed and ``out_dir`` is left as it was; a failed write raises
-    :class:`~torch_flatten.outputs.OutputWriteError` naming the file as it would have
-    been in ``out_dir``.  The staging protocol (owner files, stale-stage clean-up) is
-    :func:`torch_flatten.outputs.staged_output_dir`'s."""
-    from . import outputs
-
-    given = os.fspath(out_dir)
-    out = os.path.abspath(given)
-    outputs.remove_stale_stages(out)
-    check_atlas_dir(given, force, cohort)
-    parent = os.path.dirname(out)
-    partial, old_prefix = outputs._stage_prefixes(out)
-    try:
-        os.makedirs(parent, exist_ok=True)
-    except OSError as exc:
-        raise OutputDirError(given, f"cannot create its parent folder {parent}: "
-                                    f"{exc.strerror or exc}") from exc
-    existed = os.path.lexists(out)
-    stage = None
-    try:
-        stage = tempfile.mkdtemp(prefix=partial, dir=parent)
-        outputs._write_owner(stage)
-        yield stage
-        check_atlas_dir(given, force, cohort)
-        os.unlink(os.path.join(stage, outputs.OWNER_FILE))
-        old = None
-        if os.path.exists(out):
-            old = tempfile.mkdtemp(prefix=old_prefix, dir=parent)
-            os.rmdir(old)
-            os.replace(out, old)
-        try:
-            os.replace(stage, out)
-        except BaseException:
-            if old is not None:
-                os.replace(old, out)
-            raise
-        stage = None
-        with contextlib.suppress(OSError):       # mkdtemp made it private
-            os.chmod(out, 0o777 & ~outputs._umask())
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-    except OSError as exc:
-        if stage is not None:
-            shutil.rmtree(stage, ignore_errors=True)
-        if isinstance(exc, OutputDirError):
-            raise
-        path = getattr(exc, "path", None) or exc.filename or out
-        if stage is not None and outputs._within(os.path.abspath(os.fspath(path)), stage):
-            path = os.path.join(out, os.path.relpath(path, stage))
-        cause = exc.cause if isinstance(exc, outputs.OutputWriteError) else exc
-        raise outputs.OutputWriteError(path, cause, f"{given} was left as it was" if existed
-                                       else "nothing was written") from exc
-    except BaseException:
-        if stage is not None:
-            shutil.rmtree(stage, ignore_errors=True)
-        raise
+    """A hidden staging folder beside ``out_dir`` that replaces it on success
+    (:func:`torch_flatten.outputs.staged_output_dir` with :data:`ATLAS_OUTPUT`): on
+    failure ``out_dir`` is left as it was and a failed write raises
+    :class:`~torch_flatten.outputs.OutputWriteError` naming the file."""
+    return outputs.staged_output_dir(out_dir, force, {"cohort": cohort}, ATLAS_OUTPUT)
 
 
 SUBJECT_COLUMNS = ("id", "used", "stack_index", "status", "reason", "frames", "spacing_mm",

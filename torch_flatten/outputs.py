@@ -19,6 +19,7 @@ current working directory.
 from __future__ import annotations
 
 import contextlib
+from dataclasses import dataclass
 import errno as _errno
 import json
 import math
@@ -33,7 +34,8 @@ from .errors import InputError, OutputDirError  # noqa: F401 (re-exported)
 
 __all__ = ["atomic_path", "write_nifti", "write_json", "write_vtu", "write_preview",
            "staged_output_dir", "check_output_dir", "remove_stale_stages", "result_marker",
-           "OutputDirError", "OutputWriteError", "OUTPUT_FILES", "RESULT_KEY"]
+           "OutputDirError", "OutputWriteError", "OUTPUT_FILES", "RESULT_KEY",
+           "OutputKind", "SUBJECT"]
 
 #: The files of one subject's result folder (``preview.png`` is optional).
 OUTPUT_FILES = ("flat_image.nii.gz", "flat_mask.nii.gz", "flat_labels.nii.gz",
@@ -41,6 +43,28 @@ OUTPUT_FILES = ("flat_image.nii.gz", "flat_mask.nii.gz", "flat_labels.nii.gz",
                 "metrics.json", "preview.png", "sides.png")
 #: The metrics.json key that marks a folder as a torch_flatten result.
 RESULT_KEY = "torch_flatten"
+
+
+@dataclass(frozen=True)
+class OutputKind:
+    """What a folder the tool writes holds, so that ``force`` replaces only its own kind.
+
+    Attributes
+    ----------
+    name : how messages call a previous one (``"result"``).
+    files : every file name such a folder may hold.
+    marker_file : the JSON file whose :data:`RESULT_KEY` record marks it.
+    marker_kind : that record's ``kind``.
+    """
+
+    name: str
+    files: tuple
+    marker_file: str
+    marker_kind: str
+
+
+#: One subject's result folder.
+SUBJECT = OutputKind("result", OUTPUT_FILES, "metrics.json", "subject")
 #: The owner file inside a staging folder.
 OWNER_FILE = ".torch_flatten-owner"
 _SHOW_FOREIGN = 5
@@ -276,18 +300,19 @@ def _preview_figure(flat_image, flat_mask, flat_labels, template_affine, h, dist
     return fig, axes
 
 
-def check_output_dir(out_dir, force=False, inputs=None):
+def check_output_dir(out_dir, force=False, inputs=None, kind=SUBJECT):
     """Check, before any work, that ``out_dir`` can receive a result.
 
     Parameters
     ----------
     out_dir : the output folder (need not exist).
     force : allow replacing an existing non-empty folder, which must then hold a previous
-        torch_flatten result: its ``metrics.json`` carries :data:`RESULT_KEY` and it
-        holds nothing but :data:`OUTPUT_FILES`.
+        output of the same ``kind``: its ``kind.marker_file`` carries a :data:`RESULT_KEY`
+        record of ``kind.marker_kind`` and it holds nothing but ``kind.files``.
     inputs : ``{what: path}`` of the input files (``None`` values skipped): a folder that
         is, holds or lies above one of them is never replaced, nor one that is or holds
         the current working directory.
+    kind : :data:`SUBJECT` (a subject's result) or another :class:`OutputKind`.
 
     Raises
     ------
@@ -304,20 +329,22 @@ def check_output_dir(out_dir, force=False, inputs=None):
     entries = sorted(os.listdir(out))
     if entries:
         if not force:
-            raise OutputDirError(given, "output folder is not empty (use --force / force=True "
-                                        "to replace a previous torch_flatten result)")
-        foreign = [e for e in entries if e not in OUTPUT_FILES]
+            raise OutputDirError(given, f"output folder is not empty (use --force / force=True "
+                                        f"to replace a previous torch_flatten {kind.name})")
+        foreign = [e for e in entries if e not in kind.files]
         if foreign:
             shown = ", ".join(foreign[:_SHOW_FOREIGN])
             more = (f" and {len(foreign) - _SHOW_FOREIGN} more"
                     if len(foreign) > _SHOW_FOREIGN else "")
             raise OutputDirError(given, f"refusing to replace the output folder: it holds "
                                         f"files that are not torch_flatten outputs ({shown}"
-                                        f"{more}); --force only replaces a previous result")
-        if not _is_result(out):
-            raise OutputDirError(given, "refusing to replace the output folder: its "
-                                        "metrics.json does not mark it as a torch_flatten "
-                                        "result; --force only replaces a previous result")
+                                        f"{more}); --force only replaces a previous "
+                                        f"{kind.name}")
+        if not _is_result(out, kind):
+            raise OutputDirError(given, f"refusing to replace the output folder: its "
+                                        f"{kind.marker_file} does not mark it as a "
+                                        f"torch_flatten {kind.name}; --force only replaces "
+                                        f"a previous {kind.name}")
     parent = os.path.dirname(out)
     if not os.access(parent, os.W_OK | os.X_OK):
         raise OutputDirError(given, f"cannot write the output folder: its parent folder "
@@ -360,9 +387,9 @@ def _check_not_protected(given, out, inputs):
                                         f"the input {kind} {os.fspath(path)}")
 
 
-def _is_result(folder):
+def _is_result(folder, kind=SUBJECT):
     try:
-        with open(os.path.join(folder, "metrics.json")) as fh:
+        with open(os.path.join(folder, kind.marker_file)) as fh:
             m = json.load(fh)
     except (OSError, ValueError):
         return False
@@ -370,8 +397,8 @@ def _is_result(folder):
         return False
     rec = m.get(RESULT_KEY)
     # Cohort results written before the marker existed carry the runner's own record.
-    return ((isinstance(rec, dict) and rec.get("kind") == "subject")
-            or isinstance(m.get("cohort"), dict))
+    return ((isinstance(rec, dict) and rec.get("kind") == kind.marker_kind)
+            or (kind is SUBJECT and isinstance(m.get("cohort"), dict)))
 
 
 # ---- staging folders and their owners -------------------------------------------------
@@ -452,10 +479,10 @@ def remove_stale_stages(out_dir):
 
 
 @contextlib.contextmanager
-def staged_output_dir(out_dir, force=False, inputs=None):
+def staged_output_dir(out_dir, force=False, inputs=None, kind=SUBJECT):
     """Yield a temporary sibling folder to write into; on success it replaces ``out_dir``.
 
-    ``out_dir`` is checked as :func:`check_output_dir` (``force``, ``inputs``) before and
+    ``out_dir`` is checked as :func:`check_output_dir` (``force``, ``inputs``, ``kind``) before and
     again at the end.  On failure the staging folder is removed and ``out_dir`` is left as
     it was; a failed write raises :class:`OutputWriteError` naming the file as it would
     have been in ``out_dir``.  Stale staging folders of ``out_dir`` (their owner process
@@ -464,7 +491,7 @@ def staged_output_dir(out_dir, force=False, inputs=None):
     given = os.fspath(out_dir)
     out_dir = os.path.abspath(given)
     remove_stale_stages(out_dir)
-    check_output_dir(given, force, inputs)
+    check_output_dir(given, force, inputs, kind)
     parent = os.path.dirname(out_dir)
     partial, old_prefix = _stage_prefixes(out_dir)
     try:
@@ -478,7 +505,7 @@ def staged_output_dir(out_dir, force=False, inputs=None):
         stage = tempfile.mkdtemp(prefix=partial, dir=parent)
         _write_owner(stage)
         yield stage
-        check_output_dir(given, force, inputs)
+        check_output_dir(given, force, inputs, kind)
         os.unlink(os.path.join(stage, OWNER_FILE))
         old = None
         if os.path.exists(out_dir):
