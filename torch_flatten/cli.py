@@ -17,6 +17,11 @@ original grid of a flattened subject::
 
     torch-flatten unflatten RESULT_DIR VOLUME --out OUT.nii.gz [--order 0|1]
 
+Average a flattened cohort in one common template frame (mean, std, count maps;
+docs/atlas.md)::
+
+    torch-flatten atlas COHORT_OUT --out ATLAS_DIR [--frame mm|radius] [--spacing MM]
+
 The output files are described in docs/outputs.md, the flat map's in-plane frame (and
 ``--landmark``) in docs/frame.md.  A line goes to stderr when each stage
 starts (``torch-flatten: tets ...``) and when it ends (with its seconds), a one-screen
@@ -104,7 +109,8 @@ def build_parser():
                     "INPUT --out DIR [options]' flattens a cohort (folder or CSV manifest; "
                     "see 'torch-flatten cohort -h'); 'torch-flatten unflatten RESULT_DIR "
                     "VOLUME --out OUT' maps a template-space volume back to the original "
-                    "grid. Exit status 0: written and plausible; 3: written but flagged suspect (see "
+                    "grid; 'torch-flatten atlas COHORT_OUT --out DIR' averages a flattened "
+                    "cohort in one template frame (see 'torch-flatten atlas -h'). Exit status 0: written and plausible; 3: written but flagged suspect (see "
                     "metrics.json qc.reasons and sides.png); 2: bad input or option; 1: any "
                     "other failure.")
     p.add_argument("seg", metavar="SEG",
