@@ -843,8 +843,9 @@ def write_picture(path, atlas):
                            g.shape[axis] - 1))
 
     k, j = index(2, 0.0), index(1, 0.0)
-    ext_xy = [aff[1, 3] - sp[1] / 2, aff[1, 3] + sp[1] * (g.shape[1] - 0.5),
-              aff[0, 3] - sp[0] / 2, aff[0, 3] + sp[0] * (g.shape[0] - 0.5)]
+    # x across, y up, as in preview.png (superior up in the default frame).
+    ext_xy = [aff[0, 3] - sp[0] / 2, aff[0, 3] + sp[0] * (g.shape[0] - 0.5),
+              aff[1, 3] - sp[1] / 2, aff[1, 3] + sp[1] * (g.shape[1] - 0.5)]
     ext_xz = [aff[0, 3] - sp[0] / 2, aff[0, 3] + sp[0] * (g.shape[0] - 0.5),
               aff[2, 3] - sp[2] / 2, aff[2, 3] + sp[2] * (g.shape[2] - 0.5)]
     u = "mm" if g.frame == "mm" else "radii"
@@ -861,11 +862,11 @@ def write_picture(path, atlas):
     y_mm = aff[1, 3] + j * aff[1, 1]
     for col, (name, vol, cmap, lo, hi) in enumerate(specs):
         ax = axes[0, col]
-        im = ax.imshow(vol[:, :, k], origin="lower", cmap=cmap, vmin=lo, vmax=hi,
+        im = ax.imshow(vol[:, :, k].T, origin="lower", cmap=cmap, vmin=lo, vmax=hi,
                        extent=ext_xy, interpolation="nearest")
         ax.set_title(f"{name}, z = {z_mm:+.2f} {uz}", fontsize=10)
-        ax.set_xlabel(f"y ({u})")
-        ax.set_ylabel(f"x ({u})")
+        ax.set_xlabel(f"x ({u})")
+        ax.set_ylabel(f"y ({u})")
         ax.set_aspect("equal")
         ax = axes[1, col]
         im = ax.imshow(vol[:, j, :].T, origin="lower", cmap=cmap, vmin=lo, vmax=hi,

@@ -245,8 +245,9 @@ def _preview_figure(flat_image, flat_mask, flat_labels, template_affine, h, dist
     vmin, vmax = (np.percentile(vals, [1, 99]) if vals.size else (0.0, 1.0))
     if vmax <= vmin:
         vmax = vmin + 1.0
-    extent_xy = [aff[1, 3] - s / 2, aff[1, 3] + s * (img.shape[1] - 0.5),
-                 aff[0, 3] - s / 2, aff[0, 3] + s * (img.shape[0] - 0.5)]
+    # En-face views show template x across and y up (superior up in the default frame).
+    extent_xy = [aff[0, 3] - s / 2, aff[0, 3] + s * (img.shape[0] - 0.5),
+                 aff[1, 3] - s / 2, aff[1, 3] + s * (img.shape[1] - 0.5)]
     fig, axes = plt.subplots(2, 3, figsize=(14, 8.5))
     for ax, (name, z) in zip(axes[0], [("near fetal side", 0.6 * h), ("mid-height", 0.0),
                                        ("near maternal side", -0.6 * h)]):
@@ -254,19 +255,19 @@ def _preview_figure(flat_image, flat_mask, flat_labels, template_affine, h, dist
         if mask_only:
             # The resampled mask is ~1 everywhere inside: a grey scale would draw it white
             # on the white background.
-            m = mask[:, :, k]
+            m = mask[:, :, k].T
             ax.imshow(np.where(m, 0.5, np.nan), origin="lower", cmap="gray", vmin=0.0,
                       vmax=1.0, extent=extent_xy, interpolation="nearest")
             if m.any() and not m.all():
                 ax.contour(m.astype(np.float32), levels=[0.5], colors="k", linewidths=0.8,
                            origin="lower", extent=extent_xy)
         else:
-            sl = np.where(mask[:, :, k], img[:, :, k], np.nan)
+            sl = np.where(mask[:, :, k], img[:, :, k], np.nan).T
             im = ax.imshow(sl, origin="lower", cmap="gray", vmin=vmin, vmax=vmax,
                            extent=extent_xy, interpolation="nearest")
         ax.set_title(f"{name}: z = {z0 + k * s:+.1f} mm", fontsize=10)
-        ax.set_xlabel("template y (mm)")
-        ax.set_ylabel("template x (mm)")
+        ax.set_xlabel("template x (mm)")
+        ax.set_ylabel("template y (mm)")
         ax.set_aspect("equal")
     if not mask_only:
         fig.colorbar(im, ax=axes[0, 2], fraction=0.046, pad=0.04, label="intensity")
