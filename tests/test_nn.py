@@ -17,9 +17,8 @@ from torch_flatten.energy import FlattenEnergy
 from torch_flatten.errors import ArgumentError
 from torch_flatten.mesh import TetMesh
 from torch_flatten.nn import (Flatten, _System, _Topology, flatten_energy,
-                              template_frame_torch)
+                              flatten_energy_gradient, template_frame_torch)
 from torch_flatten.phantoms import curved_slab_mesh
-from torch_flatten.symmetric_dirichlet import sd_projected_hessian_frames
 from torch_flatten.template import FETAL, MATERNAL, template_targets
 
 from test_mesh import cube_mesh
@@ -70,8 +69,8 @@ def test_torch_energy_is_the_solvers_energy(slab, fit_h):
     sign = np.where(labels == FETAL, 1.0, np.where(labels == MATERNAL, -1.0, 0.0))
     h, lam = 7.0 / VS, 1.7
     target, weight = template_targets(labels, mesh.normalized_boundary_areas(), h)
-    part = {"rest": mesh.verts / VS, "tets": mesh.tets, "tet_weight": lam * mesh.normalized_volumes(),
-            "target": target, "vert_weight": weight, "fit_h": fit_h, "h0": h, "side_sign": sign}
+    part = {"rest": mesh.verts / VS, "tets": mesh.tets,
+            "tet_weight": lam * mesh.normalized_volumes(), "target": target, "vert_weight": weight, "fit_h": fit_h, "h0": h, "side_sign": sign}
     fe = FlattenEnergy.concatenate([part])
     top = _Topology(torch.as_tensor(mesh.tets), torch.as_tensor(mesh.boundary_faces), labels,
                     torch.as_tensor(sign), mesh.n_verts, None if fit_h else 7.0, None, VS)
@@ -84,8 +83,14 @@ def test_torch_energy_is_the_solvers_energy(slab, fit_h):
     q *= np.sign(np.linalg.det(q))
     rest = torch.as_tensor(mesh.verts / VS @ q.T + 3.0)
     h_arg = None if fit_h else torch.tensor(h, dtype=torch.float64)
-    ours = flatten_energy(x, rest, torch.tensor(lam, dtype=torch.float64), top, h_arg)
+    lam_t = torch.tensor(lam, dtype=torch.float64)
+    xg = x.clone().requires_grad_(True)
+    ours = flatten_energy(xg, rest, lam_t, top, h_arg)
     assert torch.allclose(ours, fe(x)[0], rtol=1e-12)
+    # The analytic gradient (used for the mixed derivatives) is the autograd one.
+    auto, = torch.autograd.grad(ours, xg)
+    assert torch.allclose(flatten_energy_gradient(x, rest, lam_t, top, h_arg), auto,
+                          rtol=1e-10, atol=1e-14)
 
 
 def test_frame_is_align_template_frame(slab):

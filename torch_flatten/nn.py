@@ -10,8 +10,8 @@ the flattening energy of rest positions ``X`` and ``x*`` its minimiser,
 
 one preconditioned conjugate-gradient solve per mesh and per backward (no unrolling).
 ``H`` is the exact Hessian (the analytic symmetric Dirichlet eigensystem, unclamped, applied
-by the solver's fused Hessian-vector kernel); the mixed term is one double backward of a
-pure-torch copy of the energy at ``x*``.
+by the solver's fused Hessian-vector kernel); the mixed term is one backward through the
+analytic gradient of a pure-torch copy of the energy at ``x*``.
 
 Gauge: ``E`` is invariant under rotations of ``x`` about z and in-plane translations, so
 ``x*`` is a minimiser only up to that motion and ``H`` has a 3-dimensional null space.  The
@@ -23,7 +23,6 @@ null space.  See docs/nn.md.
 """
 from __future__ import annotations
 
-import math
 import numbers
 import warnings
 from dataclasses import dataclass
@@ -33,18 +32,19 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from . import ops
 from .energy import FlattenEnergy
 from .errors import ArgumentError
 from .flatten import check_labels, check_positive, flatten_batch
-from .mesh import TetMesh
+from .mesh import MeshError, TetMesh
 from .optim import NewtonDirection
 from .sides import label_sides
-from .symmetric_dirichlet import (adjugate3, det3, edge_matrices, sd_density_reference,
+from .symmetric_dirichlet import (adjugate3, det3, edge_matrices,
+                                  sd_density_backward_reference, sd_density_reference,
                                   sd_projected_hessian_frames)
 from .template import FETAL, MATERNAL
 
-__all__ = ["Flatten", "FlattenOutput", "flatten_energy", "exact_hessian_frames",
+__all__ = ["Flatten", "FlattenOutput", "flatten_energy", "flatten_energy_gradient",
+           "exact_hessian_frames",
            "template_frame_torch", "HESSIANS"]
 
 HESSIANS = ("exact", "autograd", "projected")
@@ -144,6 +144,27 @@ def flatten_energy(x: Tensor, rest: Tensor, lam: Tensor, top: _Topology,
     rest_inv, vol, weight = _rest_quantities(rest, top)
     sd = sd_density_reference(x[:n], top.tets, rest_inv)
     return lam * (vol * sd).sum() + (weight * (x[:n, 2] - top.side_sign * h) ** 2).sum()
+
+
+def flatten_energy_gradient(x: Tensor, rest: Tensor, lam: Tensor, top: _Topology,
+                            h: Optional[Tensor] = None) -> Tensor:
+    """Gradient of :func:`flatten_energy` with respect to ``x`` (same shape), analytic.
+
+    Differentiable in ``rest`` and ``lam``: one backward through it gives the mixed
+    second derivatives of the implicit gradient (cheaper than a double backward).
+    """
+    n = top.n_verts
+    fit = x.shape[0] == n + 1
+    if fit:
+        h = x[n, 2]
+    rest_inv, vol, weight = _rest_quantities(rest, top)
+    g = sd_density_backward_reference(lam * vol, x[:n], top.tets, rest_inv)
+    r = 2.0 * weight * (x[:n, 2] - top.side_sign * h)
+    g = g + torch.stack([torch.zeros_like(r), torch.zeros_like(r), r], 1)
+    if fit:
+        gh = -(r * top.side_sign).sum()
+        g = torch.cat([g, torch.stack([torch.zeros_like(gh), torch.zeros_like(gh), gh])[None]])
+    return g
 
 
 def exact_hessian_frames(x, tets, rest_inv, weights):
@@ -432,8 +453,8 @@ class _ImplicitFlatten(torch.autograd.Function):
         vs = opts["voxel_size"]
         for b, (res, rest, top) in enumerate(zip(results, rests, tops)):
             if not np.array_equal(res.tets, top.tets.cpu().numpy()):
-                raise ArgumentError(f"verts[{b}]", "the solver oriented the tets differently "
-                                                   "from the first input (a mirrored input?)")
+                raise MeshError(f"mesh {b}: the tets are oriented the other way round than "
+                                f"in the first input (a mirrored input?)")
             x = torch.as_tensor(res.verts / vs, dtype=torch.float64, device=rest.device)
             if top.fit_h:
                 x = torch.cat([x, x.new_tensor([[0.0, 0.0, res.h / vs]])])
@@ -474,9 +495,7 @@ class _ImplicitFlatten(torch.autograd.Function):
             with torch.enable_grad():
                 rest = rests[b].detach().requires_grad_(True)
                 lb = lam[b].detach().requires_grad_(True)
-                x = xs[b].detach().requires_grad_(True)
-                e = flatten_energy(x, rest, lb, tops[b], _fixed_h(tops[b], x))
-                ge, = torch.autograd.grad(e, x, create_graph=True)
+                ge = flatten_energy_gradient(xs[b], rest, lb, tops[b], _fixed_h(tops[b], xs[b]))
                 gr, gl = torch.autograd.grad((ge * w).sum(), (rest, lb))
             g_rests.append(-gr)
             g_lam[b] = -gl
