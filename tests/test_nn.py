@@ -229,11 +229,12 @@ def test_labels_are_computed_once_from_the_first_input(slab):
     v, t, _ = slab
     layer = Flatten(t, voxel_size=VS, h=7.0)
     x = torch.as_tensor(v)
+    assert layer.labels() is None
     layer(x)
-    first = layer._tops[0].labels.copy()
+    first = layer.labels()
     assert (first == FETAL).any() and (first == MATERNAL).any()
     layer(x * 1.1)
-    assert np.array_equal(layer._tops[0].labels, first)
+    assert np.array_equal(layer.labels(), first)
 
 
 def test_bad_input_is_refused(slab):
@@ -271,3 +272,27 @@ def test_bad_input_is_refused(slab):
     layer(x)
     with pytest.raises(ArgumentError, match="must have 105 vertices"):
         layer(x[:50])
+
+
+def test_shapes_of_one_mesh_batch_like_single_calls():
+    v, t, labels = box()
+    layer = Flatten(t, labels=labels, lam=0.7)
+    x = torch.stack([torch.as_tensor(v), torch.as_tensor(v) * 1.1]).requires_grad_(True)
+    outs = layer(x)                                   # (B, N, 3): one topology, two shapes
+    sum((o.verts[:, 2] ** 2).sum() for o in outs).backward()
+    for b in range(2):
+        xb = x.detach()[b].clone().requires_grad_(True)
+        out = layer(xb)
+        (out.verts[:, 2] ** 2).sum().backward()
+        assert torch.allclose(outs[b].verts, out.verts, atol=1e-10)
+        assert torch.allclose(x.grad[b], xb.grad, rtol=1e-8, atol=1e-10)
+
+
+def test_an_unpolished_map_is_flagged_not_passed_off():
+    v, t, labels = box()
+    x = torch.as_tensor(v)
+    with pytest.warns(RuntimeWarning, match="not exact"):
+        out = Flatten(t, labels=labels, polish_tol=1e-30, polish_steps=1)(x)
+    assert not out.converged and out.grad_norm > 1e-30
+    with pytest.raises(RuntimeError, match="polish_tol"):
+        Flatten(t, labels=labels, polish_tol=1e-30, polish_steps=1, strict=True)(x)

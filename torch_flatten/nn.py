@@ -595,6 +595,11 @@ class Flatten(torch.nn.Module):
     def n_meshes(self) -> int:
         return len(self._tets_in)
 
+    def labels(self, i: int = 0) -> Optional[np.ndarray]:
+        """(N,) fixed vertex labels of mesh ``i``; None before its first forward."""
+        top = self._tops[i]
+        return None if top is None else top.labels.copy()
+
     def _topology(self, i: int, verts: np.ndarray, name: str) -> _Topology:
         """The fixed topology of mesh ``i``, built (and labelled) from its first input."""
         if self._tops[i] is not None:
