@@ -117,7 +117,9 @@ def test_output_is_flatten_mesh_up_to_in_plane_motion(slab):
     d_ref = np.linalg.norm(ref.verts[:, None, :2] - ref.verts[None, :, :2], axis=-1)
     assert np.abs(d_ours - d_ref).max() < 1e-6
     # The gauge: aligned to the rest in template axes (centred, same in-plane orientation).
-    rest = (ref.rest_verts - ref.center) @ ref.rotation.T
+    from torch_flatten.align import template_frame
+    centre, rot = template_frame(TetMesh(v, t), labels)
+    rest = (v - centre) @ rot.T
     m = np.bincount(t.ravel(), np.repeat(TetMesh(v, t).volumes() / 4, 4))
     assert np.allclose(m @ (y[:, :2] - rest[:, :2]) / m.sum(), 0.0, atol=1e-9)
     assert tet_volumes(out.verts, torch.as_tensor(t)).min() > 0
