@@ -262,7 +262,7 @@ def test_threshold_is_passed_on(tmp_path, monkeypatch, capsys):
 @pytest.fixture(scope="module")
 def phantom_subject(tmp_path_factory):
     """A phantom segmentation (+ image) and a small structured mesh of it (no meshing)."""
-    from torch_flatten import imaging
+    from torch_flatten import mesh_io
     from torch_flatten.phantoms import make_phantom as phantom, phantom_mesh, write_phantom
 
     tmp = tmp_path_factory.mktemp("cli_phantom")
@@ -270,11 +270,11 @@ def phantom_subject(tmp_path_factory):
     p = write_phantom(ph, tmp / "in", "s")
     verts, tets, _ = phantom_mesh(ph, spacing=14.0, layers=1)
     mesh = str(tmp / "mesh.npz")
-    imaging.save_mesh(mesh, verts, tets)
+    mesh_io.save_mesh(mesh, verts, tets)
     # A finer one whose .vtu files are larger than every NIfTI output.
     verts, tets, _ = phantom_mesh(ph, spacing=8.0, layers=2)
     fine = str(tmp / "mesh_fine.npz")
-    imaging.save_mesh(fine, verts, tets)
+    mesh_io.save_mesh(fine, verts, tets)
     return {"tmp": tmp, "seg": p["seg"], "image": p["image"], "mesh": mesh,
             "mesh_fine": fine, "in": str(tmp / "in")}
 

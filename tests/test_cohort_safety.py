@@ -17,7 +17,7 @@ import time
 import numpy as np
 import pytest
 
-from torch_flatten import cohort
+from torch_flatten import cohort, mesh_io
 from torch_flatten.cohort import Subject, main
 
 pytest_plugins = ["cohort_fixtures"]
@@ -174,7 +174,7 @@ def test_bad_mesh_cache_entry_is_meshed_again_and_replaced(ref, tmp_path, capsys
     opts = cohort.CohortOptions(target_tets=800)
     caches = [cohort.mesh_cache_path(out, cohort.subject_hashes(
         Subject(r["id"], r["seg"], r["image"])), opts) for r in rows]
-    v, t, _ = cohort._load_cached_mesh(caches[0])
+    v, t, _ = mesh_io.load_cached_mesh(caches[0])
     np.savez(caches[0], verts=v, tets=t + len(v))                     # indices past the end
     np.savez(caches[1], verts=v + 1e4, tets=t)                         # somewhere else
     assert main([str(m), "--out", out, "--workers", "0", *OPTS]) == 0
@@ -183,7 +183,7 @@ def test_bad_mesh_cache_entry_is_meshed_again_and_replaced(ref, tmp_path, capsys
     assert f"{caches[1]}: cached mesh does not fit" in err
     assert all(r["status"] == "ok" for r in _summary(out).values())
     for path in caches:
-        v2, t2, info = cohort._load_cached_mesh(path)                 # replaced, valid
+        v2, t2, info = mesh_io.load_cached_mesh(path)                 # replaced, valid
         assert info.get("source") == "lattice" and np.abs(v2).max() < 5e3
 
 

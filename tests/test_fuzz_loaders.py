@@ -18,6 +18,7 @@ from hypothesis import HealthCheck, example, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
 from torch_flatten import imaging as im  # noqa: E402
+from torch_flatten import mesh_io  # noqa: E402
 from torch_flatten.errors import InputError, MeshError  # noqa: E402
 from torch_flatten.mesh import TetMesh  # noqa: E402
 
@@ -230,7 +231,7 @@ def test_mesh_loader_never_crashes(case):
         with open(path, "wb") as fh:
             fh.write(_mesh_bytes(case, tmp))
         try:
-            verts, tets = im.load_mesh(path)
+            verts, tets = mesh_io.load_mesh(path)
         except InputError as exc:
             assert exc.path == path
             return

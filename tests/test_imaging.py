@@ -6,6 +6,7 @@ import pytest
 
 from conftest import make_phantom, reorient, save_nifti
 from torch_flatten import imaging as im
+from torch_flatten import mesh_io
 
 
 def _slab_mask(shape=(30, 32, 20), z=(7, 13)):
@@ -149,15 +150,15 @@ def test_save_and_load_mesh_round_trip(tmp_path):
     m = TetMesh(verts, tets)
     path = tmp_path / "sub" / "mesh.npz"
     path.parent.mkdir()
-    im.save_mesh(path, m.verts, m.tets)
-    v2, t2 = im.load_mesh(path)
+    mesh_io.save_mesh(path, m.verts, m.tets)
+    v2, t2 = mesh_io.load_mesh(path)
     np.testing.assert_array_equal(v2, m.verts)
     np.testing.assert_array_equal(t2, m.tets)
     with pytest.raises(im.InputError, match="does not exist"):
-        im.load_mesh(tmp_path / "none.npz")
+        mesh_io.load_mesh(tmp_path / "none.npz")
     np.savez(tmp_path / "bad.npz", points=v2)
     with pytest.raises(im.InputError, match="verts"):
-        im.load_mesh(tmp_path / "bad.npz")
+        mesh_io.load_mesh(tmp_path / "bad.npz")
 
 
 # ---- label choice: probability maps, thresholds, merged labels ---------------------------
@@ -255,18 +256,18 @@ def test_load_mesh_vtu_without_pyvista(tmp_path, monkeypatch):
     meshio.write(path, meshio.Mesh(v, [("triangle", t[:3, :3]), ("tetra", t[:5]),
                                        ("tetra", t[5:])]))
     monkeypatch.setitem(sys.modules, "pyvista", None)     # not needed (import fails)
-    v2, t2 = im.load_mesh(path)
+    v2, t2 = mesh_io.load_mesh(path)
     np.testing.assert_allclose(v2, v)
     np.testing.assert_array_equal(t2, t)
     assert t2.dtype == np.int64
     tri = str(tmp_path / "surface.vtu")
     meshio.write(tri, meshio.Mesh(v, [("triangle", t[:, :3])]))
     with pytest.raises(im.InputError, match=r"holds no tetrahedra \(cells: \['triangle'\]\)"):
-        im.load_mesh(tri)
+        mesh_io.load_mesh(tri)
     junk = tmp_path / "junk.vtu"
     junk.write_bytes(b"<VTKFile nonsense")
     with pytest.raises(im.InputError, match="could not read the mesh"):
-        im.load_mesh(junk)
+        mesh_io.load_mesh(junk)
 
 
 def test_load_mesh_npz_refuses_fractional_indices(tmp_path):
@@ -274,11 +275,11 @@ def test_load_mesh_npz_refuses_fractional_indices(tmp_path):
     v, t, _ = curved_slab_mesh(shape="flat", semi_axes=(15.0, 10.0), spacing=5.0, layers=1)
     np.savez(tmp_path / "frac.npz", verts=v, tets=t + 0.5)
     with pytest.raises(im.InputError, match="tet indices are not integers"):
-        im.load_mesh(tmp_path / "frac.npz")
+        mesh_io.load_mesh(tmp_path / "frac.npz")
     np.savez(tmp_path / "whole.npz", verts=v, tets=t.astype(np.float64))
-    np.testing.assert_array_equal(im.load_mesh(tmp_path / "whole.npz")[1], t)
+    np.testing.assert_array_equal(mesh_io.load_mesh(tmp_path / "whole.npz")[1], t)
     bad = v.copy()
     bad[2, 1] = np.nan
     np.savez(tmp_path / "nan.npz", verts=bad, tets=t)
     with pytest.raises(im.InputError, match="1 mesh vertices have NaN/inf"):
-        im.load_mesh(tmp_path / "nan.npz")
+        mesh_io.load_mesh(tmp_path / "nan.npz")

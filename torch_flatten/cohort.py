@@ -423,34 +423,6 @@ def _die_with_parent():
         pass
 
 
-def _load_cached_mesh(path):
-    """``(verts, tets, info)`` of a ``.mesh_cache`` entry, checked to be a usable tet
-    mesh; raises ``ValueError`` saying what is wrong (the caller meshes again)."""
-    import numpy as np
-    with np.load(path, allow_pickle=False) as z:
-        if "verts" not in z.files or "tets" not in z.files:
-            raise ValueError(f"no 'verts' / 'tets' arrays (has {sorted(z.files)})")
-        verts, tets = np.asarray(z["verts"]), np.asarray(z["tets"])
-        info = json.loads(str(z["info"])) if "info" in z.files else {}
-    if verts.ndim != 2 or verts.shape[1] != 3 or tets.ndim != 2 or tets.shape[1] != 4:
-        raise ValueError(f"arrays of shapes verts {verts.shape}, tets {tets.shape}; "
-                         "expected (N, 3) and (K, 4)")
-    if not len(tets) or not np.issubdtype(tets.dtype, np.integer):
-        raise ValueError(f"{len(tets)} tets of type {tets.dtype}")
-    verts, tets = verts.astype(np.float64), tets.astype(np.int64)
-    if not np.isfinite(verts).all():
-        raise ValueError("non-finite vertex coordinates")
-    if tets.min() < 0 or tets.max() >= len(verts):
-        raise ValueError(f"tet vertex indices {tets.min()}..{tets.max()} outside 0.."
-                         f"{len(verts) - 1}")
-    e = verts[tets[:, 1:]] - verts[tets[:, :1]]
-    if not (np.abs(np.linalg.det(e)) > 0).all():
-        raise ValueError("degenerate (zero-volume) tets")
-    if not isinstance(info, dict):
-        info = {}
-    return verts, tets, info
-
-
 def prepare_task(task):
     """Prepare one subject (load .. tets), with the mesh cache.  Never raises: returns
     ``{"id", "ok", "prepared" | "error", "notes", "seconds"}``.
@@ -458,7 +430,7 @@ def prepare_task(task):
     A cache entry that cannot be read or used (a bad mesh, one that does not lie on the
     segmentation) counts as a miss: the subject is meshed again, the entry replaced, and
     a note naming the cache file is returned (the runner prints it)."""
-    from . import imaging
+    from .mesh_io import load_cached_mesh, load_mesh, save_mesh
     from .pipeline import prepare_subject
 
     sid, seg, image, opts, cache, fallback_mesh, mesh_options = task
@@ -470,14 +442,14 @@ def prepare_task(task):
         src = None
         if cache and os.path.isfile(cache):
             try:
-                verts, tets, info = _load_cached_mesh(cache)
+                verts, tets, info = load_cached_mesh(cache)
                 mesh, src = (verts, tets), "cache"
             except Exception as exc:
                 notes.append(f"{cache}: unusable cached mesh ({_describe(exc)}); meshing "
                              "again and replacing it")
                 mesh = None
         if mesh is None and fallback_mesh and os.path.isfile(fallback_mesh):
-            verts, tets = imaging.load_mesh(fallback_mesh)
+            verts, tets = load_mesh(fallback_mesh)
             mesh, info, src = (verts, tets), {"source": "subject mesh.npz"}, "subject"
         kw = {"threshold": opts.threshold} if opts.threshold is not None else {}
 
@@ -504,7 +476,7 @@ def prepare_task(task):
             if cache:
                 os.makedirs(os.path.dirname(cache), exist_ok=True)
                 import numpy as np
-                imaging.save_mesh(cache, prep.verts, prep.tets,
+                save_mesh(cache, prep.verts, prep.tets,
                                   info=np.array(json.dumps(info)))
             src = "new"
         prep.mesh_info = {**(info or {}), "cache": src,

@@ -1,6 +1,6 @@
 """NIfTI in, clean mask out: loading, validation, label choice, mask clean-up and the
-field-of-view cut, the marching-cubes surface (for fTetWild), h from the distance transform,
-mesh files. Meshing itself is in :mod:`torch_flatten.meshing`.
+field-of-view cut, the marching-cubes surface (for fTetWild), h from the distance transform.
+Meshing itself is in :mod:`torch_flatten.meshing`, mesh files in :mod:`torch_flatten.mesh_io`.
 
 Everything geometric is in world millimetres through the NIfTI affine (voxel index ->
 world mm), so anisotropic voxels and oblique or mirrored (det < 0) orientations need no
@@ -23,7 +23,7 @@ from .errors import InputError
 
 __all__ = ["InputError", "Volume", "load_nifti", "load_segmentation", "load_image",
            "select_label", "preprocess_mask", "PreparedMask", "fov_cut", "MAX_CUT_SHARE", "extract_surface",
-           "clean_surface", "load_mesh", "save_mesh",
+           "clean_surface",
            "half_height_from_mask", "voxel_sizes", "check_same_grid"]
 
 # Component size ratio (second largest / largest) above which the input is refused:
@@ -466,96 +466,3 @@ def half_height_from_mask(mask: np.ndarray, zooms, percentile: float = 95.0) -> 
     mask = np.pad(np.asarray(mask, bool), 1)
     edt = ndi.distance_transform_edt(mask, sampling=np.asarray(zooms, np.float64))
     return float(np.percentile(edt[mask], percentile))
-
-
-def save_mesh(path, verts, tets, **extra):
-    """Write a mesh ``.npz`` (``verts`` (N,3) world mm, ``tets`` (K,4)) atomically."""
-    from .outputs import atomic_path
-
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as fh:
-            np.savez_compressed(fh, verts=np.asarray(verts, np.float64),
-                                tets=np.asarray(tets, np.int64), **extra)
-
-
-def _meshio_read(path):
-    """``meshio.read`` without its failure mode: on a file it cannot parse, meshio prints
-    the error and calls ``sys.exit(1)``; here the format's reader raises instead."""
-    import pathlib
-
-    import meshio
-
-    formats = []
-    ext = ""
-    for suffix in reversed(pathlib.Path(path).suffixes):
-        ext = (suffix + ext).lower()
-        formats += meshio.extension_to_filetypes.get(ext, [])
-    if not formats:
-        raise InputError(path, f"unknown mesh file type {ext or '(no extension)'!r}; use the "
-                               ".npz written by torch-flatten or a format meshio reads "
-                               "(.vtu, .vtk, .msh, .mesh, ...)")
-    readers = getattr(getattr(meshio, "_helpers", None), "reader_map", None)
-    if readers is None:                 # a meshio without the reader table
-        try:
-            return meshio.read(path, file_format=formats[0])
-        except SystemExit:
-            raise InputError(path, f"could not read the mesh as {formats[0]}") from None
-    errors = []
-    for fmt in formats:
-        try:
-            return readers[fmt](path)
-        except Exception as exc:
-            errors.append(f"as {fmt}: {type(exc).__name__}: {exc}")
-    raise InputError(path, f"could not read the mesh ({'; '.join(errors)})")
-
-
-def load_mesh(path):
-    """Read a mesh saved by :func:`save_mesh` (``.npz`` with ``verts`` and ``tets``), or
-    any mesh file meshio reads (``.vtu``, ``.vtk``, ``.msh``, ``.mesh``, ...) holding
-    linear tetrahedra (all its ``tetra`` cell blocks, in order).
-
-    Returns ``(verts (N,3) float64, tets (K,4) int64)``; :class:`InputError` for a missing
-    or unreadable file, no tetrahedra, wrong array shapes, non-numeric or non-finite
-    coordinates, or tet indices that are not integers.  Whether the tets make a usable
-    mesh (index range, orientation, ...) is :class:`~torch_flatten.mesh.TetMesh`'s check.
-    """
-    path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise InputError(path, "mesh file does not exist")
-    try:
-        if path.lower().endswith(".npz"):
-            with np.load(path, allow_pickle=False) as z:
-                if "verts" not in z or "tets" not in z:
-                    raise InputError(path, f"mesh .npz needs arrays 'verts' and 'tets', has "
-                                           f"{sorted(z.files)}")
-                verts, tets = np.asarray(z["verts"]), np.asarray(z["tets"])
-        else:
-            m = _meshio_read(path)
-            blocks = [np.asarray(c.data) for c in m.cells if c.type == "tetra"]
-            if not blocks:
-                kinds = sorted({c.type for c in m.cells})
-                raise InputError(path, "mesh file holds no tetrahedra"
-                                       + (f" (cells: {kinds})" if kinds else ""))
-            verts, tets = np.asarray(m.points), np.concatenate(blocks)
-    except InputError:
-        raise
-    except Exception as exc:
-        raise InputError(path, f"could not read the mesh ({type(exc).__name__}: {exc})") from None
-    if verts.ndim != 2 or verts.shape[1] != 3 or tets.ndim != 2 or tets.shape[1] != 4:
-        raise InputError(path, f"mesh arrays have shapes verts {verts.shape}, tets {tets.shape}; "
-                               "expected (N, 3) and (K, 4)")
-    if verts.dtype == bool or not (np.issubdtype(verts.dtype, np.integer)
-                                   or np.issubdtype(verts.dtype, np.floating)):
-        raise InputError(path, f"mesh vertex coordinates have unsupported type {verts.dtype}")
-    verts = verts.astype(np.float64)
-    if not np.isfinite(verts).all():
-        raise InputError(path, f"{int((~np.isfinite(verts).all(axis=1)).sum())} mesh vertices "
-                               "have NaN/inf coordinates")
-    if np.issubdtype(tets.dtype, np.floating):
-        if not (np.isfinite(tets).all() and np.all(tets == np.round(tets))):
-            raise InputError(path, "mesh tet indices are not integers")
-    elif tets.dtype == bool or not np.issubdtype(tets.dtype, np.integer):
-        raise InputError(path, f"mesh tet indices have unsupported type {tets.dtype}")
-    if tets.size and (tets.min() < np.iinfo(np.int64).min / 2 or tets.max() > np.iinfo(np.int64).max / 2):
-        raise InputError(path, "mesh tet indices are out of any vertex range")
-    return verts, tets.astype(np.int64)

@@ -30,6 +30,7 @@ import tempfile
 import numpy as np
 
 from .errors import InputError, OutputDirError  # noqa: F401 (re-exported)
+from .mesh_io import write_vtu  # noqa: F401 (re-exported)
 
 __all__ = ["atomic_path", "write_nifti", "write_json", "write_vtu", "write_preview",
            "staged_output_dir", "check_output_dir", "remove_stale_stages", "result_marker",
@@ -151,25 +152,6 @@ def write_json(path, obj):
         with open(tmp, "w") as fh:
             json.dump(clean(obj), fh, indent=2, sort_keys=False)
             fh.write("\n")
-
-
-def write_vtu(path, verts, tets, point_data=None, cell_data=None):
-    """Write a tet mesh as a VTK UnstructuredGrid (``.vtu``, XML, zlib-compressed binary,
-    as ParaView reads it) with point and cell data.
-
-    Written with meshio in Python, so a failed write (disk full, ...) raises
-    :class:`OutputWriteError` instead of aborting the process inside VTK.
-    """
-    import meshio
-
-    verts = np.asarray(verts, np.float64)
-    tets = np.asarray(tets, np.int64)
-    mesh = meshio.Mesh(verts, [("tetra", tets)],
-                       point_data={k: np.asarray(v) for k, v in (point_data or {}).items()},
-                       cell_data={k: [np.asarray(v)] for k, v in (cell_data or {}).items()})
-    with atomic_path(path) as tmp:
-        # UInt64 block headers: no 4 GiB limit per array.
-        meshio.vtu.write(tmp, mesh, binary=True, compression="zlib", header_type="UInt64")
 
 
 PREVIEW_DPI = 80

@@ -37,11 +37,12 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from . import imaging, meshing, qc
+from . import imaging, mesh_io, meshing, qc
 from .errors import ArgumentError, InputError
 from .outputs import (OUTPUT_FILES, RESULT_KEY, check_output_dir, remove_stale_stages,
                       result_marker, staged_output_dir, write_json, write_nifti,
-                      write_preview, write_vtu)
+                      write_preview)
+from .mesh_io import write_vtu
 from .mesh import boundary_faces
 from .preview import write_side_preview
 from .sides import image_side_evidence
@@ -107,7 +108,7 @@ def _mesh_input(mesh, mask_world_lo, mask_world_hi, seg_path):
     """(verts, tets, source) from a path (.npz / .vtu), a (verts, tets) pair or a dict,
     checked to lie on the segmentation (bounding boxes overlap, world mm)."""
     if isinstance(mesh, (str, os.PathLike)):
-        verts, tets = imaging.load_mesh(mesh)
+        verts, tets = mesh_io.load_mesh(mesh)
         src, where = f"file:{os.fspath(mesh)}", os.fspath(mesh)
     elif isinstance(mesh, dict):
         verts, tets = np.asarray(mesh["verts"], np.float64), np.asarray(mesh["tets"], np.int64)
@@ -446,7 +447,7 @@ def finish_subject(prepared, result, out_dir, *, device="cpu", voxel_size=None, 
                   {**point, "flat_coords": res.verts}, cell)
         write_vtu(p("mesh_flat.vtu"), res.verts, res.tets,
                   {**point, "original_coords": res.rest_verts}, cell)
-        imaging.save_mesh(p("mesh.npz"), res.rest_verts, res.tets)
+        mesh_io.save_mesh(p("mesh.npz"), res.rest_verts, res.tets)
         if preview:
             title = (f"{os.path.basename(prepared.seg_path)}: {metrics['n_tets']} tets, "
                      f"{metrics['iterations']} it, distortion above min "
