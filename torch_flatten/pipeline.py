@@ -43,6 +43,7 @@ from .outputs import (OUTPUT_FILES, RESULT_KEY, check_output_dir, remove_stale_s
                       result_marker, staged_output_dir, write_json, write_nifti,
                       write_preview)
 from .mesh_io import write_vtu
+from .labels import VOXEL_LABELS  # noqa: F401 (flat_labels values, docs/outputs.md)
 from .mesh import boundary_faces
 from .preview import write_side_preview
 from .sides import image_side_evidence
@@ -52,8 +53,6 @@ __all__ = ["flatten_subject", "prepare_subject", "finish_subject", "PreparedSubj
            "STAGES", "OUTPUT_FILES"]
 
 STAGES = ("load", "mask", "surface", "tets", "labels", "solve", "resample", "write")
-# flat_labels voxel values (docs/outputs.md); the solver's vertex labels are 0..3.
-VOXEL_LABELS = {"fetal": 1, "maternal": 2, "rim": 3, "interior": 4}
 
 
 def _check_device(device):

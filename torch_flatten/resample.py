@@ -28,6 +28,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from .labels import (FETAL, MATERNAL, VOXEL_FETAL, VOXEL_INTERIOR, VOXEL_MATERNAL,
+                     VOXEL_OUTSIDE, VOXEL_RIM)
+
 __all__ = ["tet_inverse_matrices", "barycentric", "locate_grid", "locate_points",
            "sample_linear", "sample_nearest", "template_grid", "world_to_voxel",
            "FlatMap", "map_to_original", "boundary_face_labels", "label_template_voxels",
@@ -342,17 +345,17 @@ def template_grid(flat_verts, spacing, margin_vox=1):
 
 
 def boundary_face_labels(tets, labels):
-    """Outward boundary faces (F, 3) and their labels: 1 (fetal) or 2 (maternal) when all
-    three vertices carry that label, else 3 (rim)."""
+    """Outward boundary faces (F, 3) and their voxel labels (:mod:`torch_flatten.labels`):
+    fetal or maternal when all three vertices carry that vertex label, else rim."""
     from .mesh import boundary_faces
 
     tets = np.asarray(tets)
     labels = np.asarray(labels)
     faces = boundary_faces(tets)
     fl = labels[faces]
-    lab = np.full(len(faces), 3, np.int64)
-    for side in (1, 2):
-        lab[(fl == side).all(1)] = side
+    lab = np.full(len(faces), VOXEL_RIM, np.int64)
+    for vertex, voxel in ((FETAL, VOXEL_FETAL), (MATERNAL, VOXEL_MATERNAL)):
+        lab[(fl == vertex).all(1)] = voxel
     return faces, lab
 
 
@@ -360,7 +363,7 @@ def label_template_voxels(points, flat_verts, tets, labels, spacing):
     """Voxel labels of template points inside the flattened mesh.
 
     A point within one voxel (``spacing``) of a fetal / maternal / rim boundary face gets
-    that face's label (1, 2, 3), the rest 4 (interior).  Distances to the faces are
+    that face's label, the rest :data:`~torch_flatten.labels.VOXEL_INTERIOR`.  Distances to the faces are
     measured to a dense sampling of the faces (about a third of a voxel apart).
 
     Returns (P,) uint8.
@@ -368,7 +371,7 @@ def label_template_voxels(points, flat_verts, tets, labels, spacing):
     from scipy.spatial import cKDTree
 
     points = np.asarray(points, np.float64)
-    out = np.full(len(points), 4, np.uint8)
+    out = np.full(len(points), VOXEL_INTERIOR, np.uint8)
     if len(points) == 0:
         return out
     v = np.asarray(flat_verts, np.float64)
@@ -489,7 +492,7 @@ class FlatMap:
         inside = torch.nonzero(tet >= 0).squeeze(1).cpu().numpy()
         ijk = np.stack(np.unravel_index(inside, self.template_shape), 1).astype(np.float64)
         pts = ijk @ self.template_affine[:3, :3].T + self.template_affine[:3, 3]
-        out = np.zeros(int(np.prod(self.template_shape)), np.uint8)
+        out = np.full(int(np.prod(self.template_shape)), VOXEL_OUTSIDE, np.uint8)
         out[inside] = label_template_voxels(pts, self.flat_verts, self.tets, self.labels,
                                             float(self.template_affine[0, 0]))
         return out.reshape(self.template_shape)

@@ -9,12 +9,12 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
+# Vertex labels of FlattenResult.labels (docs/outputs.md), re-exported.
+from .labels import FETAL, INTERIOR, MATERNAL, RIM  # noqa: F401
+
 __all__ = ["FETAL", "MATERNAL", "RIM", "INTERIOR", "template_targets",
            "template_density_reference", "template_density_backward_reference",
            "half_height_from_mesh"]
-
-# Vertex labels of FlattenResult.labels (docs/outputs.md).
-INTERIOR, FETAL, MATERNAL, RIM = 0, 1, 2, 3
 
 
 def template_targets(labels, areas, h):
