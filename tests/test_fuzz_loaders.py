@@ -17,8 +17,7 @@ hypothesis = pytest.importorskip("hypothesis")
 from hypothesis import HealthCheck, example, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
-from torch_flatten import imaging as im  # noqa: E402
-from torch_flatten import mesh_io  # noqa: E402
+from torch_flatten import mesh_io, nifti  # noqa: E402
 from torch_flatten.errors import InputError, MeshError  # noqa: E402
 from torch_flatten.mesh import TetMesh  # noqa: E402
 
@@ -105,7 +104,7 @@ def _check_volume(vol):
 
 
 def _reference_seg():
-    return im.Volume(np.zeros((5, 5, 5), np.uint8), np.diag([2.0, 1.5, 3.0, 1.0]), None, "ref.nii")
+    return nifti.Volume(np.zeros((5, 5, 5), np.uint8), np.diag([2.0, 1.5, 3.0, 1.0]), None, "ref.nii")
 
 
 def _nifti(data, affine):
@@ -125,14 +124,14 @@ def test_nifti_loaders_never_crash(raw, compress):
         with open(path, "wb") as fh:
             fh.write(gzip.compress(raw) if compress else raw)
         try:
-            vol = im.load_segmentation(path)
+            vol = nifti.load_segmentation(path)
         except InputError as exc:
             assert exc.path == path
         else:
             _check_volume(vol)
             assert vol.data.ndim == 3 and np.isfinite(vol.data).all()
         try:
-            vol = im.load_image(path, _reference_seg())
+            vol = nifti.load_image(path, _reference_seg())
         except InputError as exc:
             assert exc.path == path
         else:

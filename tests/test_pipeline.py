@@ -331,7 +331,7 @@ def test_flat_placenta_side_choice_is_flagged_ambiguous(tmp_path):
 
 
 def test_threshold_selects_a_probability_map(run_a, tmp_path):
-    """``threshold`` reaches imaging.select_label: a probability map cut at T."""
+    """``threshold`` reaches mask.select_label: a probability map cut at T."""
     from torch_flatten.errors import InputError
 
     seg = run_a["ph"]["seg"] > 0

@@ -15,8 +15,8 @@ import pytest
 import scipy.sparse as sp
 import scipy.sparse.csgraph as cg
 
-from torch_flatten import imaging
 from torch_flatten import phantoms as P
+from torch_flatten.mask import preprocess_mask
 from torch_flatten.mesh import TetMesh, boundary_faces, tet_signed_volumes
 from torch_flatten.sides import (MAX_RIM_SHARE, MIN_SIDE_SHARE, image_side_evidence,
                                  keep_largest_pieces, label_sides, swap_sides)
@@ -40,7 +40,7 @@ def voxel_mesh(mask, affine, smooth=6):
     mask = np.pad(np.asarray(mask, bool), 2)          # a cut-off organ gets a face
     affine = affine.copy()
     affine[:3, 3] -= affine[:3, :3] @ np.full(3, 2.0)
-    mask = imaging.preprocess_mask(mask, zooms).mask   # largest piece, holes filled
+    mask = preprocess_mask(mask, zooms).mask   # largest piece, holes filled
     shape = np.array(mask.shape) + 1
     vox = np.argwhere(mask)
     corners = np.stack([np.ravel_multi_index((vox + np.array(c)).T, shape)
@@ -78,7 +78,7 @@ def mask_mesh(mask, affine):
     except ImportError:
         return voxel_mesh(mask, affine)
     zooms = np.linalg.norm(affine[:3, :3], axis=0)
-    clean = imaging.preprocess_mask(np.pad(np.asarray(mask, bool), 2), zooms).mask
+    clean = preprocess_mask(np.pad(np.asarray(mask, bool), 2), zooms).mask
     v, t = mesh_mask(clean, _padded(affine))[:2]
     return v, t
 

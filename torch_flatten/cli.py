@@ -173,7 +173,7 @@ def _unflatten(argv):
     import numpy as np
 
     from .errors import ArgumentError
-    from .imaging import InputError, load_nifti
+    from .nifti import InputError, load_nifti
     from .resample import map_to_original
 
     args = build_unflatten_parser().parse_args(argv)

@@ -16,7 +16,7 @@ and scipy and returns the same bits for the same input in every process:
    every move guarded so that no tet gets worse than a quality floor.
 
 ``method="ftetwild"`` is the marching-cubes + fTetWild path of
-:mod:`torch_flatten.imaging`, with fTetWild run in a child process whose working
+:mod:`torch_flatten.surface`, with fTetWild run in a child process whose working
 directory is a private temporary folder (it writes ``__tracked_surface.stl`` into its
 working directory), so the caller's process never changes directory.
 """
@@ -547,14 +547,14 @@ def _tetwild_child(verts, faces, edge_length_fac, epsilon, num_threads, path):
 
 def _mesh_ftetwild(mask, affine, target_tets, path, *, epsilon=3e-3, max_tries=2,
                    tolerance=0.5, num_threads=0, sigma_mm=None):
-    from . import imaging
+    from .surface import clean_surface, extract_surface
 
     zooms = np.linalg.norm(affine[:3, :3], axis=0)
     sigma_mm = float(zooms.min()) if sigma_mm is None else float(sigma_mm)
     field_ = ndi.gaussian_filter(np.asarray(mask, np.float32), sigma=sigma_mm / zooms,
                                  mode="constant")
-    sv, sf = imaging.extract_surface(field_, affine)
-    sv, sf = imaging.clean_surface(sv, sf, path)
+    sv, sf = extract_surface(field_, affine)
+    sv, sf = clean_surface(sv, sf, path)
     vol = abs(float(_signed_volumes(np.vstack([sv, sv[:1] * 0]),
                                     np.column_stack([sf, np.full(len(sf), len(sv))])).sum()))
     diag = float(np.linalg.norm(sv.max(0) - sv.min(0)))

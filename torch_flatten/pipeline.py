@@ -37,14 +37,16 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from . import imaging, mesh_io, meshing, qc
+from . import mesh_io, meshing, qc
 from .errors import ArgumentError, InputError
 from .outputs import (OUTPUT_FILES, RESULT_KEY, check_output_dir, remove_stale_stages,
                       result_marker, staged_output_dir, write_json, write_nifti,
                       write_preview)
-from .mesh_io import write_vtu
 from .labels import VOXEL_LABELS  # noqa: F401 (flat_labels values, docs/outputs.md)
+from .mask import half_height_from_mask, preprocess_mask, select_label
 from .mesh import boundary_faces
+from .mesh_io import write_vtu
+from .nifti import Volume, load_image, load_segmentation, voxel_sizes
 from .preview import write_side_preview
 from .sides import image_side_evidence
 from .resample import FlatMap
@@ -155,13 +157,13 @@ class PreparedSubject:
     mesh_info : how the mesh was made (``source``, the mesher's settings and quality).
     seconds : per stage (``load``, ``mask``, ``surface``, ``tets``).
     notes : warnings collected so far.
-    image : the loaded image :class:`~torch_flatten.imaging.Volume`, or None when it was
+    image : the loaded image :class:`~torch_flatten.nifti.Volume`, or None when it was
         not kept (``keep_image=False``: :func:`finish_subject` reads ``image_path`` again,
         which keeps pool results small for 4D series).
     image_frames : number of frames of the image (0 without one).
     cut_vertices : (M,) int64 indices into ``verts`` of the boundary vertices on the
         field-of-view cut (they become rim); empty when the volume does not cut it.
-    fov_cut : :func:`torch_flatten.imaging.fov_cut` of the mask (``voxels``,
+    fov_cut : :func:`torch_flatten.mask.fov_cut` of the mask (``voxels``,
         ``area_mm2``, ``share``).
     """
 
@@ -190,7 +192,7 @@ class PreparedSubject:
 
     @property
     def zooms(self) -> np.ndarray:
-        return imaging.voxel_sizes(self.affine)
+        return voxel_sizes(self.affine)
 
     @property
     def voxel_min(self) -> float:
@@ -241,8 +243,8 @@ def prepare_subject(seg, image=None, *, label=None, threshold=None, target_tets=
     prog.start("load", f"reading {os.fspath(seg)}"
                + (f" and {os.fspath(image)}" if image is not None else ""))
     t0 = time.perf_counter()
-    segv = imaging.load_segmentation(seg)
-    imgv = imaging.load_image(image, segv) if image is not None else None
+    segv = load_segmentation(seg)
+    imgv = load_image(image, segv) if image is not None else None
     zooms = segv.zooms
     vox_min = float(zooms.min())
     report("load", t0, f"{segv.shape3} voxels of {np.round(zooms, 3).tolist()} mm"
@@ -250,13 +252,13 @@ def prepare_subject(seg, image=None, *, label=None, threshold=None, target_tets=
     # ---- mask --------------------------------------------------------------------
     prog.start("mask", "label choice, clean-up, h from the distance transform")
     t0 = time.perf_counter()
-    raw = imaging.select_label(segv, label, threshold=threshold, notes=notes)
-    prep = imaging.preprocess_mask(raw, zooms, segv.path)
+    raw = select_label(segv, label, threshold=threshold, notes=notes)
+    prep = preprocess_mask(raw, zooms, segv.path)
     for w in notes + list(prep.warnings):       # select_label's notes, then the clean-up's
         warnings.warn(f"{segv.path}: {w}", stacklevel=2)
     notes.extend(prep.warnings)
     h_source = "given" if h is not None else "edt_p95"
-    h_mm = float(h) if h is not None else imaging.half_height_from_mask(prep.mask, zooms)
+    h_mm = float(h) if h is not None else half_height_from_mask(prep.mask, zooms)
     report("mask", t0, f"{int(prep.mask.sum())} voxels, {prep.n_components} piece(s), "
                        f"h = {h_mm:.2f} mm")
     # ---- surface + tets ----------------------------------------------------------
@@ -369,9 +371,9 @@ def finish_subject(prepared, result, out_dir, *, device="cpu", voxel_size=None, 
     t0 = time.perf_counter()
     imgv = prepared.image
     if imgv is None and prepared.image_path is not None:
-        ref = imaging.Volume(np.zeros(prepared.shape3, np.uint8), prepared.affine,
+        ref = Volume(np.zeros(prepared.shape3, np.uint8), prepared.affine,
                              prepared.header, prepared.seg_path)
-        imgv = imaging.load_image(prepared.image_path, ref)
+        imgv = load_image(prepared.image_path, ref)
     spacing = float(voxel_size) if voxel_size is not None else vox_min
     fmap = FlatMap.from_result(res, prepared.shape3, prepared.affine, spacing=spacing,
                                device=device)
@@ -552,7 +554,7 @@ def flatten_subject(seg, image=None, out_dir=None, *, label=None, threshold=None
         replaced.  Checked before any work.
     label : placenta label value in ``seg`` (default: any non-zero voxel).
     threshold : for a probability-map ``seg``: voxels ``>= threshold`` are placenta
-        (:func:`torch_flatten.imaging.select_label`).
+        (:func:`torch_flatten.mask.select_label`).
     device : ``"cpu"`` or ``"cuda"[:n]`` for the solver and the resampling.
     lam : weight of the distortion term.
     target_tets : about how many tets the mesher should make (paper: ~6,500).

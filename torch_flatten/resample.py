@@ -420,7 +420,7 @@ class FlatMap:
     def from_result(cls, result, input_shape, input_affine, spacing=None, device="cpu"):
         """Build from a :class:`~torch_flatten.FlattenResult`; template spacing defaults
         to the smallest input voxel size."""
-        from .imaging import voxel_sizes
+        from .nifti import voxel_sizes
 
         if spacing is None:
             spacing = float(voxel_sizes(input_affine).min())
@@ -563,7 +563,7 @@ def unflatten_reach_vox(input_affine, template_affine, reach_mm=None):
     template voxel diagonal inside it; only mask voxels are ever mapped, so a generous
     reach cannot reach into another structure.
     """
-    from .imaging import voxel_sizes
+    from .nifti import voxel_sizes
 
     t = float(voxel_sizes(template_affine).min())
     if reach_mm is None:
