@@ -27,7 +27,7 @@ def make_inputs(folder, n, voxel):
 
 
 def run(folder, out, mesher, extra):
-    from torch_flatten.cohort import main
+    from torch_flatten.cmdline.cohort import main
     t0 = time.perf_counter()
     rc = main([folder, "--out", out, "--mesher", mesher, "--quiet", "--no-resume", *extra])
     wall = time.perf_counter() - t0

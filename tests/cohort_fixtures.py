@@ -4,7 +4,7 @@ import time
 
 import pytest
 
-from torch_flatten.cohort import main
+from torch_flatten.cmdline.cohort import main
 
 N = 3
 OPTS = ["--tets", "800", "--max-iter", "150", "--batch-size", "2", "--quiet"]

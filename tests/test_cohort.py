@@ -19,8 +19,12 @@ import nibabel as nib
 import numpy as np
 import pytest
 
-from torch_flatten import cohort
-from torch_flatten.cohort import ListingError, Subject, discover, main, shard
+from torch_flatten import cohort, cohort_dist, subjects
+from torch_flatten import cohort_cache as cache
+from torch_flatten import cohort_summary as summary
+from torch_flatten.cmdline import cohort as cmd
+from torch_flatten.cmdline.cohort import main
+from torch_flatten.subjects import ListingError, Subject, discover, shard
 from torch_flatten.pipeline import OUTPUT_FILES
 
 pytest_plugins = ["cohort_fixtures"]      # the session cohort ``ref`` (shared with test_data)
@@ -47,8 +51,8 @@ def _summary(out):
 def _with_cache(ref, out):
     """A fresh output folder holding the reference run's mesh cache."""
     os.makedirs(out)
-    shutil.copytree(os.path.join(ref["out"], cohort.MESH_CACHE),
-                    os.path.join(out, cohort.MESH_CACHE))
+    shutil.copytree(os.path.join(ref["out"], subjects.MESH_CACHE),
+                    os.path.join(out, subjects.MESH_CACHE))
     return str(out)
 
 
@@ -102,7 +106,7 @@ def test_path_traversal_manifest_writes_nothing_outside(tmp_path, capsys):
     m.write_text("id,seg\nok1,s.nii.gz\n../../escape,s.nii.gz\n")
     out = tmp_path / "in" / "out"
     before = sorted(os.listdir(tmp_path))
-    assert main([str(m), "--out", str(out), "--quiet"]) == cohort.EXIT_USAGE
+    assert main([str(m), "--out", str(out), "--quiet"]) == cmd.EXIT_USAGE
     assert "escape" in capsys.readouterr().err
     assert sorted(os.listdir(tmp_path)) == before
     assert not os.path.exists(tmp_path / "escape")
@@ -110,7 +114,7 @@ def test_path_traversal_manifest_writes_nothing_outside(tmp_path, capsys):
     d = tmp_path / "layout"
     (d / "s1").mkdir(parents=True)
     (d / "s1" / "seg.nii.gz").write_bytes(b"x")
-    assert main([str(d), "--out", str(d), "--quiet"]) == cohort.EXIT_USAGE
+    assert main([str(d), "--out", str(d), "--quiet"]) == cmd.EXIT_USAGE
     assert os.listdir(d / "s1") == ["seg.nii.gz"]
 
 
@@ -132,7 +136,7 @@ def test_content_hash_ignores_gzip_header(tmp_path):
         with gzip.GzipFile(tmp_path / f"{i}.gz", "wb", mtime=mtime) as fh:
             fh.write(raw)
     assert (tmp_path / "0.gz").read_bytes() != (tmp_path / "1.gz").read_bytes()
-    assert cohort.content_sha256(tmp_path / "0.gz") == cohort.content_sha256(tmp_path / "1.gz")
+    assert cache.content_sha256(tmp_path / "0.gz") == cache.content_sha256(tmp_path / "1.gz")
 
 
 # ---- runs -----------------------------------------------------------------------------
@@ -159,7 +163,7 @@ def test_clean_run_outputs(ref):
         assert s["metrics"]["template_distance_median_vox"] is not None
     for f in ("report.png", "report.md"):
         assert os.path.getsize(os.path.join(out, f)) > 0
-    assert len(os.listdir(os.path.join(out, cohort.MESH_CACHE))) == N
+    assert len(os.listdir(os.path.join(out, subjects.MESH_CACHE))) == N
     # No staged leftovers, nothing from fTetWild in the cwd.
     assert not [n for n in os.listdir(out) if ".partial-" in n]
     assert not os.path.exists("__tracked_surface.stl")
@@ -169,18 +173,18 @@ def test_subject_warnings_reach_summary_and_table(tmp_path):
     """A subject's metrics.json warnings (e.g. ambiguous sides) appear in summary.csv,
     summary.json, the final table and the progress line; failed subjects show errors."""
     import io
-    ok = cohort._record(Subject("a", "a_seg.nii.gz", None), "ok",
+    ok = summary.subject_record(Subject("a", "a_seg.nii.gz", None), "ok",
                         metrics={"warnings": ["sides ambiguous", "two pieces"],
                                  "iterations": 4}, seconds={"total": 1.0}, out=str(tmp_path))
-    bad = cohort._record(Subject("b", "b_seg.nii.gz", None), "failed", error="empty mask")
-    meta = cohort.cohort_stats([ok, bad], 10.0, 2)
-    cohort.write_summary(str(tmp_path), [ok, bad], meta)
+    bad = summary.subject_record(Subject("b", "b_seg.nii.gz", None), "failed", error="empty mask")
+    meta = summary.cohort_stats([ok, bad], 10.0, 2)
+    summary.write_summary(str(tmp_path), [ok, bad], meta)
     rows = _summary(str(tmp_path))
     assert [r["warnings"] for r in rows] == ["sides ambiguous; two pieces", ""]
     js = json.load(open(tmp_path / "summary.json"))
     assert js["subjects"]["a"]["warnings"] == ["sides ambiguous", "two pieces"]
     assert js["subjects"]["b"]["warnings"] == []
-    table = cohort.format_table([ok, bad], meta).splitlines()
+    table = summary.format_table([ok, bad], meta).splitlines()
     assert "warning: sides ambiguous (+1 more)" in table[2] and "empty mask" in table[3]
     buf = io.StringIO()
     prog = cohort.Progress(2, stream=buf)
@@ -209,7 +213,7 @@ def test_swap_sides_redoes_only_the_named_subject(ref, tmp_path, capsys):
     shutil.copytree(ref["out"], out)
     sid = ref["ids"][1]
     assert main([ref["in"], "--out", out, "--workers", "0", *OPTS,
-                 "--swap-sides", "nobody"]) == cohort.EXIT_USAGE
+                 "--swap-sides", "nobody"]) == cmd.EXIT_USAGE
     assert "nobody" in capsys.readouterr().err
     assert main([ref["in"], "--out", out, "--workers", "0", *OPTS, "--swap-sides", sid]) == 0
     rows = {r["id"]: r for r in _summary(out)}
@@ -273,7 +277,7 @@ def test_corrupt_subject_fails_alone(ref, tmp_path):
               f"zz_junk,{junk},"]
     m.write_text("\n".join(lines) + "\n")
     out = _with_cache(ref, tmp_path / "out")
-    assert main([str(m), "--out", out, "--workers", "0", *OPTS]) == cohort.EXIT_FAILED
+    assert main([str(m), "--out", out, "--workers", "0", *OPTS]) == cmd.EXIT_FAILED
     rows = {r["id"]: r for r in _summary(out)}
     assert [rows[r["id"]]["status"] for r in good] == ["ok", "ok"]
     assert rows["zz_bad"]["status"] == "failed" and rows["zz_bad"]["error"]
@@ -312,7 +316,7 @@ def test_torchrun_two_cpu_ranks(ref, tmp_path):
     js = json.load(open(os.path.join(out, "summary.json")))
     assert js["cohort"]["world_size"] == 2
     for rk in (0, 1):
-        assert os.path.exists(cohort._rank_file(out, rk, 2))
+        assert os.path.exists(cohort_dist.rank_file(out, rk, 2))
 
 
 @pytest.mark.slow
@@ -356,12 +360,12 @@ def test_sigint_stops_cleanly(ref, tmp_path):
         err.append(line)
     err = "".join(err)
     assert f" 1/{N} " in err, err[-2000:]
-    assert proc.returncode == cohort.EXIT_INTERRUPTED, err[-2000:]
+    assert proc.returncode == cmd.EXIT_INTERRUPTED, err[-2000:]
     assert "interrupted" in err
     rows = {r["id"]: r for r in _summary(out)}
     assert set(rows) == set(ref["ids"])                 # the summary covers everyone
     assert rows[ref["ids"][0]]["status"] == "ok"
-    not_run = [sid for sid, r in rows.items() if r["error"] == cohort.NOT_RUN]
+    not_run = [sid for sid, r in rows.items() if r["error"] == summary.NOT_RUN]
     assert not_run and ref["ids"][0] not in not_run
     for sid, r in rows.items():                          # what is there is complete
         if r["status"] == "ok":
@@ -377,7 +381,7 @@ def test_code_fingerprint_tracks_output_code_only(tmp_path, monkeypatch):
     for name in ("optim.py", "cli.py"):
         (pkg / name).write_text("x = 1\n")
     (pkg / "notes.txt").write_text("a")
-    fp = lambda: cohort.code_fingerprint.__wrapped__(str(pkg))  # noqa: E731 (uncached)
+    fp = lambda: cache.code_fingerprint.__wrapped__(str(pkg))  # noqa: E731 (uncached)
     a = fp()
     (pkg / "cli.py").write_text("x = 2\n")          # the CLI does not shape outputs
     (pkg / "notes.txt").write_text("b")
@@ -385,7 +389,7 @@ def test_code_fingerprint_tracks_output_code_only(tmp_path, monkeypatch):
     (pkg / "optim.py").write_text("x = 2\n")        # the solver does
     assert fp() != a
     # A different fingerprint is a different options hash: resume redoes the subject.
-    opts = cohort.CohortOptions()
+    opts = cache.CohortOptions()
     h0 = opts.result_hash()
-    monkeypatch.setattr(cohort, "code_fingerprint", lambda: "another build")
+    monkeypatch.setattr(cache, "code_fingerprint", lambda: "another build")
     assert opts.result_hash() != h0

@@ -17,8 +17,12 @@ import time
 import numpy as np
 import pytest
 
-from torch_flatten import cohort, mesh_io
-from torch_flatten.cohort import Subject, main
+from torch_flatten import cohort_dist, mesh_io, subjects
+from torch_flatten import cohort_cache as cache
+from torch_flatten import cohort_summary as summary
+from torch_flatten.cmdline import cohort as cmd
+from torch_flatten.cmdline.cohort import main
+from torch_flatten.subjects import Subject
 
 pytest_plugins = ["cohort_fixtures"]
 
@@ -59,7 +63,7 @@ def test_second_run_on_locked_folder_is_refused_until_holder_dies(ref, tmp_path,
                               stdout=subprocess.PIPE, text=True)
     try:
         assert holder.stdout.readline().strip() == "held"
-        assert main([ref["in"], "--out", out, "--workers", "0", *OPTS]) == cohort.EXIT_USAGE
+        assert main([ref["in"], "--out", out, "--workers", "0", *OPTS]) == cmd.EXIT_USAGE
         err = capsys.readouterr().err
         assert out in err and f"pid {holder.pid}" in err and "2 rank(s)" in err
         assert not os.path.exists(os.path.join(out, "summary.csv"))
@@ -78,16 +82,16 @@ def test_lock_is_per_folder_not_per_world_size(tmp_path):
         world, rank, on = 2, 0, False
 
     out = str(tmp_path)
-    with cohort._out_lock(out):
-        with pytest.raises(cohort.InputError, match="another cohort run") as e:
-            with cohort._out_lock(out, FakeDist()):
+    with cohort_dist.out_lock(out):
+        with pytest.raises(cohort_dist.InputError, match="another cohort run") as e:
+            with cohort_dist.out_lock(out, FakeDist()):
                 pass
         assert e.value.path == out and f"pid {os.getpid()}" in str(e.value)
-        lock = os.path.join(out, cohort.LOCK_FILE)
+        lock = os.path.join(out, cohort_dist.LOCK_FILE)
         token = json.load(open(lock))["token"]
-        assert cohort._check_job_lock(lock, token) is None
-        assert "not held by this job" in cohort._check_job_lock(lock, "another job")
-    with cohort._out_lock(out, FakeDist()):     # released on exit
+        assert cohort_dist.check_job_lock(lock, token) is None
+        assert "not held by this job" in cohort_dist.check_job_lock(lock, "another job")
+    with cohort_dist.out_lock(out, FakeDist()):     # released on exit
         pass
 
 
@@ -97,7 +101,7 @@ def test_summary_matches_subject_folders_after_concurrent_change(ref, tmp_path, 
     disk, not as this run's records remember them."""
     out = _copy(ref, tmp_path / "o")
     a, b, c = ref["ids"]
-    real = cohort.run_cohort
+    real = cmd.run_cohort
 
     def concurrent(*args, **kw):
         res = real(*args, **kw)
@@ -113,8 +117,8 @@ def test_summary_matches_subject_folders_after_concurrent_change(ref, tmp_path, 
             json.dump(m, open(p, "w"))
         return res
 
-    monkeypatch.setattr(cohort, "run_cohort", concurrent)
-    assert main([ref["in"], "--out", out, "--workers", "0", *OPTS]) == cohort.EXIT_FAILED
+    monkeypatch.setattr(cmd, "run_cohort", concurrent)
+    assert main([ref["in"], "--out", out, "--workers", "0", *OPTS]) == cmd.EXIT_FAILED
     rows = _summary(out)
     assert rows[a]["status"] == "failed" and os.path.join(out, a) in rows[a]["error"]
     assert "no output yet" in rows[a]["error"] and rows[a]["out_dir"] == ""
@@ -169,10 +173,10 @@ def test_bad_mesh_cache_entry_is_meshed_again_and_replaced(ref, tmp_path, capsys
     m.write_text("id,seg,image\n" + "".join(f"{r['id']},{r['seg']},{r['image']}\n"
                                              for r in rows))
     out = str(tmp_path / "o")
-    shutil.copytree(os.path.join(ref["out"], cohort.MESH_CACHE),
-                    os.path.join(out, cohort.MESH_CACHE))
-    opts = cohort.CohortOptions(target_tets=800)
-    caches = [cohort.mesh_cache_path(out, cohort.subject_hashes(
+    shutil.copytree(os.path.join(ref["out"], subjects.MESH_CACHE),
+                    os.path.join(out, subjects.MESH_CACHE))
+    opts = cache.CohortOptions(target_tets=800)
+    caches = [cache.mesh_cache_path(out, cache.subject_hashes(
         Subject(r["id"], r["seg"], r["image"])), opts) for r in rows]
     v, t, _ = mesh_io.load_cached_mesh(caches[0])
     np.savez(caches[0], verts=v, tets=t + len(v))                     # indices past the end
@@ -196,8 +200,8 @@ def _synthetic(n):
         m = {"template_distance_vox": {"median": rng.random(), "p95": 1 + rng.random()},
              "distortion_above_min": rng.random(), "iterations": int(rng.integers(3, 10)),
              "n_tets": 6500} if ok else None
-        sec = {k: float(rng.random()) for k in cohort.STAGE_COLUMNS} if ok else None
-        recs.append(cohort._record(Subject(f"s{i:05d}", "x"), "ok" if ok else "failed",
+        sec = {k: float(rng.random()) for k in summary.STAGE_COLUMNS} if ok else None
+        recs.append(summary.subject_record(Subject(f"s{i:05d}", "x"), "ok" if ok else "failed",
                                    metrics=m, seconds=sec, reused=i % 3 == 0,
                                    error=None if ok else "boom"))
     return recs
@@ -208,60 +212,60 @@ def test_report_png_for_10000_subjects_is_fast_and_bounded(tmp_path):
     import matplotlib.image
 
     recs = _synthetic(10000)
-    meta = cohort.cohort_stats(recs, 100.0, 10000)
+    meta = summary.cohort_stats(recs, 100.0, 10000)
     t0 = time.perf_counter()
-    cohort.write_report(str(tmp_path), recs, meta)
+    summary.write_report(str(tmp_path), recs, meta)
     assert time.perf_counter() - t0 < 30          # was > 8 min (4,500 inches wide)
     h, w = matplotlib.image.imread(str(tmp_path / "report.png")).shape[:2]
     assert w <= 1600 and h <= 1000
     assert len((tmp_path / "report.md").read_text().splitlines()) > 10000
     few = _synthetic(8)
-    cohort.write_report(str(tmp_path), few, cohort.cohort_stats(few, 1.0, 8))
+    summary.write_report(str(tmp_path), few, summary.cohort_stats(few, 1.0, 8))
     assert matplotlib.image.imread(str(tmp_path / "report.png")).shape[1] <= 1600
 
 
 def test_throughput_counts_only_subjects_flattened_now():
     sub = lambda i: Subject(f"s{i}", "x")  # noqa: E731
-    recs = [cohort._record(sub(0), "ok", seconds={"solve": 1.0}),
-            cohort._record(sub(1), "ok", seconds={"solve": 1.0}),
-            cohort._record(sub(2), "failed", error="bad"),
-            cohort._record(sub(3), "ok", reused=True, seconds={"solve": 9.0})]
-    meta = cohort.cohort_stats(recs, 60.0, 3)
+    recs = [summary.subject_record(sub(0), "ok", seconds={"solve": 1.0}),
+            summary.subject_record(sub(1), "ok", seconds={"solve": 1.0}),
+            summary.subject_record(sub(2), "failed", error="bad"),
+            summary.subject_record(sub(3), "ok", reused=True, seconds={"solve": 9.0})]
+    meta = summary.cohort_stats(recs, 60.0, 3)
     assert meta["flattened"] == 2 and meta["subjects_per_minute"] == pytest.approx(2.0)
-    table = cohort.format_table(recs, meta)
+    table = summary.format_table(recs, meta)
     assert "2 flattened in 60.0 s = 2.00 subjects/minute" in table
     assert "failed and reused subjects not counted" in table
-    none = cohort.cohort_stats(recs[2:], 60.0, 1)           # nothing flattened now
+    none = summary.cohort_stats(recs[2:], 60.0, 1)           # nothing flattened now
     assert none["subjects_per_minute"] is None
 
 
 # ---- item 12: spreadsheet-safe CSV -----------------------------------------------------
 def _col(name):
-    return cohort.SUMMARY_COLUMNS.index(name)
+    return summary.SUMMARY_COLUMNS.index(name)
 
 
 def test_summary_csv_escapes_formula_cells_json_keeps_raw(tmp_path):
     hostile = ["=HYPERLINK(\"http://x\")", "+1+2", "-3", "@SUM(A1)", "\tTAB", "\rCR"]
     recs = []
     for i, w in enumerate(hostile):
-        rec = cohort._record(Subject(f"-{i}-3", "x"), "failed", error=w)
+        rec = summary.subject_record(Subject(f"-{i}-3", "x"), "failed", error=w)
         rec["warnings"] = [w, "plain"]
         recs.append(rec)
-    recs.append(cohort._record(Subject("plain", "x"), "ok", metrics={"flipped_tets": 0},
+    recs.append(summary.subject_record(Subject("plain", "x"), "ok", metrics={"flipped_tets": 0},
                                out=str(tmp_path)))
     recs[-1]["out_dir"] = "=cmd|' /C calc'!A0"
-    cohort.write_summary(str(tmp_path), recs, cohort.cohort_stats(recs, 1.0, 1))
+    summary.write_summary(str(tmp_path), recs, summary.cohort_stats(recs, 1.0, 1))
     with open(tmp_path / "summary.csv", newline="") as fh:
         rows = list(csv.reader(fh))[1:]
     for row in rows:
         for cell in row:
-            assert not cell.startswith(cohort._FORMULA_START), (row, cell)
+            assert not cell.startswith(summary._FORMULA_START), (row, cell)
     by_id = {r[0]: r for r in rows}
     for i, w in enumerate(hostile):
         row = by_id[f"'-{i}-3"]
         cell = "'" + w.replace("\r", "\n")       # a CR is kept as a (quoted) line break
         assert row[2] == cell and row[-1] == cell + "; plain"
-        assert cohort.csv_unescape(row[0]) == f"-{i}-3"
+        assert summary.csv_unescape(row[0]) == f"-{i}-3"
     assert by_id["plain"][_col("flipped_tets")] == "0"
     assert by_id["plain"][_col("out_dir")] == "'=cmd|' /C calc'!A0"
     js = json.load(open(tmp_path / "summary.json"))
@@ -272,14 +276,14 @@ def test_summary_csv_escapes_formula_cells_json_keeps_raw(tmp_path):
 
 # ---- --threshold and option checks -----------------------------------------------------
 def test_threshold_shapes_results_and_reaches_prepare(tmp_path, monkeypatch):
-    args = cohort.build_parser().parse_args(["in", "--threshold", "0.4"])
-    opts = cohort._options(args)
+    args = cmd.build_parser().parse_args(["in", "--threshold", "0.4"])
+    opts = cmd._options(args)
     assert opts.threshold == 0.4
-    plain = cohort._options(cohort.build_parser().parse_args(["in"]))
+    plain = cmd._options(cmd.build_parser().parse_args(["in"]))
     assert plain.threshold is None and opts.result_hash() != plain.result_hash()
     assert opts.result_key()["threshold"] == 0.4 and "threshold" not in plain.result_key()
     h = {"seg": "ab"}
-    assert cohort.mesh_cache_path("o", h, opts) != cohort.mesh_cache_path("o", h, plain)
+    assert cache.mesh_cache_path("o", h, opts) != cache.mesh_cache_path("o", h, plain)
     seen = {}
 
     def fake(seg, image=None, **kw):
@@ -288,8 +292,8 @@ def test_threshold_shapes_results_and_reaches_prepare(tmp_path, monkeypatch):
 
     import torch_flatten.pipeline as pipeline
     monkeypatch.setattr(pipeline, "prepare_subject", fake)
-    r = cohort.prepare_task(("a", "seg.nii.gz", None, opts, None, None, {}))
-    assert not r["ok"] and seen["threshold"] == 0.4
+    r = cache.prepare_task(cache.PrepareTask("a", "seg.nii.gz", None, opts))
+    assert not r.ok and "stop here" in r.error and seen["threshold"] == 0.4
 
 
 @pytest.mark.parametrize("opt,value", [("--lam", "0"), ("--lam", "nan"), ("--lam", "-1"),
@@ -301,7 +305,7 @@ def test_bad_numeric_options_are_refused_naming_the_option(tmp_path, capsys, opt
     d = tmp_path / "in"
     d.mkdir()
     out = tmp_path / "out"
-    assert main([str(d), "--out", str(out), opt, value]) == cohort.EXIT_USAGE
+    assert main([str(d), "--out", str(out), opt, value]) == cmd.EXIT_USAGE
     err = capsys.readouterr().err
     # argparse names an option by all its spellings: "argument --template-voxel/--voxel-size"
     assert re.search(rf"argument (\S+/)*{re.escape(opt)}\b", err) and value in err
@@ -309,6 +313,6 @@ def test_bad_numeric_options_are_refused_naming_the_option(tmp_path, capsys, opt
 
 
 def test_label_and_threshold_together_are_refused(tmp_path, capsys):
-    assert main([str(tmp_path), "--label", "1", "--threshold", "0.5"]) == cohort.EXIT_USAGE
+    assert main([str(tmp_path), "--label", "1", "--threshold", "0.5"]) == cmd.EXIT_USAGE
     err = capsys.readouterr().err
     assert "give either --label" in err and "--threshold" in err and "not both" in err

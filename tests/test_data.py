@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from torch_flatten import cohort
+from torch_flatten import cohort_summary as summary
+from torch_flatten import subjects
 from torch_flatten.data import FlattenedCohort, FlattenTransform, crop_or_pad
 
 pytest_plugins = ["cohort_fixtures"]      # the session cohort ``ref``
@@ -66,7 +67,7 @@ def test_crop_or_pad_offsets():
 
 def test_flatten_transform_caches(ref, tmp_path):
     cache = tmp_path / "cache"
-    shutil.copytree(os.path.join(ref["out"], cohort.MESH_CACHE), cache / cohort.MESH_CACHE)
+    shutil.copytree(os.path.join(ref["out"], subjects.MESH_CACHE), cache / subjects.MESH_CACHE)
     t = FlattenTransform(cache, target_tets=800, solver_options={"max_iter": 150},
                          shape=(24, 24, 12))
     row = ref["rows"][0]
@@ -111,8 +112,8 @@ def test_escaped_ids_of_summary_are_served_raw(ref, tmp_path):
     """summary.csv escapes an id such as -2-3 ('-2-3, a spreadsheet-safe cell); the
     Dataset serves the real id and folder."""
     sid = _one_subject(ref, tmp_path, "-2-3")
-    rec = cohort._record(cohort.Subject(sid, "x"), "ok", out=str(tmp_path))
-    cohort.write_summary(str(tmp_path), [rec], cohort.cohort_stats([rec], 1.0, 1))
+    rec = summary.subject_record(subjects.Subject(sid, "x"), "ok", out=str(tmp_path))
+    summary.write_summary(str(tmp_path), [rec], summary.cohort_stats([rec], 1.0, 1))
     assert (tmp_path / "summary.csv").read_text().splitlines()[1].startswith("'-2-3,")
     ds = FlattenedCohort(tmp_path)
     assert ds.ids == ["-2-3"] and ds[0]["id"] == "-2-3"

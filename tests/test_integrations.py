@@ -80,7 +80,7 @@ def test_monai_loaded_metatensors_share_the_files_cache(ref):
     the flattening of the files is found and nothing is flattened again."""
     from monai.transforms import Compose, LoadImaged
 
-    from torch_flatten.cohort import content_sha256
+    from torch_flatten.cohort_cache import content_sha256
 
     pipe = Compose([LoadImaged(keys=["seg", "image"], ensure_channel_first=True,
                                image_only=True),

@@ -9,7 +9,9 @@ import numpy as np
 import pytest
 
 from conftest import make_phantom, save_nifti
-from torch_flatten import cohort
+from torch_flatten import cohort_cache as cache
+from torch_flatten import cohort_summary as summary
+from torch_flatten import subjects
 from torch_flatten.cli import EXIT_SUSPECT, main
 from torch_flatten.data import FlattenedCohort
 
@@ -66,17 +68,17 @@ def test_dataset_leaves_suspect_subjects_out_unless_asked(runs, tmp_path):
 
 
 def test_cohort_counts_suspect_subjects_apart():
-    subj = [cohort.Subject(f"s{i}", f"s{i}_seg.nii.gz", None) for i in range(3)]
-    recs = [cohort._record(subj[0], cohort._status_of({"status": "ok"}), out="/o"),
-            cohort._record(subj[1], cohort._status_of({"status": "suspect"}), out="/o"),
-            cohort._record(subj[2], "failed", error="boom")]
-    meta = cohort.cohort_stats(recs, 60.0, 3)
+    subj = [subjects.Subject(f"s{i}", f"s{i}_seg.nii.gz", None) for i in range(3)]
+    recs = [summary.subject_record(subj[0], cache.status_of({"status": "ok"}), out="/o"),
+            summary.subject_record(subj[1], cache.status_of({"status": "suspect"}), out="/o"),
+            summary.subject_record(subj[2], "failed", error="boom")]
+    meta = summary.cohort_stats(recs, 60.0, 3)
     assert (meta["ok"], meta["suspect"], meta["failed"], meta["flattened"]) == (1, 1, 1, 2)
     # A suspect subject has its folder (it was written), a failed one has none.
     assert recs[1]["out_dir"] == "/o/s1" and recs[2]["out_dir"] == ""
-    assert "1 suspect" in cohort._stats_line(meta)
+    assert "1 suspect" in summary._stats_line(meta)
     # Results written before the quality check existed read as ok.
-    assert cohort._status_of({}) == "ok"
+    assert cache.status_of({}) == "ok"
 
 
 @pytest.fixture(scope="module")

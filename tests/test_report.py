@@ -2,23 +2,23 @@
 text, Markdown-escaped), cuts at word boundaries, and distortion labelled a fraction."""
 import pytest
 
-from torch_flatten import cohort
-from torch_flatten.cohort import Subject
+from torch_flatten import cohort_summary as summary
+from torch_flatten.subjects import Subject
 
 LONG = ("the placenta touches the field of view border over 12.5 % of its surface; "
         "the cut faces were labelled rim and the template fit there is weaker")
 
 
 def _records():
-    ok = cohort._record(Subject("a", "a_seg.nii.gz"), "ok",
+    ok = summary.subject_record(Subject("a", "a_seg.nii.gz"), "ok",
                         metrics={"warnings": ["sides | ambiguous\nsee sides.png", LONG],
                                  "distortion_above_min": 0.0123, "iterations": 5,
                                  "n_tets": 1500, "flipped_tets": 0,
                                  "template_distance_vox": {"median": 0.2, "p95": 0.9}},
                         seconds={"total": 2.0}, out="/o")
-    bad = cohort._record(Subject("b", "b_seg.nii.gz"), "failed",
+    bad = summary.subject_record(Subject("b", "b_seg.nii.gz"), "failed",
                          error="meshing failed: " + " ".join(["wordy"] * 40) + " | end")
-    plain = cohort._record(Subject("c", "c_seg.nii.gz"), "ok",
+    plain = summary.subject_record(Subject("c", "c_seg.nii.gz"), "ok",
                            metrics={"distortion_above_min": 0.5}, out="/o")
     return [ok, bad, plain]
 
@@ -35,7 +35,7 @@ def _md_rows(text):
 
 def test_report_md_has_full_escaped_warnings_and_fraction_header(tmp_path):
     recs = _records()
-    cohort.write_report(str(tmp_path), recs, cohort.cohort_stats(recs, 10.0, 3))
+    summary.write_report(str(tmp_path), recs, summary.cohort_stats(recs, 10.0, 3))
     text = (tmp_path / "report.md").read_text()
     rows = _md_rows(text)
     head, body = rows[0], {r[0]: r for r in rows[1:]}
@@ -47,31 +47,31 @@ def test_report_md_has_full_escaped_warnings_and_fraction_header(tmp_path):
     assert body["c"][head.index("warnings")] == ""
     assert body["a"][head.index("distortion above min (fraction)")] == "0.0123"
     err = body["b"][head.index("error")]
-    assert err.endswith("...") and len(err) <= cohort.REPORT_ERROR_CHARS
+    assert err.endswith("...") and len(err) <= summary.REPORT_ERROR_CHARS
     assert err[:-3].split(" ")[-1] == "wordy"             # cut between words
 
 
 def test_format_table_cuts_at_word_boundaries_and_keeps_the_count():
     recs = _records()
-    lines = cohort.format_table(recs, cohort.cohort_stats(recs, 10.0, 3)).splitlines()
+    lines = summary.format_table(recs, summary.cohort_stats(recs, 10.0, 3)).splitlines()
     assert "distort frac" in lines[0]
     by_id = {ln.split()[0]: ln for ln in lines[2:5]}
     note_at = lines[0].index("error / warning")
     a, b = by_id["a"][note_at:], by_id["b"][note_at:]
     assert a.startswith("warning: sides | ambiguous see sides.png")   # one line
-    assert len(a) <= cohort.TABLE_NOTE_CHARS and "\n" not in a
+    assert len(a) <= summary.TABLE_NOTE_CHARS and "\n" not in a
     # The first warning fits whole here, so its count is kept and nothing is cut.
     assert a.endswith("(+1 more)")
-    assert len(b) <= cohort.TABLE_NOTE_CHARS and b.endswith("...")
+    assert len(b) <= summary.TABLE_NOTE_CHARS and b.endswith("...")
     assert all(word in ("meshing", "failed:", "wordy") for word in b[:-3].split())
     assert "0.0123" in by_id["a"]
 
 
 @pytest.mark.parametrize("width", [37, 45, 60])
 def test_long_first_warning_is_cut_between_words(width):
-    rec = cohort._record(Subject("x", "x"), "ok", metrics={"warnings": [LONG, "two"]})
-    note = cohort._first_warning(rec, width)
+    rec = summary.subject_record(Subject("x", "x"), "ok", metrics={"warnings": [LONG, "two"]})
+    note = summary._first_warning(rec, width)
     assert len(note) <= width and note.endswith("... (+1 more)")
     kept = note[len("warning: "):-len("... (+1 more)")]
     assert kept and LONG.startswith(kept) and LONG[len(kept)] in " ,;"   # a whole-word prefix
-    assert cohort._first_warning(rec) == f"warning: {LONG} (+1 more)"    # no width: full
+    assert summary._first_warning(rec) == f"warning: {LONG} (+1 more)"    # no width: full

@@ -257,7 +257,7 @@ def main(argv=None) -> int:
     if argv and argv[0] == "unflatten":
         return _unflatten(argv[1:])
     if argv and argv[0] == "cohort":
-        from .cohort import main as cohort_main
+        from .cmdline.cohort import main as cohort_main
         return cohort_main(argv[1:], prog=f"{PROG} cohort")
     args = build_parser().parse_args(argv)
 

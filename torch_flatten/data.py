@@ -145,13 +145,13 @@ def load_sample(subject_dir, sid=None, *, coords=False, shape=None, coords_shape
 def _status(d):
     """``ok`` or ``suspect`` from a subject folder's metrics.json (unreadable: ``ok``, so
     that the read error surfaces when the sample is loaded, naming the file)."""
-    from .cohort import _status_of
+    from .cohort_cache import status_of
     try:
         with open(os.path.join(d, "metrics.json")) as fh:
             metrics = json.load(fh)
     except (OSError, ValueError):
         return "ok"
-    return _status_of(metrics if isinstance(metrics, dict) else {})
+    return status_of(metrics if isinstance(metrics, dict) else {})
 
 
 def _complete(d, coords):
@@ -186,7 +186,7 @@ class FlattenedCohort(torch.utils.data.Dataset):
             raise FileNotFoundError(f"{self.root}: no such cohort folder")
         served = ("ok", "suspect") if include_suspect else ("ok",)
         if ids is None:
-            from .cohort import csv_unescape
+            from .cohort_summary import csv_unescape
             summary = os.path.join(self.root, "summary.csv")
             if os.path.isfile(summary):
                 with open(summary, newline="") as fh:    # ids such as -2-3 are escaped
@@ -252,7 +252,7 @@ class FlattenTransform:
     def __init__(self, cache_dir, *, label=None, lam=1.0, target_tets=6500, voxel_size=None,
                  h=None, solver_options=None, preview=False, device="cpu", coords=False,
                  shape=None, coords_shape=None, image=True, threshold=None):
-        from .cohort import CohortOptions
+        from .cohort_cache import CohortOptions
 
         self.cache_dir = os.path.abspath(os.fspath(cache_dir))
         self.options = CohortOptions(lam=lam, target_tets=target_tets, label=label,
@@ -265,7 +265,8 @@ class FlattenTransform:
 
     def key(self, seg, image=None):
         """The cache key of a subject (hex)."""
-        from .cohort import Subject, subject_hashes
+        from .cohort_cache import subject_hashes
+        from .subjects import Subject
         h = subject_hashes(Subject("x", os.fspath(seg), os.fspath(image) if image else None))
         return hashlib.sha256(f"{h['input']};{self.options.result_hash()}".encode()
                               ).hexdigest()[:32], h
@@ -293,27 +294,25 @@ class FlattenTransform:
         return load_sample(out, id, **self.load_kw)
 
     def _done(self, out, hashes):
-        from .cohort import subject_status
+        from .cohort_cache import subject_status
         return subject_status(out, hashes, self.options)[0]
 
     def _flatten(self, seg, image, out, hashes):
         from .flatten import flatten_batch
-        from .cohort import mesh_cache_path, prepare_task
+        from .cohort_cache import PrepareTask, cohort_record, mesh_cache_path, prepare_task
         from .outputs import OutputDirError
         from .pipeline import finish_subject
 
         os.makedirs(self.cache_dir, exist_ok=True)
         opts = self.options
-        r = prepare_task(("x", seg, image, opts, mesh_cache_path(self.cache_dir, hashes, opts),
-                          None, {}))
-        if not r["ok"]:
-            raise ValueError(r["error"])
-        p = r["prepared"]
+        r = prepare_task(PrepareTask("x", seg, image, opts,
+                                     cache=mesh_cache_path(self.cache_dir, hashes, opts)))
+        if not r.ok:
+            raise ValueError(r.error)
+        p = r.prepared
         res = flatten_batch([p.solver_input()], lam=opts.lam, device=self.device,
                             **opts.solver_options)[0]
-        extra = {"cohort": {"input_sha256": hashes["input"], "seg_sha256": hashes["seg"],
-                            "image_sha256": hashes["image"], "options": opts.result_key(),
-                            "options_sha256": opts.result_hash()}}
+        extra = {"cohort": cohort_record(hashes, opts)}
         try:
             finish_subject(p, res, out, device=self.device, voxel_size=opts.voxel_size,
                            force=os.path.isdir(out) and not self._done(out, hashes),
