@@ -376,20 +376,60 @@ def test_sigint_stops_cleanly(ref, tmp_path):
 
 
 def test_code_fingerprint_tracks_output_code_only(tmp_path, monkeypatch):
+    import torch_flatten
+    src = os.path.dirname(torch_flatten.__file__)
     pkg = tmp_path / "pkg"
     pkg.mkdir()
-    for name in ("optim.py", "cli.py"):
-        (pkg / name).write_text("x = 1\n")
+    for name in ("optim.py", "resample.py", "phantoms.py", "cli.py", "cohort.py"):
+        shutil.copy(os.path.join(src, name), pkg / name)
     (pkg / "notes.txt").write_text("a")
     fp = lambda: cache.code_fingerprint.__wrapped__(str(pkg))  # noqa: E731 (uncached)
     a = fp()
-    (pkg / "cli.py").write_text("x = 2\n")          # the CLI does not shape outputs
+    for name in ("phantoms.py", "cli.py", "cohort.py"):     # they do not shape outputs
+        with open(pkg / name, "a") as fh:
+            fh.write("\nx = 2\n")
+        assert fp() == a, name
     (pkg / "notes.txt").write_text("b")
+    (pkg / "new_helper.py").write_text("x = 1\n")        # nor does an unlisted module
     assert fp() == a
-    (pkg / "optim.py").write_text("x = 2\n")        # the solver does
-    assert fp() != a
+    with open(pkg / "optim.py", "a") as fh:               # the solver does
+        fh.write("\nx = 2\n")
+    b = fp()
+    assert b != a
+    os.unlink(pkg / "resample.py")                       # and so does losing one
+    assert fp() not in (a, b)
     # A different fingerprint is a different options hash: resume redoes the subject.
     opts = cache.CohortOptions()
     h0 = opts.result_hash()
     monkeypatch.setattr(cache, "code_fingerprint", lambda: "another build")
     assert opts.result_hash() != h0
+
+
+def _relative_imports(path):
+    """Package modules a module imports (``from .x import``, ``from . import x``),
+    at any depth of the file (imports inside functions count)."""
+    import ast
+    with open(path) as fh:
+        tree = ast.parse(fh.read())
+    out = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.level == 1:
+            out |= {node.module.split(".")[0]} if node.module else {a.name for a in node.names}
+    return out
+
+
+def test_output_modules_cover_what_the_pipeline_imports():
+    """OUTPUT_MODULES lists exactly the package modules torch_flatten.pipeline reaches
+    through its imports (a module added to the flow must be added to the allowlist)."""
+    import torch_flatten
+    root = os.path.dirname(torch_flatten.__file__)
+    seen, todo = set(), ["pipeline"]
+    while todo:
+        name = todo.pop()
+        path = os.path.join(root, name + ".py")
+        if name in seen or not os.path.isfile(path):     # __version__, the _C extension
+            continue
+        seen.add(name)
+        todo += sorted(_relative_imports(path))
+    assert {n + ".py" for n in seen} == set(cache.OUTPUT_MODULES)
+    assert "phantoms.py" not in cache.OUTPUT_MODULES and "cohort.py" not in cache.OUTPUT_MODULES

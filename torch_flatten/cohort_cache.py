@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 from .subjects import MESH_CACHE
 
-__all__ = ["content_sha256", "subject_hashes", "code_fingerprint",
+__all__ = ["content_sha256", "subject_hashes", "OUTPUT_MODULES", "code_fingerprint",
            "CohortOptions", "mesh_cache_path", "subject_status", "WRITTEN", "written",
            "status_of", "cohort_record", "PrepareTask", "PrepareResult", "prepare_task",
            "warnings_caught", "describe_error"]
@@ -57,22 +57,35 @@ def subject_hashes(subject) -> dict:
     return {"seg": seg, "image": img, "input": key}
 
 
-# Modules that do not change a subject's outputs: editing them keeps finished subjects.
-_NOT_OUTPUT_CODE = frozenset({"cli.py", "cohort.py", "cohort_cache.py", "cohort_dist.py",
-                              "cohort_summary.py", "subjects.py", "data.py", "__main__.py"})
+# The package modules whose code shapes a subject's outputs (every file of
+# docs/outputs.md, metrics.json included): loading, mask, meshing, labelling, the solve,
+# the quality check, resampling and the writers, i.e. what torch_flatten.pipeline imports,
+# directly or not.  A module belongs here when editing it can change a subject's files;
+# editing one makes resume redo finished subjects.  Not here: the cohort runner, its
+# cache, summary and command line, the Dataset, phantoms, evaluation, the 2D baseline.
+# tests/test_cohort.py checks that every module pipeline imports is listed.
+OUTPUT_MODULES = frozenset({
+    "_ext.py", "align.py", "energy.py", "errors.py", "flatten.py", "labels.py", "mask.py",
+    "mesh.py", "mesh_io.py", "meshing.py", "metrics.py", "nifti.py", "ops.py", "optim.py",
+    "outputs.py", "pipeline.py", "preview.py", "qc.py", "resample.py", "sides.py",
+    "step_bound.py", "surface.py", "symmetric_dirichlet.py", "template.py"})
 
 
 @functools.lru_cache(maxsize=None)
 def code_fingerprint(package_dir=None) -> str:
-    """sha256 of the package's Python sources that shape a subject's outputs (everything
-    but the CLI, cohort and Dataset modules), so that resume redoes subjects after a
-    change of the solver, the labelling or the resampling even without a version bump."""
+    """sha256 of the package's Python sources that shape a subject's outputs
+    (:data:`OUTPUT_MODULES`), so that resume redoes subjects after a change of the
+    solver, the labelling or the resampling even without a version bump.  A listed
+    module that is missing counts as its own content (``missing``)."""
     root = package_dir or os.path.dirname(os.path.abspath(__file__))
     h = hashlib.sha256()
-    for name in sorted(os.listdir(root)):
-        if name.endswith(".py") and name not in _NOT_OUTPUT_CODE:
+    for name in sorted(OUTPUT_MODULES):
+        try:
             with open(os.path.join(root, name), "rb") as fh:
-                h.update(name.encode() + b"\0" + hashlib.sha256(fh.read()).digest())
+                digest = hashlib.sha256(fh.read()).digest()
+        except FileNotFoundError:
+            digest = b"missing"
+        h.update(name.encode() + b"\0" + digest)
     return h.hexdigest()
 
 
