@@ -22,11 +22,7 @@ import time
 import numpy as np
 import torch
 
-import os
-import sys
-
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from bench_kernels import grid_mesh  # noqa: E402
+from bench_kernels import grid_mesh  # noqa: E402 (beside this script)
 
 import torch_flatten  # noqa: E402
 from torch_flatten import _ext, ops  # noqa: E402

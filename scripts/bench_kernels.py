@@ -38,17 +38,12 @@ import argparse
 import itertools
 import json
 import math
-import os
 import platform
 import statistics
 import sys
 import time
 
 import torch
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-if ROOT not in sys.path:
-    sys.path.insert(0, ROOT)
 
 from torch_flatten import _ext  # noqa: E402
 from torch_flatten.step_bound import flip_free_step_reference  # noqa: E402

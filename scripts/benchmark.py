@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import resource
 import sys
 import time
@@ -37,7 +36,6 @@ import time
 import numpy as np
 import torch
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import torch_flatten as tf  # noqa: E402
 from torch_flatten.phantoms import curved_slab_mesh, make_phantom, phantom_mesh  # noqa: E402
 
@@ -255,8 +253,7 @@ def main(argv=None):
     sub.add_parser("kernels", add_help=False)
     args, rest = p.parse_known_args(argv)
     if args.cmd == "kernels":
-        sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-        import bench_kernels
+        import bench_kernels            # beside this script (sys.path[0])
         return bench_kernels.main(rest)
     if rest:
         p.error(f"unrecognised arguments: {' '.join(rest)}")
