@@ -184,7 +184,7 @@ def _single_thread_env():
 
 
 class _Preparer:
-    """Runs :func:`prepare_task` in order, inline (``workers=0``) or in a spawned process
+    """Runs :func:`~torch_flatten.cohort_cache.prepare_task` in order, inline (``workers=0``) or in a spawned process
     pool that keeps at most ``window`` subjects ahead of the consumer.  A worker that
     dies (a crash in fTetWild) breaks the pool: a fresh pool is made and unfinished
     subjects are retried once; a subject that breaks the pool twice fails."""
@@ -284,14 +284,16 @@ def run_cohort(subjects, out, options=None, *, device="cpu", workers=0, batch_si
 
     Parameters
     ----------
-    subjects : all subjects of the cohort (:func:`discover`); this call handles
-        ``shard(subjects, rank, world_size)``.
+    subjects : all subjects of the cohort (:func:`torch_flatten.subjects.discover`);
+        this call handles ``shard(subjects, rank, world_size)``.
     out : output folder.
-    options : :class:`CohortOptions`.
+    options : :class:`~torch_flatten.cohort_cache.CohortOptions`.
     device : solver / resampling device.
     workers : process-pool size for the CPU-bound stages (0: in this process).
-    batch_size : subjects per :func:`flatten_batch` solve (fixed batches by position).
-    resume : skip subjects whose outputs are complete and match (:func:`subject_status`).
+    batch_size : subjects per :func:`torch_flatten.flatten_batch` solve (fixed batches by
+        position).
+    resume : skip subjects whose outputs are complete and match
+        (:func:`~torch_flatten.cohort_cache.subject_status`).
 
     Returns
     -------

@@ -393,7 +393,7 @@ def format_table(records, meta, max_rows=30):
 
 def reconcile(records, out, options):
     """The records as the subject folders now are: every ``ok`` record is checked against
-    ``<out>/<id>`` (:func:`subject_status` with the record's input hash) and its headline
+    ``<out>/<id>`` (:func:`~torch_flatten.cohort_cache.subject_status` with the record's input hash) and its headline
     metrics, warnings, seconds and batch are read back from the folder's metrics.json, so
     the summary says what is on disk even if something rewrote a folder during the run.
     A folder that no longer holds this run's result turns its record ``failed``, with

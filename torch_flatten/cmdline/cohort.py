@@ -6,7 +6,7 @@
         [--h MM] [--threshold T] [--max-iter N] [--tol T] [--method M] [--no-preview]
         [--swap-sides IDS] [--demo-dir DIR] [--dist-timeout S] [--quiet]
 
-INPUT is a folder or a CSV manifest (:func:`discover`); without INPUT a small demo cohort
+INPUT is a folder or a CSV manifest (:func:`torch_flatten.subjects.discover`); without INPUT a small demo cohort
 of phantoms is generated and flattened.  Under ``torchrun`` the sorted subject list is
 sharded by rank (subject ``i`` goes to rank ``i % WORLD_SIZE``) and rank 0 writes the
 merged summary after a barrier (:mod:`torch_flatten.cohort_dist`).  The work of one rank
