@@ -22,7 +22,7 @@ import pytest
 from torch_flatten import cohort, cohort_dist, subjects
 from torch_flatten import cohort_cache as cache
 from torch_flatten import cohort_summary as summary
-from torch_flatten.cmdline import cohort as cmd
+from torch_flatten.cmdline import cohort as cohort_cli
 from torch_flatten.cmdline.cohort import main
 from torch_flatten.subjects import ListingError, Subject, discover, shard
 from torch_flatten.pipeline import OUTPUT_FILES
@@ -91,6 +91,19 @@ def test_discover_folder_and_manifest(tmp_path):
         discover(str(tmp_path / "nope"))
 
 
+def test_optional_inputs_are_guarded_like_the_segmentation(tmp_path):
+    # Optional inputs are Subject's fields after id and seg, read from the manifest
+    # column of the same name; an image inside another subject's output folder would be
+    # overwritten, so the layout check refuses it as it refuses a segmentation there.
+    assert subjects.OPTIONAL_INPUTS == ("image",)
+    out = str(tmp_path / "out")
+    a = Subject("a", str(tmp_path / "a_seg.nii.gz"), os.path.join(out, "b", "image.nii.gz"))
+    assert a.input_paths() == [a.seg, a.image]
+    subjects.check_layout([a], out)                    # no subject b: nothing to overwrite
+    with pytest.raises(ListingError, match="inside the output folder"):
+        subjects.check_layout([a, Subject("b", str(tmp_path / "b_seg.nii.gz"))], out)
+
+
 @pytest.mark.parametrize("bad", ["../evil", "a/b", "..", ".hidden", "", "a b", "x..y",
                                  "summary.csv", "/abs", "é"])
 def test_unsafe_ids_are_refused(tmp_path, bad):
@@ -106,7 +119,7 @@ def test_path_traversal_manifest_writes_nothing_outside(tmp_path, capsys):
     m.write_text("id,seg\nok1,s.nii.gz\n../../escape,s.nii.gz\n")
     out = tmp_path / "in" / "out"
     before = sorted(os.listdir(tmp_path))
-    assert main([str(m), "--out", str(out), "--quiet"]) == cmd.EXIT_USAGE
+    assert main([str(m), "--out", str(out), "--quiet"]) == cohort_cli.EXIT_USAGE
     assert "escape" in capsys.readouterr().err
     assert sorted(os.listdir(tmp_path)) == before
     assert not os.path.exists(tmp_path / "escape")
@@ -114,7 +127,7 @@ def test_path_traversal_manifest_writes_nothing_outside(tmp_path, capsys):
     d = tmp_path / "layout"
     (d / "s1").mkdir(parents=True)
     (d / "s1" / "seg.nii.gz").write_bytes(b"x")
-    assert main([str(d), "--out", str(d), "--quiet"]) == cmd.EXIT_USAGE
+    assert main([str(d), "--out", str(d), "--quiet"]) == cohort_cli.EXIT_USAGE
     assert os.listdir(d / "s1") == ["seg.nii.gz"]
 
 
@@ -213,7 +226,7 @@ def test_swap_sides_redoes_only_the_named_subject(ref, tmp_path, capsys):
     shutil.copytree(ref["out"], out)
     sid = ref["ids"][1]
     assert main([ref["in"], "--out", out, "--workers", "0", *OPTS,
-                 "--swap-sides", "nobody"]) == cmd.EXIT_USAGE
+                 "--swap-sides", "nobody"]) == cohort_cli.EXIT_USAGE
     assert "nobody" in capsys.readouterr().err
     assert main([ref["in"], "--out", out, "--workers", "0", *OPTS, "--swap-sides", sid]) == 0
     rows = {r["id"]: r for r in _summary(out)}
@@ -277,7 +290,7 @@ def test_corrupt_subject_fails_alone(ref, tmp_path):
               f"zz_junk,{junk},"]
     m.write_text("\n".join(lines) + "\n")
     out = _with_cache(ref, tmp_path / "out")
-    assert main([str(m), "--out", out, "--workers", "0", *OPTS]) == cmd.EXIT_FAILED
+    assert main([str(m), "--out", out, "--workers", "0", *OPTS]) == cohort_cli.EXIT_FAILED
     rows = {r["id"]: r for r in _summary(out)}
     assert [rows[r["id"]]["status"] for r in good] == ["ok", "ok"]
     assert rows["zz_bad"]["status"] == "failed" and rows["zz_bad"]["error"]
@@ -360,7 +373,7 @@ def test_sigint_stops_cleanly(ref, tmp_path):
         err.append(line)
     err = "".join(err)
     assert f" 1/{N} " in err, err[-2000:]
-    assert proc.returncode == cmd.EXIT_INTERRUPTED, err[-2000:]
+    assert proc.returncode == cohort_cli.EXIT_INTERRUPTED, err[-2000:]
     assert "interrupted" in err
     rows = {r["id"]: r for r in _summary(out)}
     assert set(rows) == set(ref["ids"])                 # the summary covers everyone

@@ -20,7 +20,7 @@ import pytest
 from torch_flatten import cohort_dist, mesh_io, subjects
 from torch_flatten import cohort_cache as cache
 from torch_flatten import cohort_summary as summary
-from torch_flatten.cmdline import cohort as cmd
+from torch_flatten.cmdline import cohort as cohort_cli
 from torch_flatten.cmdline.cohort import main
 from torch_flatten.subjects import Subject
 
@@ -63,7 +63,7 @@ def test_second_run_on_locked_folder_is_refused_until_holder_dies(ref, tmp_path,
                               stdout=subprocess.PIPE, text=True)
     try:
         assert holder.stdout.readline().strip() == "held"
-        assert main([ref["in"], "--out", out, "--workers", "0", *OPTS]) == cmd.EXIT_USAGE
+        assert main([ref["in"], "--out", out, "--workers", "0", *OPTS]) == cohort_cli.EXIT_USAGE
         err = capsys.readouterr().err
         assert out in err and f"pid {holder.pid}" in err and "2 rank(s)" in err
         assert not os.path.exists(os.path.join(out, "summary.csv"))
@@ -101,7 +101,7 @@ def test_summary_matches_subject_folders_after_concurrent_change(ref, tmp_path, 
     disk, not as this run's records remember them."""
     out = _copy(ref, tmp_path / "o")
     a, b, c = ref["ids"]
-    real = cmd.run_cohort
+    real = cohort_cli.run_cohort
 
     def concurrent(*args, **kw):
         res = real(*args, **kw)
@@ -117,8 +117,8 @@ def test_summary_matches_subject_folders_after_concurrent_change(ref, tmp_path, 
             json.dump(m, open(p, "w"))
         return res
 
-    monkeypatch.setattr(cmd, "run_cohort", concurrent)
-    assert main([ref["in"], "--out", out, "--workers", "0", *OPTS]) == cmd.EXIT_FAILED
+    monkeypatch.setattr(cohort_cli, "run_cohort", concurrent)
+    assert main([ref["in"], "--out", out, "--workers", "0", *OPTS]) == cohort_cli.EXIT_FAILED
     rows = _summary(out)
     assert rows[a]["status"] == "failed" and os.path.join(out, a) in rows[a]["error"]
     assert "no output yet" in rows[a]["error"] and rows[a]["out_dir"] == ""
@@ -276,10 +276,10 @@ def test_summary_csv_escapes_formula_cells_json_keeps_raw(tmp_path):
 
 # ---- --threshold and option checks -----------------------------------------------------
 def test_threshold_shapes_results_and_reaches_prepare(tmp_path, monkeypatch):
-    args = cmd.build_parser().parse_args(["in", "--threshold", "0.4"])
-    opts = cmd._options(args)
+    args = cohort_cli.build_parser().parse_args(["in", "--threshold", "0.4"])
+    opts = cohort_cli._options(args)
     assert opts.threshold == 0.4
-    plain = cmd._options(cmd.build_parser().parse_args(["in"]))
+    plain = cohort_cli._options(cohort_cli.build_parser().parse_args(["in"]))
     assert plain.threshold is None and opts.result_hash() != plain.result_hash()
     assert opts.result_key()["threshold"] == 0.4 and "threshold" not in plain.result_key()
     h = {"seg": "ab"}
@@ -305,7 +305,7 @@ def test_bad_numeric_options_are_refused_naming_the_option(tmp_path, capsys, opt
     d = tmp_path / "in"
     d.mkdir()
     out = tmp_path / "out"
-    assert main([str(d), "--out", str(out), opt, value]) == cmd.EXIT_USAGE
+    assert main([str(d), "--out", str(out), opt, value]) == cohort_cli.EXIT_USAGE
     err = capsys.readouterr().err
     # argparse names an option by all its spellings: "argument --template-voxel/--voxel-size"
     assert re.search(rf"argument (\S+/)*{re.escape(opt)}\b", err) and value in err
@@ -313,6 +313,6 @@ def test_bad_numeric_options_are_refused_naming_the_option(tmp_path, capsys, opt
 
 
 def test_label_and_threshold_together_are_refused(tmp_path, capsys):
-    assert main([str(tmp_path), "--label", "1", "--threshold", "0.5"]) == cmd.EXIT_USAGE
+    assert main([str(tmp_path), "--label", "1", "--threshold", "0.5"]) == cohort_cli.EXIT_USAGE
     err = capsys.readouterr().err
     assert "give either --label" in err and "--threshold" in err and "not both" in err

@@ -267,8 +267,8 @@ def prepare_task(task: PrepareTask) -> PrepareResult:
                 verts, tets, info = load_cached_mesh(cache)
                 mesh, src = (verts, tets), "cache"
             except Exception as exc:
-                notes.append(f"{cache}: unusable cached mesh ({describe_error(exc)}); meshing "
-                             "again and replacing it")
+                notes.append(f"{cache}: unusable cached mesh ({describe_error(exc)}); "
+                             "meshing again and replacing it")
                 mesh = None
         if mesh is None and fallback_mesh and os.path.isfile(fallback_mesh):
             verts, tets = load_mesh(fallback_mesh)
@@ -298,8 +298,7 @@ def prepare_task(task: PrepareTask) -> PrepareResult:
             if cache:
                 os.makedirs(os.path.dirname(cache), exist_ok=True)
                 import numpy as np
-                save_mesh(cache, prep.verts, prep.tets,
-                                  info=np.array(json.dumps(info)))
+                save_mesh(cache, prep.verts, prep.tets, info=np.array(json.dumps(info)))
             src = "new"
         prep.mesh_info = {**(info or {}), "cache": src,
                           "cache_file": os.path.basename(cache) if cache else None}
@@ -313,7 +312,8 @@ def prepare_task(task: PrepareTask) -> PrepareResult:
 
 @contextlib.contextmanager
 def warnings_caught():
-    """Record every warning (they reach metrics.json; nothing is printed)."""
+    """Record the warnings raised inside instead of printing them (the pipeline puts
+    its own into metrics.json)."""
     import warnings
     with warnings.catch_warnings(record=True) as w:
         warnings.simplefilter("always")
