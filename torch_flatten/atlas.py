@@ -372,7 +372,7 @@ def list_subjects(cohort_out) -> list:
     ------
     InputError : the folder is missing, is a single-subject result, or holds neither.
     """
-    from .cohort import csv_unescape
+    from .cohort_summary import csv_unescape
 
     root = os.path.abspath(os.fspath(cohort_out))
     given = os.fspath(cohort_out)
@@ -412,7 +412,7 @@ def _inspect(root, sid, summary_status, error, frame, include_suspect):
     """Pass 1 over a subject: ``(AtlasSubject without index, bbox (2, 3) in frame
     coordinates)`` or a :class:`LeftOut`.  Reads every voxel once (a truncated file is
     found here, not half-way through the statistics)."""
-    from .cohort import _status_of, written
+    from .cohort_cache import status_of as _status_of, written
     from .data import SampleReadError, load_sample
 
     if summary_status is not None and not written({"status": summary_status}):
@@ -775,7 +775,7 @@ def _atlas_json(atlas):
 
 def _write_files(atlas, folder, stack_written=False, picture=True):
     """Every file of :data:`ATLAS_FILES` into ``folder``; returns their paths."""
-    from .cohort import csv_escape
+    from .cohort_summary import csv_escape
     from .outputs import atomic_path, write_json, write_nifti
 
     p = {n: os.path.join(folder, n) for n in ATLAS_FILES}

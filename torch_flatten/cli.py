@@ -202,7 +202,7 @@ def _unflatten(argv):
     import numpy as np
 
     from .errors import ArgumentError
-    from .imaging import InputError, load_nifti
+    from .nifti import InputError, load_nifti
     from .resample import map_to_original
 
     args = build_unflatten_parser().parse_args(argv)
@@ -297,10 +297,10 @@ def main(argv=None) -> int:
     if argv and argv[0] == "unflatten":
         return _unflatten(argv[1:])
     if argv and argv[0] == "cohort":
-        from .cohort import main as cohort_main
+        from .cmdline.cohort import main as cohort_main
         return cohort_main(argv[1:], prog=f"{PROG} cohort")
     if argv and argv[0] == "atlas":
-        from .atlas_cli import main as atlas_main
+        from .cmdline.atlas import main as atlas_main
         return atlas_main(argv[1:], prog=f"{PROG} atlas")
     args = build_parser().parse_args(argv)
 

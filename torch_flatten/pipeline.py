@@ -41,14 +41,18 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from . import imaging, meshing, qc
+from . import mesh_io, meshing, qc
 from .errors import ArgumentError, InputError, SideLabelError
 from .flatten import check_device
 from .frame import LANDMARK_REACH_MM, check_landmark
 from .outputs import (OUTPUT_FILES, RESULT_KEY, check_output_dir, remove_stale_stages,
                       result_marker, staged_output_dir, write_json, write_nifti,
-                      write_preview, write_vtu)
+                      write_preview)
+from .labels import VOXEL_LABELS  # noqa: F401 (flat_labels values, docs/outputs.md)
+from .mask import half_height_from_mask, preprocess_mask, select_label
 from .mesh import boundary_faces
+from .mesh_io import write_vtu
+from .nifti import Volume, load_image, load_nifti, load_segmentation, voxel_sizes
 from .preview import write_side_preview
 from .sides import image_side_evidence
 from .resample import FlatMap
@@ -58,8 +62,6 @@ __all__ = ["flatten_subject", "prepare_subject", "finish_subject", "resample_sub
            "ResampledSubject", "STAGES", "OUTPUT_FILES"]
 
 STAGES = ("load", "mask", "surface", "tets", "labels", "solve", "resample", "write")
-# flat_labels voxel values (docs/outputs.md); the solver's vertex labels are 0..3.
-VOXEL_LABELS = {"fetal": 1, "maternal": 2, "rim": 3, "interior": 4}
 
 
 class _Progress:
@@ -103,7 +105,7 @@ def _mesh_input(mesh, mask_world_lo, mask_world_hi, seg_path):
     """(verts, tets, source) from a path (.npz / .vtu), a (verts, tets) pair or a dict,
     checked to lie on the segmentation (bounding boxes overlap, world mm)."""
     if isinstance(mesh, (str, os.PathLike)):
-        verts, tets = imaging.load_mesh(mesh)
+        verts, tets = mesh_io.load_mesh(mesh)
         src, where = f"file:{os.fspath(mesh)}", os.fspath(mesh)
     elif isinstance(mesh, dict):
         verts, tets = np.asarray(mesh["verts"], np.float64), np.asarray(mesh["tets"], np.int64)
@@ -151,13 +153,13 @@ class PreparedSubject:
     mesh_info : how the mesh was made (``source``, the mesher's settings and quality).
     seconds : per stage (``load``, ``mask``, ``surface``, ``tets``).
     notes : warnings collected so far.
-    image : the loaded image :class:`~torch_flatten.imaging.Volume`, or None when it was
+    image : the loaded image :class:`~torch_flatten.nifti.Volume`, or None when it was
         not kept (``keep_image=False``: :func:`finish_subject` reads ``image_path`` again,
         which keeps pool results small for 4D series).
     image_frames : number of frames of the image (0 without one).
     cut_vertices : (M,) int64 indices into ``verts`` of the boundary vertices on the
         field-of-view cut (they become rim); empty when the volume does not cut it.
-    fov_cut : :func:`torch_flatten.imaging.fov_cut` of the mask (``voxels``,
+    fov_cut : :func:`torch_flatten.mask.fov_cut` of the mask (``voxels``,
         ``area_mm2``, ``share``).
     landmark : (3,) world mm that fixes the in-plane frame (docs/frame.md), or None.
     """
@@ -188,7 +190,7 @@ class PreparedSubject:
 
     @property
     def zooms(self) -> np.ndarray:
-        return imaging.voxel_sizes(self.affine)
+        return voxel_sizes(self.affine)
 
     @property
     def voxel_min(self) -> float:
@@ -246,8 +248,8 @@ def prepare_subject(seg, image=None, *, label=None, threshold=None, target_tets=
     prog.start("load", f"reading {os.fspath(seg)}"
                + (f" and {os.fspath(image)}" if image is not None else ""))
     t0 = time.perf_counter()
-    segv = imaging.load_segmentation(seg)
-    imgv = imaging.load_image(image, segv) if image is not None else None
+    segv = load_segmentation(seg)
+    imgv = load_image(image, segv) if image is not None else None
     zooms = segv.zooms
     vox_min = float(zooms.min())
     report("load", t0, f"{segv.shape3} voxels of {np.round(zooms, 3).tolist()} mm"
@@ -255,13 +257,13 @@ def prepare_subject(seg, image=None, *, label=None, threshold=None, target_tets=
     # ---- mask --------------------------------------------------------------------
     prog.start("mask", "label choice, clean-up, h from the distance transform")
     t0 = time.perf_counter()
-    raw = imaging.select_label(segv, label, threshold=threshold, notes=notes)
-    prep = imaging.preprocess_mask(raw, zooms, segv.path)
+    raw = select_label(segv, label, threshold=threshold, notes=notes)
+    prep = preprocess_mask(raw, zooms, segv.path)
     for w in notes + list(prep.warnings):       # select_label's notes, then the clean-up's
         warnings.warn(f"{segv.path}: {w}", stacklevel=2)
     notes.extend(prep.warnings)
     h_source = "given" if h is not None else "edt_p95"
-    h_mm = float(h) if h is not None else imaging.half_height_from_mask(prep.mask, zooms)
+    h_mm = float(h) if h is not None else half_height_from_mask(prep.mask, zooms)
     if landmark is not None:
         _check_landmark_near(landmark, prep.mask, segv.affine, segv.path)
     report("mask", t0, f"{int(prep.mask.sum())} voxels, {prep.n_components} piece(s), "
@@ -312,7 +314,7 @@ def _check_landmark_near(landmark, mask, affine, seg_path):
     one more than 20 mm from the mesh; the mask's voxel centres lie within a voxel of it)."""
     world = np.argwhere(mask) @ affine[:3, :3].T + affine[:3, 3]
     d = float(np.sqrt(((world - landmark) ** 2).sum(1)).min())
-    reach = LANDMARK_REACH_MM + float(imaging.voxel_sizes(affine).max())
+    reach = LANDMARK_REACH_MM + float(voxel_sizes(affine).max())
     if d > reach:
         raise ArgumentError("landmark", f"{np.round(landmark, 1).tolist()} (world mm) lies "
                                         f"{d:.1f} mm from the placenta in {seg_path}; a "
@@ -326,10 +328,10 @@ def landmark_from_mask(path) -> np.ndarray:
     Raises
     ------
     InputError
-        The file cannot be read as a 3D volume (:func:`torch_flatten.imaging.load_nifti`),
+        The file cannot be read as a 3D volume (:func:`torch_flatten.nifti.load_nifti`),
         has several frames, or has no non-zero finite voxel.
     """
-    vol = imaging.load_nifti(path, "landmark mask")
+    vol = load_nifti(path, "landmark mask")
     data = np.asarray(vol.data)
     if data.ndim == 4:
         if data.shape[3] != 1:
@@ -372,7 +374,7 @@ class ResampledSubject:
     ----------
     map : the :class:`~torch_flatten.resample.FlatMap` (input grid <-> template grid).
     spacing : template grid spacing (mm).
-    image : the image :class:`~torch_flatten.imaging.Volume` resampled, or None (then
+    image : the image :class:`~torch_flatten.nifti.Volume` resampled, or None (then
         the cleaned mask was).
     flat_image : (X', Y', Z'[, T]) float32; flat_mask, flat_labels : (X', Y', Z') uint8
         (docs/outputs.md).
@@ -411,9 +413,9 @@ def resample_subject(prepared, result, *, device="cpu", voxel_size=None) -> Resa
     device = str(check_device(device))
     imgv = prepared.image
     if imgv is None and prepared.image_path is not None:
-        ref = imaging.Volume(np.zeros(prepared.shape3, np.uint8), prepared.affine,
+        ref = Volume(np.zeros(prepared.shape3, np.uint8), prepared.affine,
                              prepared.header, prepared.seg_path)
-        imgv = imaging.load_image(prepared.image_path, ref)
+        imgv = load_image(prepared.image_path, ref)
     spacing = float(voxel_size) if voxel_size is not None else prepared.voxel_min
     fmap = FlatMap.from_result(result, prepared.shape3, prepared.affine, spacing=spacing,
                                device=device)
@@ -509,7 +511,7 @@ def write_subject(prepared, result, resampled, metrics, out_dir, *, force=False,
                   {**point, "flat_coords": res.verts}, cell)
         write_vtu(p("mesh_flat.vtu"), res.verts, res.tets,
                   {**point, "original_coords": res.rest_verts}, cell)
-        imaging.save_mesh(p("mesh.npz"), res.rest_verts, res.tets)
+        mesh_io.save_mesh(p("mesh.npz"), res.rest_verts, res.tets)
         if preview:
             title = (f"{os.path.basename(prepared.seg_path)}: {metrics['n_tets']} tets, "
                      f"{metrics['iterations']} it, distortion above min "
@@ -703,7 +705,7 @@ def flatten_subject(seg, image=None, out_dir=None, *, label=None, threshold=None
         replaced.  Checked before any work.
     label : placenta label value in ``seg`` (default: any non-zero voxel).
     threshold : for a probability-map ``seg``: voxels ``>= threshold`` are placenta
-        (:func:`torch_flatten.imaging.select_label`).
+        (:func:`torch_flatten.mask.select_label`).
     device : ``"cpu"`` or ``"cuda"[:n]`` for the solver and the resampling.
     lam : weight of the distortion term.
     target_tets : about how many tets the mesher should make (paper: ~6,500).

@@ -71,9 +71,9 @@ def main(argv=None, prog=PROG) -> int:
     """Run ``torch-flatten atlas``; returns the exit status."""
     import os
 
-    from .atlas import _write_files, build_atlas, list_subjects, staged_atlas_dir
-    from .errors import ArgumentError, InputError
-    from .outputs import OutputWriteError
+    from ..atlas import _write_files, build_atlas, list_subjects, staged_atlas_dir
+    from ..errors import ArgumentError, InputError
+    from ..outputs import OutputWriteError
 
     args = build_parser(prog).parse_args(argv)
 
