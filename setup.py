@@ -34,16 +34,14 @@ if os.environ.get("TORCH_FLATTEN_NO_EXT", "") in ("", "0"):
         if cpp:
             debug = os.environ.get("TORCH_FLATTEN_DEBUG", "0") not in ("", "0")
             extra = {"cxx": ["-O3", "-std=c++17", "-fopenmp"] + ([] if debug else ["-g0"])}
-            define = []
             sources = cpp
             Ext = ce.CppExtension
             if with_cuda:
                 Ext = ce.CUDAExtension
                 sources = cpp + cu
                 extra["nvcc"] = ["-O3", "-std=c++17"]  # no fast-math: parity with the reference
-                define = [("WITH_CUDA", None)]
             ext_modules = [Ext("torch_flatten._C", sources, include_dirs=[os.path.join(here, "csrc")],
-                               extra_compile_args=extra, define_macros=define,
+                               extra_compile_args=extra,
                                extra_link_args=["-fopenmp"], py_limited_api=False)]
             cmdclass = {"build_ext": ce.BuildExtension.with_options(use_ninja=True)}
             # pip shows this only with -v; the README gives the measured times.

@@ -2,9 +2,11 @@
 """Compile-check the CUDA sources of torch_flatten._C with nvcc (no GPU needed).
 
 Every ``csrc/**/*.cu`` is compiled with ``nvcc -c`` (host and device code, real SASS for
-the architectures in ``--arch``) against torch's own headers, with ``-DWITH_CUDA``; then
-``csrc/ext.cpp`` (and the other .cpp files) are syntax-checked by the host compiler with
-``-DWITH_CUDA`` so the CUDA registrations are checked too.  Nothing is linked or run.
+the architectures in ``--arch``) against torch's own headers, its
+``TORCH_LIBRARY_IMPL(torch_flatten_C, CUDA, m)`` registrations included (each ``m.impl``
+infers the kernel's schema from its C++ signature at compile time; a signature that does
+not match the ``m.def`` of ``csrc/ext.cpp`` fails only when the library loads).  The .cpp
+files are compiled by the ordinary CPU build.  Nothing is linked or run.
 
 A CPU-only torch wheel ships the ATen/c10 CUDA headers except one file generated at
 torch's build time, ``c10/cuda/impl/cuda_cmake_macros.h`` (a single
@@ -104,7 +106,6 @@ def main(argv=None) -> int:
               "skipping the CUDA compile check")
         return 0
     cu_files = sorted(glob.glob(os.path.join(CSRC, "**", "*.cu"), recursive=True))
-    cpp_files = sorted(glob.glob(os.path.join(CSRC, "**", "*.cpp"), recursive=True))
     if not cu_files:
         print("check_cuda_compile: no .cu files under csrc/: nothing to check")
         return 0
@@ -127,7 +128,7 @@ def main(argv=None) -> int:
         abi = int(getattr(torch._C, "_GLIBCXX_USE_CXX11_ABI", True))
         incs = ["-I" + CSRC] + (["-I" + shim] if shim else []) + ["-I" + d for d in tdirs]
         incs += ["-isystem", py_inc]
-        common = ["-DWITH_CUDA", f"-D_GLIBCXX_USE_CXX11_ABI={abi}", "-DTORCH_EXTENSION_NAME=_C"]
+        common = [f"-D_GLIBCXX_USE_CXX11_ABI={abi}", "-DTORCH_EXTENSION_NAME=_C"]
         gencode = []
         for sm in [a.strip() for a in args.arch.split(",") if a.strip()]:
             gencode += ["-gencode", f"arch=compute_{sm},code=sm_{sm}"]
@@ -140,27 +141,16 @@ def main(argv=None) -> int:
             print("  note: torch lacks c10/cuda/impl/cuda_cmake_macros.h (CPU-only wheel); "
                   "using a one-line stand-in")
         failures = 0
-        cxx = os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++")
         jobs = []
         for src in cu_files:
             rel = os.path.relpath(src, ROOT)
             obj = os.path.join(out_dir, rel.replace(os.sep, "_") + ".o")
             jobs.append(("cu", src, obj, [nvcc, "-c", src, "-o", obj] + nvcc_flags + common
                          + incs))
-        for src in cpp_files if cxx else []:
-            jobs.append(("cpp", src, None, [cxx, "-std=c++17", "-fsyntax-only", src] + common
-                         + incs))
         with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:
             results = list(pool.map(lambda j: run(j[3], args.verbose), jobs))
         for (kind, src, obj, _), (ok, log) in zip(jobs, results):
             rel = os.path.relpath(src, ROOT)
-            if kind == "cpp":
-                print(f"  {os.path.basename(cxx)} -fsyntax-only -DWITH_CUDA {rel}: "
-                      f"{'ok' if ok else 'FAILED'}")
-                if not ok:
-                    print("\n".join("    " + ln for ln in log.splitlines()[-40:]))
-                failures += not ok
-                continue
             regs = [ln.split("ptxas info    :")[-1].strip() for ln in log.splitlines()
                     if "Used" in ln and "registers" in ln]
             status = "ok" if ok else "FAILED"
@@ -170,8 +160,6 @@ def main(argv=None) -> int:
                 print("\n".join("    " + ln for ln in log.splitlines()
                                 if not ok or "registers" in ln))
             failures += not ok
-        if not cxx:
-            print("  no host C++ compiler found: .cpp files not checked with -DWITH_CUDA")
         if failures:
             print(f"check_cuda_compile: {failures} compilation(s) FAILED")
             return 1

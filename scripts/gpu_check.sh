@@ -13,9 +13,12 @@ mkdir -p "$OUT"
 export MAX_JOBS="${MAX_JOBS:-8}"
 FORCE_CUDA=1 pip install --no-build-isolation --no-deps -e . >"$OUT/build.log" 2>&1 \
   || { echo "build FAILED (see $OUT/build.log)"; tail -30 "$OUT/build.log"; exit 1; }
-python -c "import torch, torch_flatten as tf; from torch_flatten import _ext; _ext.extension_loaded(); \
-print('cuda_built', torch.ops.torch_flatten_C.cuda_built(), 'backend(cuda)', tf.backend('cuda'))" \
-  | tee "$OUT/backend.log"
+# Every kernel must be registered under the CUDA key, or the CUDA tests would all skip.
+python -c "import sys, torch, torch_flatten as tf; from torch_flatten import _ext; \
+regs = {n: _ext.kernel(n, torch.device('cuda')) is not None for n in _ext.KERNELS}; \
+print('CUDA kernels', regs, 'backend(cuda)', tf.backend('cuda')); sys.exit(not all(regs.values()))" \
+  >"$OUT/backend.log" 2>&1 || { cat "$OUT/backend.log"; echo "CUDA kernels missing"; exit 1; }
+cat "$OUT/backend.log"
 tests=(tests/test_kernels.py tests/test_hessian_kernel.py tests/test_ops.py)
 python -m pytest "${tests[@]}" -q -rs >"$OUT/pytest.log" 2>&1; rc_test=$?
 tail -5 "$OUT/pytest.log"

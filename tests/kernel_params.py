@@ -8,8 +8,7 @@ requires_extension = pytest.mark.skipif(
     not _ext.extension_loaded(), reason="torch_flatten._C not built (or TORCH_FLATTEN_NO_EXT)")
 
 C = torch.ops.torch_flatten_C if _ext.extension_loaded() else None
-CUDA = (torch.cuda.is_available() and _ext.extension_loaded()
-        and bool(torch.ops.torch_flatten_C.cuda_built()))
+CUDA = torch.cuda.is_available() and _ext.has_kernel(torch.device("cuda"))
 DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
     not CUDA, reason="needs a CUDA device and torch_flatten._C built WITH_CUDA"))]
 DTYPES = [torch.float64, torch.float32]

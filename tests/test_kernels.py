@@ -215,10 +215,10 @@ def test_sd_energy_fused_matches_reference(kind, dtype, device):
     w = torch.rand(tets.shape[0], dtype=torch.float64).to(dtype).to(device)
     d = sd_density_reference(x.double(), tets, ri.double())
     if kind == "inverted":
-        assert torch.isinf(C.sd_energy(x, tets, ri, w)).item()
+        assert torch.isinf(C.sd_energy_fused(x, tets, ri, w)).item()
     w = torch.where(torch.isfinite(d), w, torch.zeros_like(w))   # inverted tets: weight 0
     exp = torch.where(w != 0, w.double() * d, torch.zeros_like(d)).sum()
-    e = C.sd_energy(x, tets, ri, w)
+    e = C.sd_energy_fused(x, tets, ri, w)
     assert e.dim() == 0 and e.dtype == dtype
     rtol = RTOL[dtype] * (1 if dtype == torch.float64 else 10)
     assert abs(e.item() - exp.item()) <= rtol * abs(exp.item())
@@ -313,7 +313,7 @@ def test_empty_inputs(n_verts, dtype, device):
     assert g.shape == (n_verts, 3) and (g == 0).all()
     s = C.flip_free_step(x, x, tets)
     assert s.shape == (0,) and s.dtype == torch.float64
-    assert C.sd_energy(x, tets, ri, gd).item() == 0.0
+    assert C.sd_energy_fused(x, tets, ri, gd).item() == 0.0
     e, g = C.sd_energy_and_grad(x, tets, ri, gd)
     assert e.item() == 0.0 and g.shape == (n_verts, 3) and (g == 0).all()
 
@@ -405,7 +405,7 @@ def test_cpu_kernels_are_bitwise_deterministic_across_runs_and_thread_counts():
     def run():
         return (C.sd_density(cur, tets, ri), C.sd_density_backward(gd, cur, tets, ri),
                 C.flip_free_step(cur, p, tets), *C.sd_energy_and_grad(cur, tets, ri, gd),
-                C.sd_energy(cur, tets, ri, gd))
+                C.sd_energy_fused(cur, tets, ri, gd))
 
     first = run()
     try:

@@ -75,8 +75,10 @@ def test_inverted_tet_is_infinite():
     assert math.isinf(ops.sd_density(flipped, torch.from_numpy(m.tets), m.rest_inverse()).item())
 
 
-def test_gradcheck_sd_density():
-    x, tets, rinv, _ = random_mesh(k=12)
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_gradcheck_sd_density(backend, monkeypatch):
+    dev = use_backend(backend, monkeypatch)
+    x, tets, rinv, _ = (t.to(dev) for t in random_mesh(k=12))
     torch.autograd.gradcheck(lambda v: ops.sd_density(v, tets, rinv),
                              (x.clone().requires_grad_(),))
 
@@ -237,19 +239,22 @@ def test_projected_hessian_is_psd_projection_on_compressed_tets(backend, reflect
                                    rtol=0, atol=1e-9 * scale)
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("dtype", DTYPES)
-def test_opcheck(dtype):
-    x, tets, rinv, _ = random_mesh(k=10, dtype=dtype)
+def test_opcheck(dtype, backend, monkeypatch):
+    dev = use_backend(backend, monkeypatch)
+    x, tets, rinv, _ = (t.to(dev) for t in random_mesh(k=10, dtype=dtype))
     p = torch.randn_like(x)
     torch.library.opcheck(ops.sd_density, (x.clone().requires_grad_(), tets, rinv))
-    torch.library.opcheck(ops.sd_density_backward, (torch.rand(10, dtype=dtype), x, tets, rinv))
+    torch.library.opcheck(ops.sd_density_backward,
+                          (torch.rand(10, dtype=dtype, device=dev), x, tets, rinv))
     torch.library.opcheck(ops.flip_free_step, (x, p, tets))
     from torch_flatten.symmetric_dirichlet import sd_projected_hessian_frames
-    frames = sd_projected_hessian_frames(x, tets, rinv, torch.rand(10, dtype=dtype))
+    frames = sd_projected_hessian_frames(x, tets, rinv, torch.rand(10, dtype=dtype, device=dev))
     torch.library.opcheck(ops.sd_hessian_vector, (p, tets, *frames))
     torch.library.opcheck(ops.template_density,
-                          (x.clone().requires_grad_(), torch.zeros(len(x), dtype=dtype),
-                           torch.ones(len(x), dtype=dtype)))
+                          (x.clone().requires_grad_(), torch.zeros(len(x), dtype=dtype, device=dev),
+                           torch.ones(len(x), dtype=dtype, device=dev)))
 
 
 def test_empty_and_noncontiguous():
@@ -346,15 +351,42 @@ def test_bound_float32_positions_computed_in_float64():
     assert torch.allclose(t32[fin], t64[fin], rtol=1e-4)
 
 
-def test_cuda_kernel_lookup_matches_build():
-    # has_kernel("cuda") must follow the extension's own cuda_built() (a wrong namespace
-    # silently sent every CUDA op to the torch fallback).
+def _raw_kernel_args(name, device):
+    """Arguments of the compiled kernel ``name`` (a 2-tet mesh) on ``device``."""
+    x, tets, rinv, _ = random_mesh(k=2)
+    w = torch.rand(2, dtype=x.dtype)
+    frames = (rinv, rinv, rinv, rinv)
+    args = {"sd_density": (x, tets, rinv), "sd_density_backward": (w, x, tets, rinv),
+            "sd_energy_fused": (x, tets, rinv, w), "sd_energy_and_grad": (x, tets, rinv, w),
+            "flip_free_step": (x, x, tets), "sd_hessian_vector": (x, tets, *frames)}[name]
+    return tuple(a.to(device) for a in args)
+
+
+def test_kernel_lookup_follows_the_dispatcher():
+    # _ext.kernel(name, device) must say exactly whether the dispatcher can run the compiled
+    # kernel on that device: a wrong answer either sends every op to the torch fallback
+    # (silently) or calls a kernel that is not there (NotImplementedError).
     from torch_flatten import _ext
     if not _ext.extension_loaded():
-        pytest.skip("extension not built")
-    built = bool(torch.ops.torch_flatten_C.cuda_built())
-    assert _ext.has_kernel(torch.device("cuda")) == built
-    assert torch_flatten.backend("cuda") == ("cuda" if built else "torch")
+        pytest.skip("torch_flatten._C not built (or TORCH_FLATTEN_NO_EXT)")
+    devices = ["cpu", "meta"] + (["cuda"] if torch.cuda.is_available() else [])
+    for device in devices:
+        dev = torch.device(device)
+        for name in _ext.KERNELS:
+            raw = getattr(torch.ops.torch_flatten_C, name)
+            try:
+                raw(*_raw_kernel_args(name, dev))
+                runs = True
+            except NotImplementedError:
+                runs = False
+            assert (_ext.kernel(name, dev) is not None) == runs, (name, device)
+            if runs:
+                assert ops._kernel(name, dev) is raw.default
+        assert _ext.has_kernel(dev) == (torch_flatten.backend(device) != "torch")
+    assert _ext.has_kernel(torch.device("cpu"))            # every build has the CPU kernels
+    assert not _ext.has_kernel(torch.device("meta"))       # fake tensors: register_fake only
+    if torch.version.cuda is None:                         # a CPU-only torch cannot build .cu
+        assert torch_flatten.backend("cuda") == "torch"
 
 
 # ---- argument checks: the same on both backends ------------------------------------------

@@ -1,17 +1,26 @@
-"""Loading the optional compiled kernels (``torch_flatten._C``).
+"""Loading the optional compiled kernels (``torch_flatten._C``) and finding them.
 
-Importing ``torch_flatten._C`` registers the fused CPU (and, when built with CUDA, CUDA)
-kernels under the ``torch_flatten::*_kernel`` names.  Without it, or with
-``TORCH_FLATTEN_NO_EXT=1``, every op runs its pure-torch reference.
+Importing ``torch_flatten._C`` defines the kernel schemas ``torch.ops.torch_flatten_C.*``
+(``csrc/ext.cpp``) and registers every kernel under its dispatch key: the CPU kernels
+under ``CPU`` and, in a CUDA build, the CUDA kernels under ``CUDA``.  :func:`kernel` asks
+the dispatcher whether a kernel is registered for a device's key.  The custom ops of
+:mod:`torch_flatten.ops` call the kernel when there is one and their pure-torch reference
+otherwise: without the extension, with ``TORCH_FLATTEN_NO_EXT=1``, and on devices that
+have no kernel (CUDA with a CPU-only build, MPS, ...).
 """
 from __future__ import annotations
 
+import functools
 import logging
 import os
 
 import torch
 
 log = logging.getLogger("torch_flatten")
+
+# The schemas of csrc/ext.cpp.
+KERNELS = ("sd_density", "sd_density_backward", "sd_energy_fused", "sd_energy_and_grad",
+           "flip_free_step", "sd_hessian_vector")
 
 _loaded = None
 
@@ -34,16 +43,34 @@ def extension_loaded() -> bool:
     return _loaded
 
 
+def kernel(name: str, device: torch.device):
+    """The compiled kernel ``torch.ops.torch_flatten_C.<name>.default`` when the dispatcher
+    has one registered under the dispatch key of ``device`` (``CPU``, ``CUDA``), else None.
+
+    ``name`` is one of :data:`KERNELS`.  Cached per device type: the registrations do not
+    change once the extension is loaded.
+    """
+    return _kernel_for(name, device.type)
+
+
+@functools.lru_cache(maxsize=None)
+def _kernel_for(name: str, device_type: str):
+    if not extension_loaded() or not hasattr(torch.ops.torch_flatten_C, name):
+        return None                   # not built, disabled, or a build without this op
+    key = torch._C._dispatch_key_for_device(device_type)
+    if not torch._C._dispatch_has_kernel_for_dispatch_key(f"torch_flatten_C::{name}", key):
+        return None
+    return getattr(torch.ops.torch_flatten_C, name).default
+
+
 def has_kernel(device: torch.device) -> bool:
-    """Whether a fused kernel exists for tensors on ``device``."""
-    if not extension_loaded():
-        return False
-    if device.type == "cpu":
-        return True
-    if device.type == "cuda":
-        return bool(hasattr(torch.ops.torch_flatten_C, "cuda_built")
-                    and torch.ops.torch_flatten_C.cuda_built())
-    return False
+    """Whether any compiled kernel is registered for tensors on ``device``."""
+    return _has_kernel_for(device.type)
+
+
+@functools.lru_cache(maxsize=None)
+def _has_kernel_for(device_type: str) -> bool:
+    return any(_kernel_for(name, device_type) is not None for name in KERNELS)
 
 
 def backend(device="cpu") -> str:

@@ -1,11 +1,12 @@
 """The custom ops of torch_flatten (``torch.ops.torch_flatten.*``).
 
-Each op is a ``torch.library.custom_op`` with a fake (meta) implementation and, where it
-is differentiable, an analytic backward registered with ``register_autograd``.  The
-implementation runs the fused kernel of the compiled extension when one exists for the
-tensors' device (``torch.ops.torch_flatten_C.*``, see ``csrc/``) and the pure-torch
-reference otherwise, so autograd, ``opcheck`` and ``torch.compile`` see one op whichever
-backend runs.
+Each op is a ``torch.library.custom_op``, the one op of its name whichever backend runs,
+with a fake (meta) implementation and, where it is differentiable, an analytic backward
+registered with ``register_autograd``, both once, here.  The implementation runs the
+compiled kernel of the same name (``torch.ops.torch_flatten_C.<op>``, see ``csrc/``) when
+the dispatcher has one registered for the tensors' device (:func:`_kernel`), and the
+pure-torch reference otherwise, so autograd, ``opcheck`` and ``torch.compile`` see the
+same op on every backend.
 
 Shapes: ``verts``/``direction`` (N, 3) float, ``tets`` (K, 4) int64, ``rest_inv`` (K, 3, 3)
 of the same dtype as ``verts``.
@@ -26,10 +27,9 @@ __all__ = ["sd_density", "sd_density_backward", "template_density", "flip_free_s
 
 
 def _kernel(name: str, device: torch.device):
-    """The compiled kernel ``name`` for ``device``, or None."""
-    if _ext.has_kernel(device) and hasattr(torch.ops.torch_flatten_C, name):
-        return getattr(torch.ops.torch_flatten_C, name)
-    return None
+    """The compiled kernel ``torch_flatten_C::<name>`` registered for ``device``'s dispatch
+    key, or None (then the reference runs)."""
+    return _ext.kernel(name, device) if _ext.has_kernel(device) else None
 
 
 def _is_real(t: Tensor) -> bool:
@@ -161,7 +161,7 @@ def sd_energy_fused(verts: Tensor, tets: Tensor, rest_inv: Tensor, weights: Tens
     """
     _check_mesh_args("sd_energy_fused", verts, tets, rest_inv)
     _check_per_tet("sd_energy_fused", "weights", weights, tets, verts)
-    k = _kernel("sd_energy", verts.device)
+    k = _kernel("sd_energy_fused", verts.device)
     if k is not None:
         return k(verts.contiguous(), tets.contiguous(), rest_inv.contiguous(),
                  weights.contiguous())

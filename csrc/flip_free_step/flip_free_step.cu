@@ -1,5 +1,6 @@
 // CUDA kernel of the per-tet flip-free step (see flip_free_step.h): one thread per tet,
-// float64 arithmetic, the cubic of common/tet_math.h, on the current stream.
+// float64 arithmetic, the cubic of common/tet_math.h, on the current stream.  Registered
+// under the CUDA dispatch key of torch_flatten_C (schema in ext.cpp).
 // Method operators only (no ATen/Functions.h): keeps the compile light.
 #define TORCH_ASSERT_ONLY_METHOD_OPERATORS
 #include "flip_free_step/flip_free_step.h"
@@ -12,6 +13,7 @@
 #include <c10/cuda/CUDAException.h>
 #include <c10/cuda/CUDAGuard.h>
 #include <c10/macros/Macros.h>
+#include <torch/library.h>
 
 #include <algorithm>
 
@@ -43,13 +45,12 @@ __global__ void flip_free_step_kernel(const scalar_t* __restrict__ x,
   }
 }
 
-}  // namespace
-
 at::Tensor flip_free_step_cuda(const at::Tensor& verts_, const at::Tensor& direction_,
                                const at::Tensor& tets_) {
-  c10::cuda::CUDAGuard guard(verts_.device());
-  auto verts = verts_.contiguous();
-  auto direction = direction_.contiguous();
+  auto [v, d] = flip_free_step_inputs(verts_, direction_, tets_);
+  c10::cuda::CUDAGuard guard(v.device());
+  auto verts = v.contiguous();
+  auto direction = d.contiguous();
   auto tets = tets_.contiguous();
   const int64_t n_tets = tets.size(0), n_verts = verts.size(0);
   auto out = at::empty({n_tets}, verts.options().dtype(at::kDouble));
@@ -66,4 +67,9 @@ at::Tensor flip_free_step_cuda(const at::Tensor& verts_, const at::Tensor& direc
   return out;
 }
 
+}  // namespace
 }  // namespace torch_flatten
+
+TORCH_LIBRARY_IMPL(torch_flatten_C, CUDA, m) {
+  m.impl("flip_free_step", &torch_flatten::flip_free_step_cuda);
+}

@@ -1,6 +1,6 @@
-// Per-tet largest flip-free step along a direction (Smith & Schaefer 2015).
-// Dispatches to the CPU kernel (flip_free_step_cpu.cpp) or, built WITH_CUDA, the CUDA
-// kernel (flip_free_step.cu).
+// Per-tet largest flip-free step along a direction (Smith & Schaefer 2015).  The schema
+// is in ext.cpp; flip_free_step_cpu.cpp registers the CPU kernel under the CPU dispatch
+// key and flip_free_step.cu the CUDA one under CUDA.
 //
 // Shapes: verts (N, 3) and direction (N, 3) float32/float64 (computed in float64 whatever
 // the input precision; mixed dtypes are promoted to float64), tets (K, 4) int64 in [0, N),
@@ -14,17 +14,16 @@
 
 #include <ATen/core/Tensor.h>
 
+#include <utility>
+
 namespace torch_flatten {
 
-at::Tensor flip_free_step_cpu(const at::Tensor& verts, const at::Tensor& direction,
-                              const at::Tensor& tets);
-#ifdef WITH_CUDA
-at::Tensor flip_free_step_cuda(const at::Tensor& verts, const at::Tensor& direction,
-                               const at::Tensor& tets);
-#endif
-
-inline at::Tensor flip_free_step(const at::Tensor& verts, const at::Tensor& direction,
-                                 const at::Tensor& tets) {
+// The checks and dtype rule run first by the CPU and CUDA entry points: returns (verts,
+// direction) as the kernels take them, both float32 or both float64 (anything else, or
+// mixed, promoted to float64).
+inline std::pair<at::Tensor, at::Tensor> flip_free_step_inputs(const at::Tensor& verts,
+                                                               const at::Tensor& direction,
+                                                               const at::Tensor& tets) {
   TORCH_CHECK(verts.dim() == 2 && verts.size(1) == 3, "flip_free_step: verts must be (N, 3)");
   TORCH_CHECK(direction.sizes() == verts.sizes(),
               "flip_free_step: direction must have verts' shape");
@@ -35,21 +34,10 @@ inline at::Tensor flip_free_step(const at::Tensor& verts, const at::Tensor& dire
   TORCH_CHECK(tets.scalar_type() == at::kLong, "flip_free_step: tets must be int64");
   TORCH_CHECK(direction.device() == verts.device() && tets.device() == verts.device(),
               "flip_free_step: all tensors must be on one device");
-  // float32 and float64 run natively; anything else (or mixed) is promoted to float64.
-  at::Tensor v = verts, d = direction;
   const auto st = verts.scalar_type();
-  if (st != direction.scalar_type() || (st != at::kFloat && st != at::kDouble)) {
-    v = verts.to(at::kDouble);
-    d = direction.to(at::kDouble);
-  }
-  if (v.is_cuda()) {
-#ifdef WITH_CUDA
-    return flip_free_step_cuda(v, d, tets);
-#else
-    TORCH_CHECK(false, "torch_flatten._C was built without CUDA");
-#endif
-  }
-  return flip_free_step_cpu(v, d, tets);
+  if (st != direction.scalar_type() || (st != at::kFloat && st != at::kDouble))
+    return {verts.to(at::kDouble), direction.to(at::kDouble)};
+  return {verts, direction};
 }
 
 }  // namespace torch_flatten

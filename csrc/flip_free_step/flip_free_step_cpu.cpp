@@ -1,4 +1,5 @@
-// CPU kernel of the per-tet flip-free step (see flip_free_step.h).
+// CPU kernel of the per-tet flip-free step (see flip_free_step.h), registered under the
+// CPU dispatch key of torch_flatten_C (schema in ext.cpp).
 // Method operators only (no ATen/Functions.h): keeps the compile light.
 #define TORCH_ASSERT_ONLY_METHOD_OPERATORS
 #include "flip_free_step/flip_free_step.h"
@@ -6,16 +7,19 @@
 #include <ATen/Dispatch.h>
 #include <ATen/Parallel.h>
 #include <ATen/ops/empty.h>
+#include <torch/library.h>
 
 #include "common/gather.h"
 #include "common/tet_math.h"
 
 namespace torch_flatten {
+namespace {
 
 at::Tensor flip_free_step_cpu(const at::Tensor& verts_, const at::Tensor& direction_,
                               const at::Tensor& tets_) {
-  auto verts = verts_.contiguous();
-  auto direction = direction_.contiguous();
+  auto [v, d] = flip_free_step_inputs(verts_, direction_, tets_);
+  auto verts = v.contiguous();
+  auto direction = d.contiguous();
   auto tets = tets_.contiguous();
   const int64_t n_tets = tets.size(0), n_verts = verts.size(0);
   auto out = at::empty({n_tets}, verts.options().dtype(at::kDouble));
@@ -41,4 +45,9 @@ at::Tensor flip_free_step_cpu(const at::Tensor& verts_, const at::Tensor& direct
   return out;
 }
 
+}  // namespace
 }  // namespace torch_flatten
+
+TORCH_LIBRARY_IMPL(torch_flatten_C, CPU, m) {
+  m.impl("flip_free_step", &torch_flatten::flip_free_step_cpu);
+}

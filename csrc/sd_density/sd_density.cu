@@ -3,7 +3,8 @@
 // stream.  The backward scatters corner gradients with atomicAdd: the result is correct
 // but its last bits may differ run to run (summation order).  The energy is reduced per
 // block into float64 partials whose grid depends only on K, then summed by at::sum, so it
-// is reproducible.
+// is reproducible.  Registered under the CUDA dispatch key of torch_flatten_C (schemas in
+// ext.cpp).
 // Method operators only (no ATen/Functions.h): keeps the compile light.
 #define TORCH_ASSERT_ONLY_METHOD_OPERATORS
 #include "sd_density/sd_density.h"
@@ -17,8 +18,10 @@
 #include <c10/cuda/CUDAException.h>
 #include <c10/cuda/CUDAGuard.h>
 #include <c10/macros/Macros.h>
+#include <torch/library.h>
 
 #include <algorithm>
+#include <tuple>
 
 #include "common/tet_math.h"
 
@@ -137,10 +140,9 @@ std::tuple<at::Tensor, at::Tensor> grad_energy(const at::Tensor& verts_, const a
   return {energy, grad};
 }
 
-}  // namespace
-
 at::Tensor sd_density_cuda(const at::Tensor& verts_, const at::Tensor& tets_,
                            const at::Tensor& rest_inv_) {
+  check_sd_args(verts_, tets_, rest_inv_, nullptr, "sd_density");
   c10::cuda::CUDAGuard guard(verts_.device());
   auto in = contig(verts_, tets_, rest_inv_);
   const int64_t n_tets = in.tets.size(0), n_verts = in.verts.size(0);
@@ -158,11 +160,13 @@ at::Tensor sd_density_cuda(const at::Tensor& verts_, const at::Tensor& tets_,
 
 at::Tensor sd_density_backward_cuda(const at::Tensor& grad_density, const at::Tensor& verts,
                                     const at::Tensor& tets, const at::Tensor& rest_inv) {
+  check_sd_args(verts, tets, rest_inv, &grad_density, "sd_density_backward");
   return std::get<1>(grad_energy(verts, tets, rest_inv, grad_density, true, false));
 }
 
-at::Tensor sd_energy_cuda(const at::Tensor& verts, const at::Tensor& tets,
-                          const at::Tensor& rest_inv, const at::Tensor& weights) {
+at::Tensor sd_energy_fused_cuda(const at::Tensor& verts, const at::Tensor& tets,
+                                const at::Tensor& rest_inv, const at::Tensor& weights) {
+  check_sd_args(verts, tets, rest_inv, &weights, "sd_energy_fused");
   return std::get<0>(grad_energy(verts, tets, rest_inv, weights, false, true));
 }
 
@@ -170,7 +174,16 @@ std::tuple<at::Tensor, at::Tensor> sd_energy_and_grad_cuda(const at::Tensor& ver
                                                            const at::Tensor& tets,
                                                            const at::Tensor& rest_inv,
                                                            const at::Tensor& weights) {
+  check_sd_args(verts, tets, rest_inv, &weights, "sd_energy_and_grad");
   return grad_energy(verts, tets, rest_inv, weights, true, true);
 }
 
+}  // namespace
 }  // namespace torch_flatten
+
+TORCH_LIBRARY_IMPL(torch_flatten_C, CUDA, m) {
+  m.impl("sd_density", &torch_flatten::sd_density_cuda);
+  m.impl("sd_density_backward", &torch_flatten::sd_density_backward_cuda);
+  m.impl("sd_energy_fused", &torch_flatten::sd_energy_fused_cuda);
+  m.impl("sd_energy_and_grad", &torch_flatten::sd_energy_and_grad_cuda);
+}

@@ -1,6 +1,6 @@
 // Symmetric Dirichlet density of tet meshes: forward, analytic backward, fused weighted
-// energy (and gradient).  Dispatches to the CPU kernels (sd_density_cpu.cpp) or, when
-// built WITH_CUDA, the CUDA kernels (sd_density.cu).
+// energy (and gradient).  The schemas are in ext.cpp; sd_density_cpu.cpp registers the
+// CPU kernels under the CPU dispatch key and sd_density.cu the CUDA ones under CUDA.
 //
 // Shapes (N vertices, K tets), float32 or float64 (verts, rest_inv, grad_density and
 // weights share one dtype), one device; non-contiguous inputs are made contiguous:
@@ -15,7 +15,7 @@
 //   sd_density(verts, tets, rest_inv) -> (K,) D
 //   sd_density_backward(grad_density, verts, tets, rest_inv) -> (N, 3)
 //       sum_k grad_density[k] dD_k/dx; tets with grad_density[k] == 0 add exactly 0.
-//   sd_energy(verts, tets, rest_inv, weights) -> () sum_{k: w_k != 0} w_k D_k
+//   sd_energy_fused(verts, tets, rest_inv, weights) -> () sum_{k: w_k != 0} w_k D_k
 //   sd_energy_and_grad(verts, tets, rest_inv, weights) -> ((), (N, 3)) both in one pass.
 //
 // Determinism: on CPU every result is bitwise reproducible run to run and independent of
@@ -25,36 +25,11 @@
 #pragma once
 
 #include <ATen/core/Tensor.h>
-#include <tuple>
 
 namespace torch_flatten {
 
-at::Tensor sd_density_cpu(const at::Tensor& verts, const at::Tensor& tets,
-                          const at::Tensor& rest_inv);
-at::Tensor sd_density_backward_cpu(const at::Tensor& grad_density, const at::Tensor& verts,
-                                   const at::Tensor& tets, const at::Tensor& rest_inv);
-at::Tensor sd_energy_cpu(const at::Tensor& verts, const at::Tensor& tets,
-                         const at::Tensor& rest_inv, const at::Tensor& weights);
-std::tuple<at::Tensor, at::Tensor> sd_energy_and_grad_cpu(const at::Tensor& verts,
-                                                          const at::Tensor& tets,
-                                                          const at::Tensor& rest_inv,
-                                                          const at::Tensor& weights);
-
-#ifdef WITH_CUDA
-at::Tensor sd_density_cuda(const at::Tensor& verts, const at::Tensor& tets,
-                           const at::Tensor& rest_inv);
-at::Tensor sd_density_backward_cuda(const at::Tensor& grad_density, const at::Tensor& verts,
-                                    const at::Tensor& tets, const at::Tensor& rest_inv);
-at::Tensor sd_energy_cuda(const at::Tensor& verts, const at::Tensor& tets,
-                          const at::Tensor& rest_inv, const at::Tensor& weights);
-std::tuple<at::Tensor, at::Tensor> sd_energy_and_grad_cuda(const at::Tensor& verts,
-                                                           const at::Tensor& tets,
-                                                           const at::Tensor& rest_inv,
-                                                           const at::Tensor& weights);
-#endif
-
-// Shape / dtype / device checks shared by every entry point.  per_tet: optional (K,)
-// tensor (grad_density or weights) checked too.
+// Shape / dtype / device checks, run first by every CPU and CUDA entry point.  per_tet:
+// optional (K,) tensor (grad_density or weights) checked too.
 inline void check_sd_args(const at::Tensor& verts, const at::Tensor& tets,
                           const at::Tensor& rest_inv, const at::Tensor* per_tet,
                           const char* what) {
@@ -80,61 +55,6 @@ inline void check_sd_args(const at::Tensor& verts, const at::Tensor& tets,
     TORCH_CHECK(per_tet->device() == verts.device(), what,
                 ": all tensors must be on one device");
   }
-}
-
-// Device dispatchers (pytorch3d style); ext.cpp registers these for CPU and CUDA.
-inline at::Tensor sd_density(const at::Tensor& verts, const at::Tensor& tets,
-                             const at::Tensor& rest_inv) {
-  check_sd_args(verts, tets, rest_inv, nullptr, "sd_density");
-  if (verts.is_cuda()) {
-#ifdef WITH_CUDA
-    return sd_density_cuda(verts, tets, rest_inv);
-#else
-    TORCH_CHECK(false, "torch_flatten._C was built without CUDA");
-#endif
-  }
-  return sd_density_cpu(verts, tets, rest_inv);
-}
-
-inline at::Tensor sd_density_backward(const at::Tensor& grad_density, const at::Tensor& verts,
-                                      const at::Tensor& tets, const at::Tensor& rest_inv) {
-  check_sd_args(verts, tets, rest_inv, &grad_density, "sd_density_backward");
-  if (verts.is_cuda()) {
-#ifdef WITH_CUDA
-    return sd_density_backward_cuda(grad_density, verts, tets, rest_inv);
-#else
-    TORCH_CHECK(false, "torch_flatten._C was built without CUDA");
-#endif
-  }
-  return sd_density_backward_cpu(grad_density, verts, tets, rest_inv);
-}
-
-inline at::Tensor sd_energy(const at::Tensor& verts, const at::Tensor& tets,
-                            const at::Tensor& rest_inv, const at::Tensor& weights) {
-  check_sd_args(verts, tets, rest_inv, &weights, "sd_energy");
-  if (verts.is_cuda()) {
-#ifdef WITH_CUDA
-    return sd_energy_cuda(verts, tets, rest_inv, weights);
-#else
-    TORCH_CHECK(false, "torch_flatten._C was built without CUDA");
-#endif
-  }
-  return sd_energy_cpu(verts, tets, rest_inv, weights);
-}
-
-inline std::tuple<at::Tensor, at::Tensor> sd_energy_and_grad(const at::Tensor& verts,
-                                                             const at::Tensor& tets,
-                                                             const at::Tensor& rest_inv,
-                                                             const at::Tensor& weights) {
-  check_sd_args(verts, tets, rest_inv, &weights, "sd_energy_and_grad");
-  if (verts.is_cuda()) {
-#ifdef WITH_CUDA
-    return sd_energy_and_grad_cuda(verts, tets, rest_inv, weights);
-#else
-    TORCH_CHECK(false, "torch_flatten._C was built without CUDA");
-#endif
-  }
-  return sd_energy_and_grad_cpu(verts, tets, rest_inv, weights);
 }
 
 }  // namespace torch_flatten

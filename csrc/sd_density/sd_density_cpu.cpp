@@ -1,4 +1,5 @@
-// CPU kernels of the symmetric Dirichlet density (see sd_density.h for shapes).
+// CPU kernels of the symmetric Dirichlet density (see sd_density.h for shapes), registered
+// under the CPU dispatch key of torch_flatten_C (schemas in ext.cpp).
 // One pass per tet with at::parallel_for; deterministic gathers and reductions.
 // Method operators only (no ATen/Functions.h): keeps the compile light.
 #define TORCH_ASSERT_ONLY_METHOD_OPERATORS
@@ -8,7 +9,9 @@
 #include <ATen/Parallel.h>
 #include <ATen/ops/empty.h>
 #include <ATen/ops/scalar_tensor.h>
+#include <torch/library.h>
 
+#include <tuple>
 #include <vector>
 
 #include "common/gather.h"
@@ -63,10 +66,9 @@ Contig contig(const at::Tensor& verts, const at::Tensor& tets, const at::Tensor&
   return {verts.contiguous(), tets.contiguous(), rest_inv.contiguous()};
 }
 
-}  // namespace
-
 at::Tensor sd_density_cpu(const at::Tensor& verts_, const at::Tensor& tets_,
                           const at::Tensor& rest_inv_) {
+  check_sd_args(verts_, tets_, rest_inv_, nullptr, "sd_density");
   auto in = contig(verts_, tets_, rest_inv_);
   const int64_t n_tets = in.tets.size(0), n_verts = in.verts.size(0);
   auto out = at::empty({n_tets}, in.verts.options());
@@ -91,6 +93,7 @@ at::Tensor sd_density_cpu(const at::Tensor& verts_, const at::Tensor& tets_,
 
 at::Tensor sd_density_backward_cpu(const at::Tensor& grad_density, const at::Tensor& verts_,
                                    const at::Tensor& tets_, const at::Tensor& rest_inv_) {
+  check_sd_args(verts_, tets_, rest_inv_, &grad_density, "sd_density_backward");
   auto in = contig(verts_, tets_, rest_inv_);
   auto gd = grad_density.contiguous();
   const int64_t n_tets = in.tets.size(0), n_verts = in.verts.size(0);
@@ -106,14 +109,15 @@ at::Tensor sd_density_backward_cpu(const at::Tensor& grad_density, const at::Ten
   return out;
 }
 
-at::Tensor sd_energy_cpu(const at::Tensor& verts_, const at::Tensor& tets_,
-                         const at::Tensor& rest_inv_, const at::Tensor& weights) {
+at::Tensor sd_energy_fused_cpu(const at::Tensor& verts_, const at::Tensor& tets_,
+                               const at::Tensor& rest_inv_, const at::Tensor& weights) {
+  check_sd_args(verts_, tets_, rest_inv_, &weights, "sd_energy_fused");
   auto in = contig(verts_, tets_, rest_inv_);
   auto w = weights.contiguous();
   const int64_t n_tets = in.tets.size(0), n_verts = in.verts.size(0);
   const int64_t n_chunks = (n_tets + kEnergyChunk - 1) / kEnergyChunk;
   std::vector<double> partial(static_cast<size_t>(n_chunks), 0.0);
-  AT_DISPATCH_FLOATING_TYPES(in.verts.scalar_type(), "sd_energy_cpu", [&] {
+  AT_DISPATCH_FLOATING_TYPES(in.verts.scalar_type(), "sd_energy_fused_cpu", [&] {
     const scalar_t* x = in.verts.data_ptr<scalar_t>();
     const scalar_t* rinv = in.rest_inv.data_ptr<scalar_t>();
     const scalar_t* wp = w.data_ptr<scalar_t>();
@@ -145,6 +149,7 @@ std::tuple<at::Tensor, at::Tensor> sd_energy_and_grad_cpu(const at::Tensor& vert
                                                           const at::Tensor& tets_,
                                                           const at::Tensor& rest_inv_,
                                                           const at::Tensor& weights) {
+  check_sd_args(verts_, tets_, rest_inv_, &weights, "sd_energy_and_grad");
   auto in = contig(verts_, tets_, rest_inv_);
   auto w = weights.contiguous();
   const int64_t n_tets = in.tets.size(0), n_verts = in.verts.size(0);
@@ -164,4 +169,12 @@ std::tuple<at::Tensor, at::Tensor> sd_energy_and_grad_cpu(const at::Tensor& vert
   return {at::scalar_tensor(total, in.verts.options()), grad};
 }
 
+}  // namespace
 }  // namespace torch_flatten
+
+TORCH_LIBRARY_IMPL(torch_flatten_C, CPU, m) {
+  m.impl("sd_density", &torch_flatten::sd_density_cpu);
+  m.impl("sd_density_backward", &torch_flatten::sd_density_backward_cpu);
+  m.impl("sd_energy_fused", &torch_flatten::sd_energy_fused_cpu);
+  m.impl("sd_energy_and_grad", &torch_flatten::sd_energy_and_grad_cpu);
+}

@@ -1,6 +1,7 @@
 // CUDA kernel of the projected symmetric Dirichlet Hessian-vector product (see
 // sd_hessian_vector.h).  One thread per tet (grid-stride) on the current stream; the
 // corner values are scattered with atomicAdd, so the last bits may differ run to run.
+// Registered under the CUDA dispatch key of torch_flatten_C (schema in ext.cpp).
 // Method operators only (no ATen/Functions.h): keeps the compile light.
 #define TORCH_ASSERT_ONLY_METHOD_OPERATORS
 #include "sd_hessian_vector/sd_hessian_vector.h"
@@ -12,6 +13,7 @@
 #include <c10/cuda/CUDAException.h>
 #include <c10/cuda/CUDAGuard.h>
 #include <c10/macros/Macros.h>
+#include <torch/library.h>
 
 #include <algorithm>
 
@@ -61,11 +63,10 @@ __global__ void sd_hessian_vector_kernel(const scalar_t* __restrict__ x,
   }
 }
 
-}  // namespace
-
 at::Tensor sd_hessian_vector_cuda(const at::Tensor& v_, const at::Tensor& tets_,
                                   const at::Tensor& u_, const at::Tensor& rv_,
                                   const at::Tensor& lam_sym_, const at::Tensor& lam_anti_) {
+  check_hvp_args(v_, tets_, u_, rv_, lam_sym_, lam_anti_);
   c10::cuda::CUDAGuard guard(v_.device());
   auto v = v_.contiguous();
   auto tets = tets_.contiguous();
@@ -85,4 +86,9 @@ at::Tensor sd_hessian_vector_cuda(const at::Tensor& v_, const at::Tensor& tets_,
   return out;
 }
 
+}  // namespace
 }  // namespace torch_flatten
+
+TORCH_LIBRARY_IMPL(torch_flatten_C, CUDA, m) {
+  m.impl("sd_hessian_vector", &torch_flatten::sd_hessian_vector_cuda);
+}

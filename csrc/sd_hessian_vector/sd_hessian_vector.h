@@ -1,7 +1,7 @@
 // Matrix-free projected symmetric Dirichlet Hessian times a vector field (the hot loop of
-// the projected Newton CG, torch_flatten/optim.py::NewtonDirection).  Dispatches to the
-// CPU kernel (sd_hessian_vector_cpu.cpp) or, when built WITH_CUDA, the CUDA kernel
-// (sd_hessian_vector.cu).
+// the projected Newton CG, torch_flatten/optim.py::NewtonDirection).  The schema is in
+// ext.cpp; sd_hessian_vector_cpu.cpp registers the CPU kernel under the CPU dispatch key
+// and sd_hessian_vector.cu the CUDA one under CUDA.
 //
 // Shapes (N vertices, K tets), float32 or float64 (v, u, rv, lam_sym, lam_anti share one
 // dtype), one device; non-contiguous inputs are made contiguous:
@@ -64,15 +64,7 @@ TF_HD void sd_hvp_corners(const scalar_t e[3][3], const scalar_t u[3][3],
 
 }  // namespace tet
 
-at::Tensor sd_hessian_vector_cpu(const at::Tensor& v, const at::Tensor& tets,
-                                 const at::Tensor& u, const at::Tensor& rv,
-                                 const at::Tensor& lam_sym, const at::Tensor& lam_anti);
-#ifdef WITH_CUDA
-at::Tensor sd_hessian_vector_cuda(const at::Tensor& v, const at::Tensor& tets,
-                                  const at::Tensor& u, const at::Tensor& rv,
-                                  const at::Tensor& lam_sym, const at::Tensor& lam_anti);
-#endif
-
+// Shape / dtype / device checks, run first by the CPU and CUDA entry points.
 inline void check_hvp_args(const at::Tensor& v, const at::Tensor& tets, const at::Tensor& u,
                            const at::Tensor& rv, const at::Tensor& lam_sym,
                            const at::Tensor& lam_anti) {
@@ -94,21 +86,6 @@ inline void check_hvp_args(const at::Tensor& v, const at::Tensor& tets, const at
                 " dtype must match v");
     TORCH_CHECK(f.device() == v.device(), what, ": all tensors must be on one device");
   }
-}
-
-// Device dispatcher; ext.cpp registers it for CPU and CUDA.
-inline at::Tensor sd_hessian_vector(const at::Tensor& v, const at::Tensor& tets,
-                                    const at::Tensor& u, const at::Tensor& rv,
-                                    const at::Tensor& lam_sym, const at::Tensor& lam_anti) {
-  check_hvp_args(v, tets, u, rv, lam_sym, lam_anti);
-  if (v.is_cuda()) {
-#ifdef WITH_CUDA
-    return sd_hessian_vector_cuda(v, tets, u, rv, lam_sym, lam_anti);
-#else
-    TORCH_CHECK(false, "torch_flatten._C was built without CUDA");
-#endif
-  }
-  return sd_hessian_vector_cpu(v, tets, u, rv, lam_sym, lam_anti);
 }
 
 }  // namespace torch_flatten

@@ -1,11 +1,13 @@
 // CPU kernel of the projected symmetric Dirichlet Hessian-vector product (see
-// sd_hessian_vector.h).  One pass over the tets with at::parallel_for writing per-(tet,
+// sd_hessian_vector.h), registered under the CPU dispatch key of torch_flatten_C (schema in
+// ext.cpp).  One pass over the tets with at::parallel_for writing per-(tet,
 // corner) values, then the deterministic per-vertex gather of common/gather.h.
 // Method operators only (no ATen/Functions.h): keeps the compile light.
 #define TORCH_ASSERT_ONLY_METHOD_OPERATORS
 #include "sd_hessian_vector/sd_hessian_vector.h"
 
 #include <ATen/Dispatch.h>
+#include <torch/library.h>
 #include <ATen/Parallel.h>
 #include <ATen/ops/empty.h>
 
@@ -23,11 +25,10 @@ inline void load3x3(const scalar_t* p, scalar_t r[3][3]) {
     for (int j = 0; j < 3; ++j) r[i][j] = p[3 * i + j];
 }
 
-}  // namespace
-
 at::Tensor sd_hessian_vector_cpu(const at::Tensor& v_, const at::Tensor& tets_,
                                  const at::Tensor& u_, const at::Tensor& rv_,
                                  const at::Tensor& lam_sym_, const at::Tensor& lam_anti_) {
+  check_hvp_args(v_, tets_, u_, rv_, lam_sym_, lam_anti_);
   auto v = v_.contiguous();
   auto tets = tets_.contiguous();
   auto u = u_.contiguous(), rv = rv_.contiguous();
@@ -64,4 +65,9 @@ at::Tensor sd_hessian_vector_cpu(const at::Tensor& v_, const at::Tensor& tets_,
   return out;
 }
 
+}  // namespace
 }  // namespace torch_flatten
+
+TORCH_LIBRARY_IMPL(torch_flatten_C, CPU, m) {
+  m.impl("sd_hessian_vector", &torch_flatten::sd_hessian_vector_cpu);
+}
