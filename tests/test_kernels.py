@@ -16,7 +16,7 @@ import torch
 from torch_flatten import _ext, ops
 from torch_flatten.step_bound import det_cubic_coefficients, flip_free_step_reference
 from torch_flatten.symmetric_dirichlet import (edge_matrices, sd_density_backward_reference,
-                                               sd_density_reference)
+                                               sd_density_reference, sd_energy_fused_reference)
 
 from kernel_params import C, DEVICES, DTYPES, RTOL, requires_extension
 
@@ -222,6 +222,8 @@ def test_sd_energy_fused_matches_reference(kind, dtype, device):
     assert e.dim() == 0 and e.dtype == dtype
     rtol = RTOL[dtype] * (1 if dtype == torch.float64 else 10)
     assert abs(e.item() - exp.item()) <= rtol * abs(exp.item())
+    ref = sd_energy_fused_reference(x, tets, ri, w)         # in x's dtype, in torch's order
+    assert abs(e.item() - ref.item()) <= rtol * abs(exp.item())
     e2, g2 = C.sd_energy_and_grad(x, tets, ri, w)
     assert e2.item() == e.item()
     g1 = C.sd_density_backward(w, x, tets, ri)

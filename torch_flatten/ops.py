@@ -19,7 +19,7 @@ from torch import Tensor
 from . import _ext
 from .step_bound import flip_free_step_reference
 from .symmetric_dirichlet import (sd_density_backward_reference, sd_density_reference,
-                                  sd_hessian_vector_reference)
+                                  sd_energy_fused_reference, sd_hessian_vector_reference)
 from .template import template_density_backward_reference, template_density_reference
 
 __all__ = ["sd_density", "sd_density_backward", "template_density", "flip_free_step",
@@ -144,11 +144,6 @@ def sd_energy(verts: Tensor, tets: Tensor, rest_inv: Tensor, weights: Tensor) ->
 
 
 # ---- fused weighted energy (one pass; kernels in csrc/sd_density) ------------------------
-def _sd_energy_fused_reference(verts, tets, rest_inv, weights):
-    d = sd_density_reference(verts, tets, rest_inv)
-    return torch.where(weights != 0, weights * d, torch.zeros_like(d)).sum()
-
-
 @torch.library.custom_op("torch_flatten::sd_energy_fused", mutates_args=())
 def sd_energy_fused(verts: Tensor, tets: Tensor, rest_inv: Tensor, weights: Tensor) -> Tensor:
     """Scalar ``sum_{k: w_k != 0} w_k D_k`` in one fused pass (no (K,) intermediate).
@@ -165,7 +160,7 @@ def sd_energy_fused(verts: Tensor, tets: Tensor, rest_inv: Tensor, weights: Tens
     if k is not None:
         return k(verts.contiguous(), tets.contiguous(), rest_inv.contiguous(),
                  weights.contiguous())
-    return _sd_energy_fused_reference(verts, tets, rest_inv, weights)
+    return sd_energy_fused_reference(verts, tets, rest_inv, weights)
 
 
 @sd_energy_fused.register_fake
@@ -205,7 +200,7 @@ def sd_energy_and_grad(verts: Tensor, tets: Tensor, rest_inv: Tensor,
         e, g = k(verts.contiguous(), tets.contiguous(), rest_inv.contiguous(),
                  weights.contiguous())
         return e, g
-    return (_sd_energy_fused_reference(verts, tets, rest_inv, weights),
+    return (sd_energy_fused_reference(verts, tets, rest_inv, weights),
             sd_density_backward_reference(weights, verts, tets, rest_inv))
 
 

@@ -151,3 +151,24 @@ def sd_hessian_vector_reference(v, tets, u, rv, lam_sym, lam_anti):
     rt = r.transpose(1, 2)
     out = lam_sym * (0.5 * (r + rt)) + lam_anti * (0.5 * (r - rt))
     return scatter_edge_gradients(u @ out @ rv.transpose(1, 2), tets, v.shape[0])
+
+
+def sd_energy_fused_reference(verts, tets, rest_inv, weights):
+    """Weighted energy ``sum_{k: w_k != 0} w_k D_k`` of the fused op ``sd_energy_fused``.
+
+    Tets of zero weight add exactly 0, even inverted ones (where ``D_k`` is ``inf`` and
+    ``w_k * D_k`` would be NaN); ``inf`` when a tet of nonzero weight is inverted.
+
+    Parameters
+    ----------
+    verts : (N, 3) float tensor, current positions.
+    tets : (K, 4) int64 tensor.
+    rest_inv : (K, 3, 3) float tensor, ``(Z_k B)^{-1}``.
+    weights : (K,) float tensor, per-tet weights (e.g. normalised volumes).
+
+    Returns
+    -------
+    0-dim tensor of the dtype of ``verts``.
+    """
+    d = sd_density_reference(verts, tets, rest_inv)
+    return torch.where(weights != 0, weights * d, torch.zeros_like(d)).sum()
