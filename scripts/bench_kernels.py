@@ -291,8 +291,6 @@ def main(argv=None):
     if args.device in ("cuda", "all"):
         if torch.cuda.is_available() and _ext.has_kernel(torch.device("cuda")):
             devices.append(torch.device("cuda"))
-        elif torch.cuda.is_available() and torch.ops.torch_flatten_C.cuda_built():
-            devices.append(torch.device("cuda"))   # kernels built; dispatch flag aside
         elif args.device == "cuda":
             print("CUDA requested but unavailable (no GPU, or _C built without CUDA)")
             return 1

@@ -15,7 +15,8 @@ import torch
 
 __all__ = ["edge_matrices", "jacobians", "det3", "adjugate3", "sd_density_reference",
            "sd_density_backward_reference", "scatter_edge_gradients",
-           "sd_projected_hessian_frames", "sd_hessian_vector_reference"]
+           "sd_projected_hessian_frames", "sd_hessian_vector_reference",
+           "sd_energy_fused_reference"]
 
 
 def edge_matrices(verts: torch.Tensor, tets: torch.Tensor) -> torch.Tensor:
