@@ -243,9 +243,15 @@ def test_mesh_loader_never_crashes(case):
         if case["suffix"] == ".vtu":
             with np.errstate(invalid="ignore"):
                 stored = stored.astype(np.int64)    # _mesh_bytes writes .vtu cells as int64
+        want = np.asarray(case["verts"], np.float64).reshape(-1, 3)
         with np.errstate(invalid="ignore"):
             assert np.array_equal(tets, stored.reshape(-1, 4))
-            assert np.array_equal(verts, np.asarray(case["verts"]).reshape(-1, 3))
+            if case["suffix"] == ".vtu" and not case.get("binary", True):
+                # meshio's ASCII writer prints floats to ~1e-13 relative (it is the
+                # test's writer that rounds, not the loader).
+                assert np.allclose(verts, want, rtol=1e-12, atol=0.0)
+            else:
+                assert np.array_equal(verts, want)
     try:
         m = TetMesh(verts, tets, allow_disconnected=True)
     except MeshError:
