@@ -16,13 +16,21 @@ Subcommands
              Dirichlet energy.
 ``scale``    one large phantom (default ~1M tets): time, iterations and peak memory.
 ``kernels``  fused kernels vs the torch path (``scripts/bench_kernels.py``).
+``profile``  where a default solve spends its time (CPU seconds of the process, robust on
+             a busy machine; use ``--threads 1``), per iteration (eigensystem, CG
+             Hessian products and their count, preconditioner, line search, bound,
+             Python overhead) and the whole solve as a multiple of one energy-and-gradient
+             evaluation of the same mesh, measured in the same process.  Runs under
+             ``cProfile`` on function names that exist in earlier versions too, so
+             ``PYTHONPATH=<other checkout> python scripts/benchmark.py profile`` gives the
+             "before" figures of another tree.
 
 Plain descent needs thousands of iterations; ``--gd-max-iter`` caps it, and a capped run
 is reported as a lower bound of its time (``>``).  Every method solves the same problem:
 ``h`` fixed from the mesh depth as in the paper (``--fit-h`` fits it jointly instead, the
 library's default, which plain descent handles badly).
 
-Usage: ``python scripts/benchmark.py {paper,solver,slim,scale,kernels} [options]``
+Usage: ``python scripts/benchmark.py {paper,solver,slim,scale,kernels,profile} [options]``
 (``--json PATH`` writes the rows; ``--device cuda`` solves on a GPU).
 """
 from __future__ import annotations
@@ -38,6 +46,8 @@ import numpy as np
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+if os.environ.get("PYTHONPATH"):       # profile another checkout: its package wins
+    sys.path.pop(0)
 import torch_flatten as tf  # noqa: E402
 from torch_flatten.phantoms import curved_slab_mesh, make_phantom, phantom_mesh  # noqa: E402
 
@@ -222,6 +232,121 @@ def cmd_scale(args):
     return [row]
 
 
+def _cum(stats, name, file_part=""):
+    """Cumulative seconds and calls of the functions called ``name`` in a pstats dict."""
+    sec = calls = 0
+    for (fn, _, func), (cc, nc, tt, ct, _) in stats.items():
+        if func == name and file_part in fn:
+            sec += ct
+            calls += nc
+    return sec, calls
+
+
+def _eval_unit(energy, n=20):
+    """CPU seconds of one energy-and-gradient evaluation (the least of ``n``): autograd
+    (``energy(x)``, ``backward``) and, where the tree has it, the fused
+    ``energy_and_grad``."""
+    x = energy.rest.clone().requires_grad_(True)
+
+    def autograd():
+        x.grad = None
+        energy(x).sum().backward()
+
+    out = {}
+    fns = {"autograd": autograd}
+    if hasattr(energy, "energy_and_grad"):
+        fns["fused"] = lambda: energy.energy_and_grad(x.detach())
+    for name, fn in fns.items():
+        fn()
+        ts = []
+        for _ in range(n):
+            t0 = time.process_time()
+            fn()
+            ts.append(time.process_time() - t0)
+        out[name] = float(np.min(ts))
+    return out
+
+
+def cmd_profile(args):
+    import cProfile
+    import pstats
+    from torch_flatten import flatten as fl
+    global FIT_H
+    FIT_H = True if args.fit_h else None         # the library default (h fitted)
+    rows = []
+    for size in args.sizes.split(","):
+        v, t, _ = phantom(args.shape, size, seed=args.seed)
+        captured = {}
+        run = fl._run
+
+        def spy(energy, x0, **kw):
+            captured["energy"] = energy
+            t0 = time.process_time()
+            out = run(energy, x0, **kw)
+            captured["cpu"] = time.process_time() - t0
+            captured["opt"] = out[1]
+            return out
+
+        fl._run = spy
+        try:
+            solve_row(v, t, args.method, max_iter=2)            # warm this mesh's paths
+            best = None
+            for _ in range(args.repeat):                        # unprofiled: the ratio
+                row = solve_row(v, t, args.method)
+                row["solve_seconds"] = captured["cpu"]
+                unit = _eval_unit(captured["energy"])
+                r = row["solve_seconds"] / unit["autograd"]
+                if best is None or r < best[0]:
+                    best = (r, row, unit)
+            _, row, unit = best
+            prof = cProfile.Profile(time.process_time)
+            prof.enable()
+            prow = solve_row(v, t, args.method)
+            prof.disable()
+            prow["solve_seconds"] = captured["cpu"]
+        finally:
+            fl._run = run
+        st = pstats.Stats(prof).stats
+        opt = captured["opt"]
+        its = max(prow["iterations"], 1)
+        cg = list(getattr(opt.direction, "cg_iterations", []))
+        ph = {k: _cum(st, *spec)[0] for k, spec in {
+            "eigensystem": ("sd_projected_hessian_frames",),
+            "cg_hessian_vector": ("hessian_vector", "optim"),
+            "preconditioner_solves": ("apply_inverse",),
+            "factorisation": ("splu",),
+            "bound": ("flip_free_step", "ops"),
+            "evaluations": ("_evaluate",),
+            "direction": ("__call__", "optim"),
+            "steps": ("step", "optim"),
+        }.items()}
+        ph["cg_other"] = ph["direction"] - ph["eigensystem"] - ph["cg_hessian_vector"] \
+            - ph["preconditioner_solves"]
+        ph["python_other"] = ph["steps"] - ph["direction"] - ph["bound"] - ph["evaluations"]
+        ph["setup_and_final"] = prow["solve_seconds"] - ph["steps"]
+        out = {"size": size, "tets": row["tets"], "iterations": row["iterations"],
+               "converged": row["converged"], "solve_s": row["solve_seconds"],
+               "eval_autograd_ms": 1e3 * unit["autograd"],
+               "solve_over_eval_autograd": row["solve_seconds"] / unit["autograd"]}
+        if "fused" in unit:
+            out["eval_fused_ms"] = 1e3 * unit["fused"]
+            out["solve_over_eval_fused"] = row["solve_seconds"] / unit["fused"]
+        out["cg_iterations"] = cg
+        out["profiled_solve_s"] = prow["solve_seconds"]
+        for k, sec in ph.items():
+            if k in ("factorisation", "setup_and_final"):
+                out[f"{k}_evals"] = sec / unit["autograd"]
+            else:
+                out[f"{k}_evals_per_it"] = sec / its / unit["autograd"]
+        rows.append(out)
+        print("  " + json.dumps({k: (round(x, 3) if isinstance(x, float) else x)
+                                  for k, x in out.items()}), file=sys.stderr, flush=True)
+    cols = list(rows[0])
+    print(fmt_table(rows, [c for c in cols if c != "cg_iterations"]))
+    print("CG iterations per Newton step: " + "; ".join(f"{r['size']}: {r['cg_iterations']}" for r in rows))
+    return rows
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -252,6 +377,11 @@ def main(argv=None):
     d.add_argument("--size", default="1M", choices=sorted(SIZES))
     d.add_argument("--shape", default="bowl")
     d.add_argument("--method", default="newton")
+    e = sub.add_parser("profile", parents=[common])
+    e.add_argument("--sizes", default="3k,25k")
+    e.add_argument("--shape", default="bowl")
+    e.add_argument("--method", default="newton")
+    e.add_argument("--repeat", type=int, default=3, help="unprofiled solves; the fastest counts")
     sub.add_parser("kernels", add_help=False)
     args, rest = p.parse_known_args(argv)
     if args.cmd == "kernels":
@@ -270,7 +400,8 @@ def main(argv=None):
     wv, wt, _ = curved_slab_mesh(semi_axes=(20.0, 15.0), half_thickness=5.0, spacing=5.0, layers=2)
     for m in METHODS:
         tf.flatten_mesh(wv, wt, method=m, max_iter=3, device=args.device)
-    rows = {"paper": cmd_paper, "solver": cmd_solver, "slim": cmd_slim, "scale": cmd_scale}[args.cmd](args)
+    rows = {"paper": cmd_paper, "solver": cmd_solver, "slim": cmd_slim, "scale": cmd_scale,
+            "profile": cmd_profile}[args.cmd](args)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(rows, f, indent=1, default=str)

@@ -63,7 +63,7 @@ def test_stronger_directions_reach_the_reference_minimum(bowl, method):
 
 def test_newton_hessian_matches_finite_differences(bowl):
     from torch_flatten.energy import FlattenEnergy
-    from torch_flatten.optim import NewtonDirection
+    from torch_flatten.optim import DirectionContext, NewtonDirection
     v, t, _ = bowl
     part = {"rest": v, "tets": t, "tet_weight": np.full(len(t), 1.0 / len(t)),
             "target": np.zeros(len(v)), "vert_weight": np.zeros(len(v))}
@@ -72,9 +72,8 @@ def test_newton_hessian_matches_finite_differences(bowl):
     # the projection changes nothing and the Hessian must be the exact one.
     x = torch.from_numpy(v * np.array([1.3, 1.2, 1.1]))
     d = NewtonDirection()
-    d.ctx = {"vert_mesh": energy.vert_mesh, "n_meshes": 1}
-    d.tets, d.rest_inv, d.tet_weight = energy.tets, energy.rest_inv, energy.tet_weight
-    d.template_hv, d.fixed_t = energy.template_hessian_vector, None
+    d.setup(DirectionContext(vert_mesh=energy.vert_mesh, n_meshes=1, energy=energy,
+                             laplacian=energy.laplacian(), vert_weight=np.zeros(len(v))))
     dv = torch.randn(x.shape, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
     hv = d.hessian_vector(dv, d._eigensystem(x))
 

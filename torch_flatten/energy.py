@@ -142,8 +142,37 @@ class FlattenEnergy:
         return per_mesh_sum(t, self.vert_mesh, self.n_meshes)
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
-        """(B,) total energy per mesh (``inf`` where a tet is inverted)."""
+        """(B,) total energy per mesh (``inf`` where a tet is inverted); differentiable."""
         return self.distortion(x) + self.template(x)
+
+    def energy_and_grad(self, x: torch.Tensor):
+        """(B,) energies and their (N, 3) gradient w.r.t. ``x``, without autograd.
+
+        The solver's energy path: one batch runs the fused kernel
+        (:func:`torch_flatten.ops.sd_energy_and_grad`, energy and gradient in one pass
+        over the tets); a batch of several meshes needs per-mesh sums, so it runs
+        :func:`~torch_flatten.ops.sd_density` and
+        :func:`~torch_flatten.ops.sd_density_backward`.  The template term is a few
+        vector ops.  Equal to ``self(x)`` and its autograd gradient to rounding, except on
+        inverted tets of zero weight (none in a prepared energy), which count 0 here.
+        """
+        x = x.detach()
+        if self.n_meshes == 1:
+            e_sd, g = ops.sd_energy_and_grad(x, self.tets, self.rest_inv, self.tet_weight)
+            e_sd = e_sd.reshape(1)
+        else:
+            d = ops.sd_density(x, self.tets, self.rest_inv)
+            e_sd = per_mesh_sum(self.tet_weight * d, self.tet_mesh, self.n_meshes)
+            g = ops.sd_density_backward(self.tet_weight, x, self.tets, self.rest_inv)
+        tgt = self.targets(x)
+        r = x[:, 2] - tgt
+        e = e_sd + per_mesh_sum(self.vert_weight * r * r, self.vert_mesh, self.n_meshes)
+        gz = 2.0 * self.vert_weight * r
+        g[:, 2] += gz
+        if self.h_row is not None:            # target = side_sign * h: d/dh = -side_sign * gz
+            fitted = self.h_row >= 0
+            g[:, 2].index_add_(0, self.h_row[fitted], -(self.side_sign * gz)[fitted])
+        return e, g
 
     def laplacian(self) -> sp.csr_matrix:
         """(N, N) rest-pose Dirichlet Laplacian ``sum_k w_k G_k G_k^T`` (scipy)."""

@@ -310,17 +310,17 @@ def _run(energy, x0, *, method, tol, rtol, max_iter, target_energy=None, fixed=N
          callback=None, progress=False):
     x = x0.clone().requires_grad_(True)
     direction = make_direction(method)
-    needs_lap = hasattr(direction, "apply_inverse")
     opt = FlipFreeGD([x], energy.tets, direction, vert_mesh=energy.vert_mesh,
                      tet_mesh=energy.tet_mesh, n_meshes=energy.n_meshes,
-                     energy=energy if needs_lap else None, tol=tol, rtol=rtol,
+                     energy=energy, tol=tol, rtol=rtol,
                      target_energy=target_energy, fixed=fixed)
 
     def closure():
-        e = energy(x)
+        # The solver's one energy path: energy and gradient in one fused pass.
         if torch.is_grad_enabled():
-            e.sum().backward()
-        return e
+            e, x.grad = energy.energy_and_grad(x.detach())
+            return e
+        return energy(x)
 
     it = 0
     for it in range(max_iter):
@@ -332,15 +332,11 @@ def _run(energy, x0, *, method, tol, rtol, max_iter, target_energy=None, fixed=N
                      opt.history[-1]["energy"].tolist(), opt.history[-1]["grad_norm"].tolist())
         if not bool(opt.active.any()):
             break
-    # Final gradient norm at the returned point.
-    with torch.enable_grad():
-        x.grad = None
-        energy(x).sum().backward()
-        g = x.grad.detach()
-        if fixed is not None:
-            g[torch.as_tensor(fixed, device=g.device)] = 0
-        gnorm = torch.sqrt(per_mesh_sum(g.double() ** 2, energy.vert_mesh, energy.n_meshes))
-        final = energy(x.detach()).detach()
+    # Final energy and gradient norm at the returned point.
+    final, g = energy.energy_and_grad(x.detach())
+    if fixed is not None:
+        g[torch.as_tensor(fixed, device=g.device)] = 0
+    gnorm = torch.sqrt(per_mesh_sum(g.double() ** 2, energy.vert_mesh, energy.n_meshes))
     for b in range(energy.n_meshes):
         if not opt.stop_reason[b]:
             if tol > 0 and gnorm[b] < tol:

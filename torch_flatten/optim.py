@@ -12,6 +12,9 @@ line search, direction memory and convergence.
 from __future__ import annotations
 
 import math
+import time
+from dataclasses import dataclass
+from typing import Optional, Protocol, runtime_checkable
 
 import numpy as np
 import scipy.sparse as sp
@@ -22,9 +25,63 @@ from . import ops
 from .energy import per_mesh_sum
 from .errors import ArgumentError
 
-__all__ = ["FlipFreeGD", "GradientDirection", "LaplacianDirection", "LBFGSDirection",
+__all__ = ["FlipFreeGD", "Direction", "DirectionContext", "GradientDirection", "LaplacianDirection", "LBFGSDirection",
            "NewtonDirection",
            "make_direction", "DIRECTIONS"]
+
+
+# ---- the direction contract --------------------------------------------------------------
+@dataclass
+class DirectionContext:
+    """What :class:`FlipFreeGD` hands a direction in ``setup``.
+
+    Attributes
+    ----------
+    vert_mesh : (N,) int64 mesh index of each vertex.
+    n_meshes : number of meshes B.
+    laplacian : (N, N) rest Laplacian (scipy); set when ``direction.needs_laplacian``.
+    vert_weight : (N,) float64 numpy template weights (zeros without a template term).
+    template_hessian : (N, N) Hessian of the template term in z (scipy), or None (then
+        ``2 diag(vert_weight)``).
+    energy : the :class:`~torch_flatten.energy.FlattenEnergy`; set when
+        ``direction.needs_energy``.
+    fixed : (F,) int64 numpy indices of vertices that do not move, or None.
+    """
+
+    vert_mesh: torch.Tensor
+    n_meshes: int
+    laplacian: Optional[sp.spmatrix] = None
+    vert_weight: Optional[np.ndarray] = None
+    template_hessian: Optional[sp.spmatrix] = None
+    energy: Optional[object] = None
+    fixed: Optional[np.ndarray] = None
+
+
+@runtime_checkable
+class Direction(Protocol):
+    """A descent direction for :class:`FlipFreeGD`.
+
+    ``name`` labels it; ``unit_step`` says whether the first trial step is 1 (a
+    Newton-like scale) rather than the flip-free bound; ``needs_laplacian`` /
+    ``needs_energy`` say which :class:`DirectionContext` fields ``setup`` reads.
+    ``__call__(x, g)`` returns the (N, 3) direction at positions ``x`` with gradient
+    ``g``; ``update(s, y, accepted)`` sees every step ``s``, gradient change ``y`` and the
+    (B,) bool meshes that accepted it; ``reset(meshes)`` forgets the memory of (B,) bool
+    meshes.  ``timings`` (seconds by phase) is read by the profile, when present.
+    """
+
+    name: str
+    unit_step: bool
+    needs_laplacian: bool
+    needs_energy: bool
+
+    def setup(self, ctx: DirectionContext) -> None: ...
+
+    def __call__(self, x: torch.Tensor, g: torch.Tensor) -> torch.Tensor: ...
+
+    def update(self, s: torch.Tensor, y: torch.Tensor, accepted: torch.Tensor) -> None: ...
+
+    def reset(self, meshes: torch.Tensor) -> None: ...
 
 
 # ---- directions --------------------------------------------------------------------------
@@ -37,13 +94,15 @@ class GradientDirection:
 
     name = "gd"
     unit_step = False
+    needs_laplacian = False
+    needs_energy = False
 
-    def setup(self, ctx):
+    def setup(self, ctx: DirectionContext):
         self.ctx = ctx
 
     def __call__(self, x, g):
-        n = torch.sqrt(per_mesh_sum(g * g, self.ctx["vert_mesh"], self.ctx["n_meshes"]))
-        return -g / torch.clamp(n, min=1e-300)[self.ctx["vert_mesh"], None]
+        n = torch.sqrt(per_mesh_sum(g * g, self.ctx.vert_mesh, self.ctx.n_meshes))
+        return -g / torch.clamp(n, min=1e-300)[self.ctx.vert_mesh, None]
 
     def update(self, s, y, accepted):
         pass
@@ -55,10 +114,14 @@ class GradientDirection:
 class LaplacianDirection:
     """Gradient preconditioned by the rest-pose Dirichlet Laplacian (a Sobolev gradient).
 
-    ``P = c L + 2 diag(A)`` on z (the template term's Hessian) and ``c L`` on x, y, with
-    ``L = sum_k lambda V_k G_k G_k^T``; ``c = 8`` is the symmetric Dirichlet Hessian at the
-    identity for stretches, so the natural first trial step is 1.  Factorised once (sparse
-    LU); fixed vertices get identity rows.
+    ``P = c L + T`` with ``L = sum_k lambda V_k G_k G_k^T`` and ``T`` the template term's
+    Hessian in z (``2 diag(A)`` for a fixed ``h``); ``c = 8`` is the symmetric Dirichlet
+    Hessian at the identity for stretches, so the natural first trial step is 1.  One
+    factorisation serves all three coordinates (``T`` is small next to ``c L`` and only
+    keeps z regular): it halves the set-up and the solves against a separate x/y factor,
+    for a few more CG iterations (``docs/solver.md``).  Sparse LU in symmetric mode with a
+    minimum-degree ordering of ``P + P^T`` (less fill than the default column ordering);
+    fixed vertices get identity rows.
 
     Parameters
     ----------
@@ -67,42 +130,47 @@ class LaplacianDirection:
 
     name = "preconditioned"
     unit_step = True
+    needs_laplacian = True
+    needs_energy = False
 
     def __init__(self, scale: float = 8.0):
         self.scale = scale
 
-    def setup(self, ctx):
+    def setup(self, ctx: DirectionContext):
         self.ctx = ctx
-        lap = ctx["laplacian"] * self.scale
+        self.timings = {}
+        t0 = time.perf_counter()
+        lap = ctx.laplacian * self.scale
         n = lap.shape[0]
         d = lap.diagonal()
         eps = 1e-9 * float(d.mean())          # x/y translations are free: keep P regular
-        fixed = ctx.get("fixed")
-        mats = []
-        tpl = ctx.get("template_hessian")
+        tpl = ctx.template_hessian
         if tpl is None:
-            tpl = sp.diags(2.0 * ctx["vert_weight"])
-        for extra in (sp.csr_matrix((n, n)), tpl):
-            m = (lap + extra + sp.diags(np.full(n, eps))).tocsr()
-            if fixed is not None:
-                m = _identity_rows(m, fixed)
-            mats.append(spla.splu(sp.csc_matrix(m)))
-        self.solve_xy, self.solve_z = mats
+            tpl = sp.diags(2.0 * (np.zeros(n) if ctx.vert_weight is None else ctx.vert_weight))
+        m = (lap + tpl + sp.diags(np.full(n, eps))).tocsr()
+        if ctx.fixed is not None:
+            m = _identity_rows(m, ctx.fixed)
+        self.solve = spla.splu(sp.csc_matrix(m), permc_spec="MMD_AT_PLUS_A",
+                               diag_pivot_thresh=0.0, options=dict(SymmetricMode=True)).solve
+        self._tick("factorisation", t0)
+
+    def _tick(self, phase, t0):
+        self.timings[phase] = self.timings.get(phase, 0.0) + time.perf_counter() - t0
 
     def apply_inverse(self, g):
         """``P^{-1} g`` for (N, 3) ``g`` (solved on the CPU, returned on g's device)."""
+        t0 = time.perf_counter()
         a = g.detach().cpu().double().numpy()
-        out = np.empty_like(a)
-        out[:, :2] = self.solve_xy.solve(np.ascontiguousarray(a[:, :2]))
-        out[:, 2] = self.solve_z.solve(np.ascontiguousarray(a[:, 2]))
-        return torch.from_numpy(out).to(device=g.device, dtype=g.dtype)
+        out = torch.from_numpy(self.solve(a)).to(device=g.device, dtype=g.dtype)
+        self._tick("preconditioner", t0)
+        return out
 
     def __call__(self, x, g):
         return -self.apply_inverse(g)
 
     def _dot(self, a, b):
         """(B,) per-mesh inner products of (N, 3) fields, in float64."""
-        return per_mesh_sum((a * b).double(), self.ctx["vert_mesh"], self.ctx["n_meshes"])
+        return per_mesh_sum((a * b).double(), self.ctx.vert_mesh, self.ctx.n_meshes)
 
     def update(self, s, y, accepted):
         pass
@@ -134,7 +202,7 @@ class LBFGSDirection(LaplacianDirection):
         self.pairs = []                       # list of (s, y, rho (B,))
 
     def __call__(self, x, g):
-        vm = self.ctx["vert_mesh"]
+        vm = self.ctx.vert_mesh
         q = g.clone()
         alphas = []
         for s, y, rho in reversed(self.pairs):
@@ -153,7 +221,7 @@ class LBFGSDirection(LaplacianDirection):
         if not bool(ok.any()):
             return
         rho = torch.where(ok, 1.0 / torch.where(ok, sy, torch.ones_like(sy)), torch.zeros_like(sy))
-        keep = ok[self.ctx["vert_mesh"], None]
+        keep = ok[self.ctx.vert_mesh, None]
         self.pairs.append((torch.where(keep, s, 0.0), torch.where(keep, y, 0.0), rho))
         if len(self.pairs) > self.memory:
             self.pairs.pop(0)
@@ -161,7 +229,7 @@ class LBFGSDirection(LaplacianDirection):
     def reset(self, meshes):
         """Forget the curvature pairs of ``meshes`` (B,) bool."""
         keep = ~meshes
-        kv = keep[self.ctx["vert_mesh"], None]
+        kv = keep[self.ctx.vert_mesh, None]
         self.pairs = [(torch.where(kv, s, 0.0), torch.where(kv, y, 0.0), rho * keep)
                       for s, y, rho in self.pairs]
 
@@ -172,8 +240,9 @@ class NewtonDirection(LaplacianDirection):
     the rest Laplacian (its factorisation reused every iteration).
 
     The eigensystem (:func:`~torch_flatten.symmetric_dirichlet.sd_projected_hessian_frames`)
-    is computed once per iteration; the Hessian is applied matrix-free (gather, 3x3 algebra, scatter), so the solve runs
-    on the tensors' device; only the preconditioner is a CPU sparse solve.
+    is computed once per iteration; the Hessian is applied matrix-free (gather, 3x3
+    algebra, scatter), so the solve runs on the tensors' device; only the preconditioner
+    is a CPU sparse solve.
 
     Parameters
     ----------
@@ -182,17 +251,18 @@ class NewtonDirection(LaplacianDirection):
     """
 
     name = "newton"
+    needs_energy = True
 
     def __init__(self, cg_max: int = 60, forcing: float = 0.5, scale: float = 8.0):
         super().__init__(scale)
         self.cg_max, self.forcing = cg_max, forcing
 
-    def setup(self, ctx):
+    def setup(self, ctx: DirectionContext):
         super().setup(ctx)
-        e = ctx["energy"]
+        e = ctx.energy
         self.tets, self.rest_inv, self.tet_weight = e.tets, e.rest_inv, e.tet_weight
         self.template_hv = e.template_hessian_vector
-        self.fixed_t = None if ctx.get("fixed") is None else torch.as_tensor(ctx["fixed"], device=e.tets.device)
+        self.fixed_t = None if ctx.fixed is None else torch.as_tensor(ctx.fixed, device=e.tets.device)
         self.g0 = None
         self.cg_iterations = []
 
@@ -202,14 +272,18 @@ class NewtonDirection(LaplacianDirection):
 
     def hessian_vector(self, v, eig):
         """Projected Hessian of the whole objective times ``v`` (N, 3)."""
+        t0 = time.perf_counter()
         hv = ops.sd_hessian_vector(v, self.tets, *eig) + self.template_hv(v)
         if self.fixed_t is not None:
             hv[self.fixed_t] = v[self.fixed_t]
+        self._tick("hessian_vector", t0)
         return hv
 
     def __call__(self, x, g):
-        vm = self.ctx["vert_mesh"]
+        vm = self.ctx.vert_mesh
+        t0 = time.perf_counter()
         eig = self._eigensystem(x.detach())
+        self._tick("eigensystem", t0)
         gn = torch.sqrt(self._dot(g, g))
         if self.g0 is None:
             self.g0 = torch.clamp(gn, min=1e-300)
@@ -303,13 +377,15 @@ class FlipFreeGD(torch.optim.Optimizer):
     ----------
     params : iterable holding exactly one (N, 3) tensor (``requires_grad=True``).
     tets : (K, 4) int64, positively oriented at the start.
-    direction : a name (``"gd"``, ``"preconditioned"``, ``"lbfgs"``) or a direction object.
+    direction : a name (``"gd"``, ``"preconditioned"``, ``"lbfgs"``, ``"newton"``) or an
+        object following the :class:`Direction` protocol.
     vert_mesh, tet_mesh : (N,), (K,) mesh index per vertex / tet (default: one mesh).
     n_meshes : number of meshes in the batch.
     laplacian, vert_weight : rest Laplacian (scipy, N x N) and template weights (N,),
-        needed by the preconditioned directions.
+        needed by the preconditioned directions (``needs_laplacian``).
     energy : the :class:`~torch_flatten.energy.FlattenEnergy` being minimised; needed by
-        ``"newton"`` (its Hessian), supplies ``laplacian`` and ``vert_weight``.
+        ``"newton"`` (``needs_energy``: its Hessian), supplies ``laplacian`` and
+        ``vert_weight`` when they are not given.
     fraction : share of the flip-free bound used as the largest trial step (0.9), in (0, 1].
     armijo : sufficient-decrease constant, in (0, 1).
     backtrack : step shrink factor per failed trial, in (0, 1).
@@ -325,7 +401,10 @@ class FlipFreeGD(torch.optim.Optimizer):
     current positions and, when ``torch.is_grad_enabled()``, calls ``backward`` on their
     sum.  Returns the (B,) energies after the step.  ``self.active``, ``self.converged``,
     ``self.stalled`` and ``self.stop_reason`` track each mesh; ``self.history`` holds one
-    record per iteration.
+    record per iteration; ``self.timings`` the seconds spent per phase (``"energy_grad"``,
+    ``"direction"``, ``"bound"``, ``"line_search"``, ``"step"`` the whole of ``step``), the
+    direction's own in ``self.direction.timings`` (CPU wall clock: asynchronous devices
+    shift time between phases).
     """
 
     def __init__(self, params, tets, direction="preconditioned", *, vert_mesh=None,
@@ -353,18 +432,26 @@ class FlipFreeGD(torch.optim.Optimizer):
         self.target_energy = target_energy
         self.fixed = None if fixed is None else torch.as_tensor(fixed, dtype=torch.int64, device=dev)
         self.direction = make_direction(direction)
-        ctx = {"vert_mesh": self.vert_mesh, "n_meshes": self.n_meshes, "energy": energy,
-               "fixed": None if fixed is None else np.asarray(fixed)}
-        if energy is not None:
-            laplacian = energy.laplacian() if laplacian is None else laplacian
-            vert_weight = energy.vert_weight if vert_weight is None else vert_weight
-            ctx["template_hessian"] = energy.template_hessian()
-        if hasattr(self.direction, "apply_inverse"):      # preconditioned directions
+        dirn = self.direction
+        needs_lap = bool(getattr(dirn, "needs_laplacian", False))
+        needs_energy = bool(getattr(dirn, "needs_energy", False))
+        if needs_energy and energy is None:
+            raise ArgumentError("energy", f"direction {dirn.name!r} needs the energy (its Hessian)")
+        tpl = None
+        if needs_lap:
+            if energy is not None:
+                laplacian = energy.laplacian() if laplacian is None else laplacian
+                vert_weight = energy.vert_weight if vert_weight is None else vert_weight
+                tpl = energy.template_hessian()
             if laplacian is None:
-                raise ValueError(f"direction {self.direction.name!r} needs the rest laplacian")
-            ctx["laplacian"] = laplacian
-            ctx["vert_weight"] = (np.zeros(n) if vert_weight is None
-                                  else np.asarray(torch.as_tensor(vert_weight).cpu().double()))
+                raise ArgumentError("laplacian", f"direction {dirn.name!r} needs the rest laplacian")
+        ctx = DirectionContext(
+            vert_mesh=self.vert_mesh, n_meshes=self.n_meshes,
+            laplacian=laplacian if needs_lap else None,
+            vert_weight=(np.zeros(n) if vert_weight is None
+                         else np.asarray(torch.as_tensor(vert_weight).cpu().double())),
+            template_hessian=tpl, energy=energy,
+            fixed=None if fixed is None else np.asarray(fixed))
         self.direction.setup(ctx)
         b = self.n_meshes
         self.converged = torch.zeros(b, dtype=torch.bool, device=dev)
@@ -374,6 +461,7 @@ class FlipFreeGD(torch.optim.Optimizer):
         self.history = []
         self.grad_norm = torch.full((b,), math.inf, dtype=torch.float64, device=dev)
         self._prev = None                     # (x, g) of the last accepted step
+        self.timings = {}
 
     @property
     def active(self) -> torch.Tensor:
@@ -394,10 +482,23 @@ class FlipFreeGD(torch.optim.Optimizer):
             self.stop_reason[i] = reason
         return mask
 
+    def _tick(self, phase, t0):
+        now = time.perf_counter()
+        self.timings[phase] = self.timings.get(phase, 0.0) + now - t0
+        return now
+
     @torch.no_grad()
     def step(self, closure):
+        t_step = t0 = time.perf_counter()
+        try:
+            return self._step(closure, t0)
+        finally:
+            self._tick("step", t_step)
+
+    def _step(self, closure, t0):
         x, vm, b = self.x, self.vert_mesh, self.n_meshes
         energy = self._evaluate(closure, grad=True)
+        t0 = self._tick("energy_grad", t0)
         if x.grad is None:
             raise RuntimeError("closure did not call backward() on the energy")
         g = x.grad.detach().clone()
@@ -421,7 +522,9 @@ class FlipFreeGD(torch.optim.Optimizer):
         if not bool(active.any()):
             self.history.append(record)
             return energy
+        t0 = time.perf_counter()
         p = self.direction(x, g)
+        t0 = self._tick("direction", t0)
         if self.fixed is not None:
             p[self.fixed] = 0
         slope = per_mesh_sum((g * p).double(), vm, b)
@@ -434,8 +537,9 @@ class FlipFreeGD(torch.optim.Optimizer):
         bound_k = ops.flip_free_step(x.detach(), p, self.tets)
         bound = torch.full((b,), math.inf, dtype=torch.float64, device=x.device)
         bound = bound.scatter_reduce(0, self.tet_mesh, bound_k, reduce="amin")
+        t0 = self._tick("bound", t0)
         first = torch.ones(b, dtype=torch.float64, device=x.device)
-        if not getattr(self.direction, "unit_step", False):
+        if not self.direction.unit_step:
             first = torch.full_like(first, math.inf)
         t = torch.minimum(first, self.fraction * bound)
         t = torch.where(torch.isfinite(t), t, torch.ones_like(t))
@@ -458,6 +562,7 @@ class FlipFreeGD(torch.optim.Optimizer):
         failed = active & ~accepted
         t = torch.where(accepted, t, torch.zeros_like(t))
         x.copy_(x0 + t.to(x.dtype)[vm, None] * p)
+        self._tick("line_search", t0)
         if bool(failed.any()):
             self.direction.reset(failed)
             if self.tol > 0 or self.rtol > 0 or self.target_energy is not None:

@@ -15,7 +15,7 @@ import torch
 
 __all__ = ["edge_matrices", "jacobians", "det3", "adjugate3", "sd_density_reference",
            "sd_density_backward_reference", "scatter_edge_gradients",
-           "sd_projected_hessian_frames", "sd_hessian_vector_reference"]
+           "sd_projected_hessian_frames", "sd_hessian_vector_reference", "rotation_svd3"]
 
 
 def edge_matrices(verts: torch.Tensor, tets: torch.Tensor) -> torch.Tensor:
@@ -114,14 +114,7 @@ def sd_projected_hessian_frames(verts, tets, rest_inv, weights):
     lam_anti : (K, 3, 3) weights of the antisymmetric part (twists), times ``weights``.
     """
     f = jacobians(verts, tets, rest_inv)
-    u, s, vh = torch.linalg.svd(f)
-    v = vh.transpose(1, 2)
-    # Proper rotations: move reflections into the last singular value (det F > 0).
-    du, dv = torch.linalg.det(u), torch.linalg.det(v)
-    one = torch.ones_like(du)
-    u = u * torch.stack([one, one, du], -1)[:, None, :]
-    v = v * torch.stack([one, one, dv], -1)[:, None, :]
-    s = s * torch.stack([one, one, du * dv], -1)
+    u, s, v = rotation_svd3(f)
     w = weights[:, None]
     pairs = [(0, 1), (0, 2), (1, 2)]
     si = torch.stack([s[:, i] for i, _ in pairs], 1)
@@ -138,6 +131,121 @@ def sd_projected_hessian_frames(verts, tets, rest_inv, weights):
         lam_sym[:, i, j] = lam_sym[:, j, i] = lam_flip[:, m]
         lam_anti[:, i, j] = lam_anti[:, j, i] = lam_twist[:, m]
     return u.contiguous(), (rest_inv @ v).contiguous(), lam_sym, lam_anti
+
+
+# Cyclic Jacobi sweeps at most; 3x3 Jacobi converges quadratically, four to five sweeps
+# reach rounding from any start.
+_JACOBI_SWEEPS = 8
+
+
+def _jacobi_rotation(app, aqq, apq):
+    """Cosine, sine and tangent (K,) of the Jacobi rotation zeroing ``apq``."""
+    nz = apq != 0
+    safe = torch.where(nz, apq, torch.ones_like(apq))
+    theta = (aqq - app) / (2.0 * safe)
+    t = torch.sign(theta) / (theta.abs() + torch.sqrt(theta * theta + 1.0))
+    t = torch.where(theta == 0, torch.ones_like(t), t)
+    t = torch.where(nz, t, torch.zeros_like(t))
+    c = torch.rsqrt(t * t + 1.0)
+    return c, t * c, t
+
+
+def rotation_svd3(f: torch.Tensor, chunk: int = 8192):
+    """Rotation-variant SVD of (K, 3, 3) matrices: ``f = U diag(s) V^T`` with
+    ``det U = det V = +1`` (a reflection lands in the sign of ``s[:, 2]``).
+
+    Vectorised over ``K`` with elementwise ops on (K,) components (no per-matrix LAPACK
+    call, no small batched matmuls or reductions, which are slow on the CPU): cyclic
+    Jacobi on ``f^T f`` gives ``V``; ``U`` comes from ``f V`` by Gram-Schmidt, its third
+    column the cross product of the first two, so it is a rotation even for nearly
+    singular ``f``.  Singular values are ``u_i . f v_i`` (not square roots of
+    eigenvalues, which would lose the small ones), in decreasing order of ``|s|``.
+
+    Work goes in chunks of ``chunk`` matrices so that the many (chunk,) temporaries stay
+    in the cache and the allocator's free lists.
+
+    Returns
+    -------
+    u : (K, 3, 3), s : (K, 3), v : (K, 3, 3).
+    """
+    k = f.shape[0]
+    if k <= chunk or f.device.type != "cpu":
+        return _rotation_svd3(f)
+    u = f.new_empty(k, 3, 3)
+    v = f.new_empty(k, 3, 3)
+    sv = f.new_empty(k, 3)
+    for a in range(0, k, chunk):
+        u[a:a + chunk], sv[a:a + chunk], v[a:a + chunk] = _rotation_svd3(f[a:a + chunk])
+    return u, sv, v
+
+
+def _rotation_svd3(f):
+    fc = [[f[:, i, j].contiguous() for j in range(3)] for i in range(3)]   # fc[row][col]
+
+    def col_dot(i, j):
+        return fc[0][i] * fc[0][j] + fc[1][i] * fc[1][j] + fc[2][i] * fc[2][j]
+
+    a00, a11, a22 = col_dot(0, 0), col_dot(1, 1), col_dot(2, 2)
+    a01, a02, a12 = col_dot(0, 1), col_dot(0, 2), col_dot(1, 2)
+    one, zero = torch.ones_like(a00), torch.zeros_like(a00)
+    vc = [[one, zero, zero], [zero, one, zero], [zero, zero, one]]   # vc[row][col]
+    eps2 = torch.finfo(f.dtype).eps ** 2
+    for _ in range(_JACOBI_SWEEPS):
+        off = a01 * a01 + a02 * a02 + a12 * a12
+        scale = a00 * a00 + a11 * a11 + a22 * a22
+        if not bool((off > eps2 * scale).any()):
+            break
+        # Rotations in the planes (0, 1), (0, 2), (1, 2); NR's update formulas.
+        c, s, t = _jacobi_rotation(a00, a11, a01)
+        a00, a11 = a00 - t * a01, a11 + t * a01
+        a02, a12 = c * a02 - s * a12, s * a02 + c * a12
+        a01 = zero
+        for r in vc:
+            r[0], r[1] = c * r[0] - s * r[1], s * r[0] + c * r[1]
+        c, s, t = _jacobi_rotation(a00, a22, a02)
+        a00, a22 = a00 - t * a02, a22 + t * a02
+        a01, a12 = c * a01 - s * a12, s * a01 + c * a12
+        a02 = zero
+        for r in vc:
+            r[0], r[2] = c * r[0] - s * r[2], s * r[0] + c * r[2]
+        c, s, t = _jacobi_rotation(a11, a22, a12)
+        a11, a22 = a11 - t * a12, a22 + t * a12
+        a01, a02 = c * a01 - s * a02, s * a01 + c * a02
+        a12 = zero
+        for r in vc:
+            r[1], r[2] = c * r[1] - s * r[2], s * r[1] + c * r[2]
+    lam = [a00, a11, a22]
+    vcols = [[vc[0][j], vc[1][j], vc[2][j]] for j in range(3)]
+    # Sorting network on three eigenvalues (decreasing); a swap negates one column so
+    # that V stays a rotation.
+    for i, j in ((0, 1), (1, 2), (0, 1)):
+        sw = lam[j] > lam[i]
+        lam[i], lam[j] = torch.where(sw, lam[j], lam[i]), torch.where(sw, lam[i], lam[j])
+        ci, cj = vcols[i], vcols[j]
+        vcols[i] = [torch.where(sw, b, a) for a, b in zip(ci, cj)]
+        vcols[j] = [torch.where(sw, -a, b) for a, b in zip(ci, cj)]
+    fv = [[fc[r][0] * vc_[0] + fc[r][1] * vc_[1] + fc[r][2] * vc_[2] for r in range(3)]
+          for vc_ in vcols]                                           # fv[col][row]
+    tiny = torch.finfo(f.dtype).tiny
+
+    def normalised(w):
+        n = torch.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+        n = torch.clamp(n, min=tiny)
+        return [w[0] / n, w[1] / n, w[2] / n]
+
+    def dot(p, q):
+        return p[0] * q[0] + p[1] * q[1] + p[2] * q[2]
+
+    u0 = normalised(fv[0])
+    d = dot(u0, fv[1])
+    u1 = normalised([fv[1][r] - d * u0[r] for r in range(3)])
+    u2 = [u0[1] * u1[2] - u0[2] * u1[1], u0[2] * u1[0] - u0[0] * u1[2],
+          u0[0] * u1[1] - u0[1] * u1[0]]
+    uc = [u0, u1, u2]
+    sv = torch.stack([dot(uc[i], fv[i]) for i in range(3)], -1)
+    u = torch.stack([torch.stack([uc[j][r] for j in range(3)], -1) for r in range(3)], -2)
+    v = torch.stack([torch.stack([vcols[j][r] for j in range(3)], -1) for r in range(3)], -2)
+    return u, sv, v
 
 
 def sd_hessian_vector_reference(v, tets, u, rv, lam_sym, lam_anti):
