@@ -219,3 +219,94 @@ def test_relax_rejects_inverted_start():
                                layers=2, shape="flat")
     with pytest.raises(ValueError, match="not injective"):
         tf.relax(v * np.array([1.0, 1.0, -1.0]), t, v)
+
+
+# ---- the solver's building blocks --------------------------------------------------------
+def _svd_cases(dtype=torch.float64):
+    g = torch.Generator().manual_seed(3)
+    n = 400
+    rand = torch.randn(n, 3, 3, generator=g, dtype=dtype)
+    q = torch.linalg.qr(torch.randn(n, 3, 3, generator=g, dtype=dtype))[0]
+    eye = torch.eye(3, dtype=dtype)
+    return {"random": rand,
+            "identity": eye.expand(n, 3, 3).clone(),
+            "near_identity": eye + 1e-9 * torch.randn(n, 3, 3, generator=g, dtype=dtype),
+            "repeated": q @ torch.diag(torch.tensor([2.0, 2.0, 0.5], dtype=dtype)) @ q.transpose(1, 2),
+            "nearly_flat": rand @ torch.diag(torch.tensor([1.0, 1.0, 1e-6], dtype=dtype))}
+
+
+@pytest.mark.parametrize("case", ["random", "identity", "near_identity", "repeated", "nearly_flat"])
+def test_rotation_svd3_is_an_svd_with_rotations(case):
+    from torch_flatten.symmetric_dirichlet import det3, rotation_svd3
+    f = _svd_cases()[case]
+    u, s, v = rotation_svd3(f, chunk=128)          # several chunks
+    eye = torch.eye(3, dtype=f.dtype)
+    scale = float(f.abs().max())
+    assert torch.allclose(u @ torch.diag_embed(s) @ v.transpose(1, 2), f, atol=1e-13 * scale)
+    assert torch.allclose(u.transpose(1, 2) @ u, eye, atol=1e-13)
+    assert torch.allclose(v.transpose(1, 2) @ v, eye, atol=1e-13)
+    assert torch.allclose(det3(u), torch.ones(len(f), dtype=f.dtype), atol=1e-13)
+    assert torch.allclose(det3(v), torch.ones(len(f), dtype=f.dtype), atol=1e-13)
+    # Singular values: LAPACK's, sorted, with the reflection in the sign of the last.
+    ref = torch.linalg.svdvals(f)
+    assert torch.allclose(s.abs(), ref, atol=1e-13 * scale)
+    assert torch.equal(s[:, 2] < 0, det3(f) < 0)
+
+
+def _energy_of(v, t, fit_h, n=1):
+    from torch_flatten.energy import FlattenEnergy
+    g = np.random.default_rng(0)
+    parts = []
+    for b in range(n):
+        sign = np.where(v[:, 2] > v[:, 2].mean(), 1.0, -1.0)
+        parts.append({"rest": v * (1 + 0.1 * b), "tets": t, "tet_weight": g.uniform(0.5, 1.5, len(t)) / len(t),
+                      "target": sign * 3.0, "vert_weight": g.uniform(0, 1, len(v)) / len(v),
+                      "fit_h": fit_h, "h0": 2.5, "side_sign": sign})
+    return FlattenEnergy.concatenate(parts)
+
+
+@pytest.mark.parametrize("fit_h,n", [(False, 1), (True, 1), (True, 2)])
+def test_energy_and_grad_equals_autograd_of_the_energy(bowl, fit_h, n):
+    v, t, _ = bowl
+    energy = _energy_of(v, t, fit_h, n)
+    g = torch.Generator().manual_seed(1)
+    x = (energy.rest * torch.tensor([1.2, 0.9, 0.7], dtype=torch.float64)
+         + 0.01 * torch.randn(energy.rest.shape, generator=g, dtype=torch.float64))
+    xr = x.clone().requires_grad_(True)
+    ref = energy(xr)
+    ref.sum().backward()
+    e, grad = energy.energy_and_grad(x)
+    assert e.shape == (n,) and torch.allclose(e, ref.detach(), rtol=1e-13)
+    assert torch.allclose(grad, xr.grad, rtol=1e-11, atol=1e-13 * float(xr.grad.abs().max()))
+
+
+def test_directions_follow_the_protocol_and_name_what_they_need(bowl):
+    from torch_flatten.optim import DIRECTIONS, Direction
+    for name, cls in DIRECTIONS.items():
+        d = cls()
+        assert isinstance(d, Direction) and d.name == name
+    assert DIRECTIONS["newton"]().needs_energy and DIRECTIONS["newton"]().needs_laplacian
+    assert not DIRECTIONS["gd"]().needs_laplacian
+    v, t, _ = bowl
+    x = torch.from_numpy(v).clone().requires_grad_(True)
+    with pytest.raises(tf.ArgumentError, match="energy"):
+        tf.FlipFreeGD([x], torch.from_numpy(t), "newton")
+    with pytest.raises(tf.ArgumentError, match="laplacian"):
+        tf.FlipFreeGD([x], torch.from_numpy(t), "preconditioned")
+
+
+def test_laplacian_preconditioner_inverts_its_matrix(bowl):
+    """apply_inverse against a dense solve of c L + T (+ the regularising shift)."""
+    from torch_flatten.optim import DirectionContext, LaplacianDirection
+    v, t, _ = bowl
+    energy = _energy_of(v, t, fit_h=True)
+    d = LaplacianDirection()
+    d.setup(DirectionContext(vert_mesh=energy.vert_mesh, n_meshes=1,
+                             laplacian=energy.laplacian(),
+                             vert_weight=energy.vert_weight.numpy(),
+                             template_hessian=energy.template_hessian()))
+    lap = 8.0 * energy.laplacian().toarray()
+    p = lap + energy.template_hessian().toarray() + 1e-9 * lap.diagonal().mean() * np.eye(len(lap))
+    b = np.random.default_rng(2).normal(size=(len(lap), 3))
+    got = d.apply_inverse(torch.from_numpy(b)).numpy()
+    assert np.allclose(p @ got, b, atol=1e-8 * np.abs(b).max())
