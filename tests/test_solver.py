@@ -310,3 +310,17 @@ def test_laplacian_preconditioner_inverts_its_matrix(bowl):
     b = np.random.default_rng(2).normal(size=(len(lap), 3))
     got = d.apply_inverse(torch.from_numpy(b)).numpy()
     assert np.allclose(p @ got, b, atol=1e-8 * np.abs(b).max())
+
+
+@pytest.mark.parametrize("family", __import__("torch_flatten.phantoms", fromlist=["FAMILIES"]).FAMILIES)
+def test_float32_meets_the_float64_tolerance_on_every_family(family):
+    """float32 reaches the same gradient-norm tolerance (the paper's 1e-4) within 2x the
+    float64 iterations, injective, at the float64 energy to float32 rounding."""
+    from torch_flatten import phantoms as P
+    v, t, _ = P.phantom_mesh(P.make_family(family, 0), spacing=8.0, layers=2)
+    r64 = tf.flatten_mesh(v, t, voxel_size=3.0, tol=1e-4)
+    r32 = tf.flatten_mesh(v, t, voxel_size=3.0, tol=1e-4, dtype=torch.float32, max_iter=100)
+    assert r64.converged and r32.converged and r32.grad_norm < 1e-4
+    assert r32.iterations <= 2 * r64.iterations
+    assert r32.metrics["flipped_tets"] == 0 and min_det(r32.verts, t) > 0
+    assert abs(r32.metrics["energy"] - r64.metrics["energy"]) < 1e-5 * r64.metrics["energy"]

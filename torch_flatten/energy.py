@@ -132,21 +132,23 @@ class FlattenEnergy:
         return self.rest.shape[0]
 
     def distortion(self, x: torch.Tensor) -> torch.Tensor:
-        """(B,) weighted symmetric Dirichlet term ``lambda_b sum V_k D_k``."""
+        """(B,) float64 weighted symmetric Dirichlet term ``lambda_b sum V_k D_k``."""
         d = ops.sd_density(x, self.tets, self.rest_inv)
-        return per_mesh_sum(self.tet_weight * d, self.tet_mesh, self.n_meshes)
+        return per_mesh_sum((self.tet_weight * d).double(), self.tet_mesh, self.n_meshes)
 
     def template(self, x: torch.Tensor) -> torch.Tensor:
-        """(B,) template term ``sum_m A_m T(x_m)``."""
+        """(B,) float64 template term ``sum_m A_m T(x_m)``."""
         t = ops.template_density(x, self.targets(x), self.vert_weight)
-        return per_mesh_sum(t, self.vert_mesh, self.n_meshes)
+        return per_mesh_sum(t.double(), self.vert_mesh, self.n_meshes)
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
-        """(B,) total energy per mesh (``inf`` where a tet is inverted); differentiable."""
+        """(B,) float64 total energy per mesh (``inf`` where a tet is inverted);
+        differentiable.  Summed in float64 whatever the dtype of ``x``, so that a float32
+        solve's line search sees decreases down to the rounding of the per-tet terms."""
         return self.distortion(x) + self.template(x)
 
     def energy_and_grad(self, x: torch.Tensor):
-        """(B,) energies and their (N, 3) gradient w.r.t. ``x``, without autograd.
+        """(B,) float64 energies and their (N, 3) gradient w.r.t. ``x``, without autograd.
 
         The solver's energy path: one batch runs the fused kernel
         (:func:`torch_flatten.ops.sd_energy_and_grad`, energy and gradient in one pass
@@ -159,14 +161,14 @@ class FlattenEnergy:
         x = x.detach()
         if self.n_meshes == 1:
             e_sd, g = ops.sd_energy_and_grad(x, self.tets, self.rest_inv, self.tet_weight)
-            e_sd = e_sd.reshape(1)
+            e_sd = e_sd.reshape(1).double()
         else:
             d = ops.sd_density(x, self.tets, self.rest_inv)
-            e_sd = per_mesh_sum(self.tet_weight * d, self.tet_mesh, self.n_meshes)
+            e_sd = per_mesh_sum((self.tet_weight * d).double(), self.tet_mesh, self.n_meshes)
             g = ops.sd_density_backward(self.tet_weight, x, self.tets, self.rest_inv)
         tgt = self.targets(x)
         r = x[:, 2] - tgt
-        e = e_sd + per_mesh_sum(self.vert_weight * r * r, self.vert_mesh, self.n_meshes)
+        e = e_sd + per_mesh_sum((self.vert_weight * r * r).double(), self.vert_mesh, self.n_meshes)
         gz = 2.0 * self.vert_weight * r
         g[:, 2] += gz
         if self.h_row is not None:            # target = side_sign * h: d/dh = -side_sign * gz
