@@ -317,7 +317,7 @@ def test_float32_meets_the_float64_tolerance_on_every_family(family):
     """float32 reaches the same gradient-norm tolerance (the paper's 1e-4) within 2x the
     float64 iterations, injective, at the float64 energy to float32 rounding."""
     from torch_flatten import phantoms as P
-    v, t, _ = P.phantom_mesh(P.make_family(family, 0), spacing=8.0, layers=2)
+    v, t, _ = P.phantom_mesh(P.make_family(family, 0), spacing=6.0, layers=2)
     r64 = tf.flatten_mesh(v, t, voxel_size=3.0, tol=1e-4)
     r32 = tf.flatten_mesh(v, t, voxel_size=3.0, tol=1e-4, dtype=torch.float32, max_iter=100)
     assert r64.converged and r32.converged and r32.grad_norm < 1e-4

@@ -343,9 +343,6 @@ def _identity_rows(m: sp.csr_matrix, fixed: np.ndarray) -> sp.csr_matrix:
 
 
 # ---- the optimizer -----------------------------------------------------------------------
-# Ulps of the energy a float32 (or lower) line search may lose on a step.
-ROUNDING_SLACK = 8.0
-
 
 def _check_options(*, fraction, armijo, backtrack, max_backtracks, tol, rtol, n_meshes):
     """:class:`ArgumentError` naming the first :class:`FlipFreeGD` option out of range."""
@@ -557,16 +554,12 @@ class FlipFreeGD(torch.optim.Optimizer):
         done = ~active
         accepted = torch.zeros(b, dtype=torch.bool, device=x.device)
         new_energy = energy.clone()
-        # A low-precision energy cannot resolve decreases below its rounding: a step may
-        # raise it by a few ulps (the gradient norm, not the energy, decides convergence).
-        fe = torch.finfo(x.dtype).eps
-        slack = ROUNDING_SLACK * fe * energy.abs() if fe > 1e-10 else torch.zeros_like(energy)
         trials = 0
         for trials in range(1, self.max_backtracks + 1):
             tt = torch.where(accepted | ~done, t, torch.zeros_like(t))
             x.copy_(x0 + tt.to(x.dtype)[vm, None] * p)
             e = self._evaluate(closure, grad=False)
-            ok = ~done & torch.isfinite(e) & (e <= energy + self.armijo * t * slope + slack)
+            ok = ~done & torch.isfinite(e) & (e <= energy + self.armijo * t * slope)
             accepted |= ok
             done |= ok
             new_energy = torch.where(ok, e, new_energy)
