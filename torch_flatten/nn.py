@@ -36,7 +36,7 @@ from .energy import FlattenEnergy
 from .errors import ArgumentError
 from .flatten import check_labels, check_positive, flatten_batch
 from .mesh import MeshError, TetMesh
-from .optim import NewtonDirection
+from .optim import DirectionContext, NewtonDirection
 from .sides import label_sides
 from .symmetric_dirichlet import (adjugate3, det3, edge_matrices,
                                   sd_density_backward_reference, sd_density_reference,
@@ -287,11 +287,10 @@ class _System:
                 "fit_h": top.fit_h, "h0": h0, "side_sign": sign}
         self.energy = FlattenEnergy.concatenate([part], device=x.device, dtype=torch.float64)
         self.direction = NewtonDirection()
-        self.direction.setup({"vert_mesh": self.energy.vert_mesh, "n_meshes": 1,
-                              "energy": self.energy, "fixed": None,
-                              "laplacian": self.energy.laplacian(),
-                              "vert_weight": part["vert_weight"],
-                              "template_hessian": self.energy.template_hessian()})
+        self.direction.setup(DirectionContext(
+            vert_mesh=self.energy.vert_mesh, n_meshes=1, energy=self.energy, fixed=None,
+            laplacian=self.energy.laplacian(), vert_weight=part["vert_weight"],
+            template_hessian=self.energy.template_hessian()))
         self.move_to(x)
 
     def move_to(self, x: Tensor) -> "_System":
