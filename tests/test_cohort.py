@@ -7,6 +7,7 @@ copied into the other runs' output folders so they do not mesh again (fTetWild i
 and not reproducible).
 """
 import csv
+import hashlib
 import json
 import os
 import shutil
@@ -102,6 +103,64 @@ def test_optional_inputs_are_guarded_like_the_segmentation(tmp_path):
     subjects.check_layout([a], out)                    # no subject b: nothing to overwrite
     with pytest.raises(ListingError, match="inside the output folder"):
         subjects.check_layout([a, Subject("b", str(tmp_path / "b_seg.nii.gz"))], out)
+
+
+def test_manifest_landmark_column_gives_points_and_mask_paths(tmp_path):
+    # A point (quoted, comma-separated; or with ';' or spaces) in world mm, or a mask path
+    # relative to the CSV, which then is an input file; an empty cell means none.
+    m = tmp_path / "m.csv"
+    m.write_text('id,seg,landmark\na,a.nii.gz,"12.5,-3,40"\nb,b.nii.gz,1 2 3\n'
+                 "c,c.nii.gz,marks/cord.nii.gz\nd,d.nii.gz,\n")
+    a, b, c, d = discover(str(m))
+    assert a.landmark == (12.5, -3.0, 40.0) and b.landmark == (1.0, 2.0, 3.0)
+    assert c.landmark == str(tmp_path / "marks" / "cord.nii.gz")
+    assert c.input_paths() == [c.seg, c.landmark] and d.landmark is None
+    for bad in ('"1,2"', '"1,2,3,4"', '"1,nan,3"'):
+        m.write_text(f"id,seg,landmark\na,a.nii.gz,{bad}\n")
+        with pytest.raises(ListingError, match=r"m.csv, line 2: landmark .* three finite"):
+            discover(str(m))
+
+
+def test_landmark_changes_the_input_hash_only_when_given(tmp_path):
+    # Resume must redo a subject whose landmark changed, and keep cohorts without one.
+    seg = tmp_path / "s.nii.gz"
+    seg.write_bytes(b"segmentation")
+    plain = cache.subject_hashes(Subject("a", str(seg)))
+    text = f"seg:{cache.content_sha256(str(seg))};image:None"
+    assert plain["input"] == hashlib.sha256(text.encode()).hexdigest()
+    p1 = cache.subject_hashes(Subject("a", str(seg), landmark=(1.0, 2.0, 3.0)))
+    p2 = cache.subject_hashes(Subject("a", str(seg), landmark=(1.0, 2.0, 3.5)))
+    assert len({plain["input"], p1["input"], p2["input"]}) == 3
+    mask = tmp_path / "cord.nii.gz"
+    mask.write_bytes(b"one")
+    h1 = cache.subject_hashes(Subject("a", str(seg), landmark=str(mask)))
+    mask.write_bytes(b"two")
+    assert cache.subject_hashes(Subject("a", str(seg), landmark=str(mask)))["input"] != h1["input"]
+
+
+@pytest.mark.slow
+def test_manifest_landmark_fixes_the_frame_of_its_subject(ref, tmp_path):
+    # Two subjects of the demo cohort again, one with a landmark: its flat map turns the
+    # landmark onto +x (metrics.frame); the other keeps the anatomical rule.
+    rows = sorted(ref["rows"], key=lambda r: r["id"])[:2]
+    img = nib.load(rows[0]["seg"])
+    ijk = np.argwhere(np.asarray(img.dataobj) > 0)
+    far = ijk[np.argmax(((ijk - ijk.mean(0)) ** 2).sum(1))]      # a voxel at the rim
+    point = far @ img.affine[:3, :3].T + img.affine[:3, 3]
+    m = tmp_path / "m.csv"
+    m.write_text("id,seg,landmark\n"
+                 f'{rows[0]["id"]},{rows[0]["seg"]},"{point[0]},{point[1]},{point[2]}"\n'
+                 f'{rows[1]["id"]},{rows[1]["seg"]},\n')
+    out = tmp_path / "out"
+    assert main([str(m), "--out", str(out), "--workers", "0", *OPTS]) == 0
+    with open(out / rows[0]["id"] / "metrics.json") as fh:
+        fa = json.load(fh)["frame"]
+    with open(out / rows[1]["id"] / "metrics.json") as fh:
+        fb = json.load(fh)["frame"]
+    assert fa["rule"] == "landmark" and np.allclose(fa["landmark_mm"], point)
+    x, y = fa["landmark_flat"][:2]
+    assert x > 10.0 and abs(y) < 1e-6 * max(1.0, x)
+    assert fb["rule"] in ("superior", "anterior", "right")
 
 
 @pytest.mark.parametrize("bad", ["../evil", "a/b", "..", ".hidden", "", "a b", "x..y",

@@ -361,7 +361,8 @@ def run_cohort(subjects, out, options=None, *, device="cpu", workers=0, batch_si
             tasks.append(PrepareTask(
                 s.id, s.seg, s.image, options, cache, fallback,
                 # fTetWild threads itself; pool workers get one thread each.
-                {"num_threads": 1} if workers > 0 and options.mesher == "ftetwild" else {}))
+                {"num_threads": 1} if workers > 0 and options.mesher == "ftetwild" else {},
+                landmark=s.landmark))
     for s in mine:                           # reused / failed-early show up at once
         if state[s.id] != "todo" and s.id in records:
             prog.update(records[s.id])

@@ -47,14 +47,20 @@ def content_sha256(path, chunk=1 << 20) -> str:
 
 
 def subject_hashes(subject) -> dict:
-    """``{"seg", "image", "input"}`` content hashes (``input`` covers both)."""
-    for p, what in ((subject.seg, "segmentation"), (subject.image, "image")):
+    """``{"seg", "image", "input"}`` content hashes (``input`` covers both, and the
+    landmark when there is one: a point by its value, a mask by its content)."""
+    landmark = getattr(subject, "landmark", None)
+    mask = landmark if isinstance(landmark, str) else None
+    for p, what in ((subject.seg, "segmentation"), (subject.image, "image"),
+                    (mask, "landmark mask")):
         if p is not None and not os.path.isfile(p):
             raise FileNotFoundError(f"{p}: {what} file does not exist")
     seg = content_sha256(subject.seg)
     img = content_sha256(subject.image) if subject.image else None
-    key = hashlib.sha256(f"seg:{seg};image:{img}".encode()).hexdigest()
-    return {"seg": seg, "image": img, "input": key}
+    text = f"seg:{seg};image:{img}"
+    if landmark is not None:
+        text += f";landmark:{content_sha256(mask) if mask else repr(tuple(landmark))}"
+    return {"seg": seg, "image": img, "input": hashlib.sha256(text.encode()).hexdigest()}
 
 
 # The package modules whose code shapes a subject's outputs (every file of
@@ -220,6 +226,8 @@ class PrepareTask:
     fallback_mesh : a finished subject's ``mesh.npz``, used when the cache entry is
         missing (so a done subject's batch is solved on its own mesh again).
     mesh_options : extra keywords of the mesher (e.g. ``num_threads`` for fTetWild).
+    landmark : the subject's landmark (:class:`~torch_flatten.subjects.Subject`): a
+        world-mm point, a mask path (its centroid is taken), or None.
     """
 
     id: str
@@ -229,6 +237,7 @@ class PrepareTask:
     cache: str | None = None
     fallback_mesh: str | None = None
     mesh_options: dict = field(default_factory=dict)
+    landmark: tuple | str | None = None
 
 
 @dataclass
@@ -275,6 +284,10 @@ def prepare_task(task: PrepareTask) -> PrepareResult:
             verts, tets = load_mesh(fallback_mesh)
             mesh, info, src = (verts, tets), {"source": "subject mesh.npz"}, "subject"
         kw = {"threshold": opts.threshold} if opts.threshold is not None else {}
+        if task.landmark is not None:
+            from .pipeline import landmark_from_mask
+            kw["landmark"] = (landmark_from_mask(task.landmark)
+                              if isinstance(task.landmark, str) else task.landmark)
 
         def prepare(m):
             with warnings_caught():

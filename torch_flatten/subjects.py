@@ -10,10 +10,10 @@ from __future__ import annotations
 import csv
 import os
 import re
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 
 __all__ = ["Subject", "ListingError", "OPTIONAL_INPUTS", "discover", "discover_folder",
-           "read_manifest", "sanitize_id", "shard", "check_layout", "STATE_DIR",
+           "read_manifest", "parse_landmark", "sanitize_id", "shard", "check_layout", "STATE_DIR",
            "MESH_CACHE", "RESERVED"]
 
 ID_RE = re.compile(r"^[A-Za-z0-9._-]+$")
@@ -34,24 +34,49 @@ class ListingError(ValueError):
 class Subject:
     """One subject of a cohort: a sanitised ``id``, its segmentation and optional inputs.
 
-    Optional per-subject inputs are file paths in keyword fields after ``seg`` with a
-    default of None (``image`` today); :func:`read_manifest` fills each from the manifest
-    column of the same name (:data:`OPTIONAL_INPUTS`) and :func:`check_layout` guards
-    it like the segmentation.
+    Optional per-subject input files are keyword fields after ``seg`` marked
+    ``metadata={"file": True}`` with a default of None (``image`` today);
+    :func:`read_manifest` fills each from the manifest column of the same name
+    (:data:`OPTIONAL_INPUTS`) and :func:`check_layout` guards it like the segmentation.
+    ``landmark`` fixes the flat map's in-plane rotation (docs/frame.md): a world-mm point
+    ``(x, y, z)``, or the path of a NIfTI mask whose centroid is the point (then also an
+    input file).
     """
 
     id: str
     seg: str
-    image: str | None = None
+    image: str | None = field(default=None, metadata={"file": True})
+    landmark: tuple | str | None = None
 
     def input_paths(self) -> list:
         """The subject's input files: the segmentation, then the optional inputs given."""
-        return [self.seg] + [p for p in (getattr(self, n) for n in OPTIONAL_INPUTS)
-                             if p is not None]
+        paths = [self.seg] + [p for p in (getattr(self, n) for n in OPTIONAL_INPUTS)
+                              if p is not None]
+        return paths + ([self.landmark] if isinstance(self.landmark, str) else [])
 
 
-# Optional input columns of a manifest: the fields of Subject after id and seg.
-OPTIONAL_INPUTS = tuple(f.name for f in fields(Subject) if f.name not in ("id", "seg"))
+# Optional input file columns of a manifest: the fields of Subject marked as files.
+OPTIONAL_INPUTS = tuple(f.name for f in fields(Subject) if f.metadata.get("file"))
+_POINT_SEP = re.compile(r"[,;\s]+")
+
+
+def parse_landmark(text, base, where):
+    """A manifest ``landmark`` cell: ``x,y,z`` (or separated by ``;`` or spaces) in world
+    mm gives a (3,) tuple of floats; anything else is a NIfTI mask path (relative to
+    ``base``).  Empty: None.  Raises :class:`ListingError` naming ``where`` for a cell of
+    numbers that is not three finite ones."""
+    text = (text or "").strip()
+    if not text:
+        return None
+    parts = [p for p in _POINT_SEP.split(text) if p]
+    try:
+        nums = [float(p) for p in parts]
+    except ValueError:
+        return os.path.normpath(text if os.path.isabs(text) else os.path.join(base, text))
+    if len(nums) != 3 or not all(map(lambda v: v == v and abs(v) != float("inf"), nums)):
+        raise ListingError(f"{where}: landmark {text!r} must be three finite numbers "
+                           "x,y,z (world mm) or the path of a landmark mask")
+    return tuple(nums)
 
 
 def sanitize_id(raw, where="manifest") -> str:
@@ -140,10 +165,12 @@ def discover_folder(folder) -> list:
 
 
 def read_manifest(path) -> list:
-    """Subjects of a CSV manifest with columns ``id,seg[,image]`` (others ignored).
+    """Subjects of a CSV manifest with columns ``id,seg[,image][,landmark]`` (others
+    ignored).
 
     Relative paths are relative to the CSV's folder; an empty ``image`` (or other
-    optional input column, :data:`OPTIONAL_INPUTS`) means none.
+    optional input column, :data:`OPTIONAL_INPUTS`) means none.  ``landmark``: see
+    :func:`parse_landmark` (``"x,y,z"`` in world mm, quoted in the CSV, or a mask path).
     Missing files are *not* refused here: such a subject fails on its own and the rest
     of the cohort runs.
     """
@@ -173,7 +200,8 @@ def read_manifest(path) -> list:
         res = lambda p: os.path.normpath(p if os.path.isabs(p) else os.path.join(base, p))  # noqa: E731
         optional = {name: res(row[name]) if row.get(name) else None
                     for name in OPTIONAL_INPUTS}
-        subjects.append(Subject(sid, res(seg), **optional))
+        subjects.append(Subject(sid, res(seg), **optional,
+                                landmark=parse_landmark(row.get("landmark"), base, where)))
     return sorted(_check_unique(subjects, path), key=lambda s: s.id)
 
 
