@@ -16,6 +16,10 @@ Subcommands
              Dirichlet energy.
 ``scale``    one large phantom (default ~1M tets): time, iterations and peak memory.
 ``kernels``  fused kernels vs the torch path (``scripts/bench_kernels.py``).
+``firstcall`` the first solve in a fresh process against the second (CPU seconds), in
+             child processes that alternate the shipped ops with torch's own first-call
+             path (``torch.library``'s lazy ``torch._dynamo`` import and ``torch._check``'s
+             sympy import put back).
 ``profile``  where a default solve spends its time (CPU seconds of the process, robust on
              a busy machine; use ``--threads 1``), per iteration (eigensystem, CG
              Hessian products and their count, preconditioner, line search, bound,
@@ -30,13 +34,14 @@ is reported as a lower bound of its time (``>``).  Every method solves the same 
 ``h`` fixed from the mesh depth as in the paper (``--fit-h`` fits it jointly instead, the
 library's default, which plain descent handles badly).
 
-Usage: ``python scripts/benchmark.py {paper,solver,slim,scale,kernels,profile} [options]``
+Usage: ``python scripts/benchmark.py {paper,solver,slim,scale,kernels,profile,firstcall} [options]``
 (``--json PATH`` writes the rows; ``--device cuda`` solves on a GPU).
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import sys
 import time
@@ -343,6 +348,50 @@ def cmd_profile(args):
     return rows
 
 
+_FIRST_CALL = """
+import sys, time
+t0 = time.perf_counter()
+import torch, torch_flatten as tf
+from torch_flatten import ops
+imp = time.perf_counter() - t0
+if sys.argv[1] == "torch":
+    ops._check = torch._check
+    for op in (ops.sd_density, ops.sd_density_backward, ops.sd_energy_fused,
+               ops.sd_energy_and_grad, ops.template_density, ops.flip_free_step,
+               ops.sd_hessian_vector):
+        for f in op._backend_fns.values():
+            if hasattr(f.__wrapped__, "__dynamo_disable"):
+                delattr(f.__wrapped__, "__dynamo_disable")
+from torch_flatten.phantoms import curved_slab_mesh
+v, t, _ = curved_slab_mesh(shape="bowl", radius=60.0)
+c = [time.process_time()]
+for _ in range(2):
+    tf.flatten_mesh(v, t, voxel_size=2.0)
+    c.append(time.process_time())
+print(imp, c[1] - c[0], c[2] - c[1])
+"""
+
+
+def cmd_firstcall(args):
+    import statistics
+    import subprocess
+    env = dict(os.environ, OMP_NUM_THREADS=str(args.threads or 1))
+    got = {"shipped": [], "torch": []}
+    for i in range(args.repeat):
+        for mode in (("shipped", "torch") if i % 2 == 0 else ("torch", "shipped")):
+            out = subprocess.run([sys.executable, "-c", _FIRST_CALL, mode], env=env,
+                                 capture_output=True, text=True, check=True)
+            got[mode].append([float(x) for x in out.stdout.split()])
+    rows = []
+    for mode, runs in got.items():
+        imp, first, second = (statistics.median(r[k] for r in runs) for k in range(3))
+        rows.append({"ops": mode, "runs": len(runs), "import_s": round(imp, 2),
+                     "first_solve_cpu_s": round(first, 2), "second_solve_cpu_s": round(second, 2),
+                     "first_call_overhead_s": round(statistics.median(r[1] - r[2] for r in runs), 2)})
+    print(fmt_table(rows, list(rows[0])))
+    return rows
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -378,6 +427,8 @@ def main(argv=None):
     e.add_argument("--shape", default="bowl")
     e.add_argument("--method", default="newton")
     e.add_argument("--repeat", type=int, default=3, help="unprofiled solves; the fastest counts")
+    f = sub.add_parser("firstcall", parents=[common])
+    f.add_argument("--repeat", type=int, default=4, help="fresh processes per mode")
     sub.add_parser("kernels", add_help=False)
     args, rest = p.parse_known_args(argv)
     if args.cmd == "kernels":
@@ -385,6 +436,12 @@ def main(argv=None):
         return bench_kernels.main(rest)
     if rest:
         p.error(f"unrecognised arguments: {' '.join(rest)}")
+    if args.cmd == "firstcall":
+        rows = cmd_firstcall(args)
+        if args.json:
+            with open(args.json, "w") as fh:
+                json.dump(rows, fh, indent=1)
+        return 0
     if args.threads:
         torch.set_num_threads(args.threads)
     global FIT_H

@@ -460,3 +460,39 @@ def test_index_check_skipped_for_fake_tensors(backend, monkeypatch):
     bad[1, 1] = -1
     with pytest.raises(RuntimeError, match=r"tets\[1\] has a vertex index outside"):
         traced(x, bad, rinv)
+
+
+def test_a_fresh_process_solves_without_importing_dynamo():
+    # torch.library imports torch._dynamo on an op's first call (seconds); the ops defer
+    # that until something loads it.  A whole small solve must not pull it in.
+    import os
+    import subprocess
+    import sys
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    code = ("import sys, torch_flatten as tf\n"
+            "from torch_flatten.phantoms import curved_slab_mesh\n"
+            "v, t, _ = curved_slab_mesh(shape='bowl', radius=60.0)\n"
+            "r = tf.flatten_mesh(v, t, voxel_size=2.0, max_iter=3)\n"
+            "print(r.metrics['flipped_tets'], 'torch._dynamo' in sys.modules)\n")
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([root, os.environ.get("PYTHONPATH", "")]))
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         env=env, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["0", "False"]
+
+
+def test_ops_go_through_dynamo_disable_once_dynamo_is_loaded():
+    # After torch._dynamo is imported the backends take torch's own path
+    # (torch._dynamo.disable, made once), with the same values.
+    import torch._dynamo  # noqa: F401
+    from torch_flatten.symmetric_dirichlet import edge_matrices, sd_density_reference
+    g = torch.Generator().manual_seed(3)
+    verts = torch.rand(5, 3, generator=g, dtype=torch.float64)
+    tets = torch.tensor([[0, 1, 2, 3], [1, 2, 3, 4]])
+    ri = torch.linalg.inv(edge_matrices(verts + 0.1 * torch.rand(5, 3, generator=g,
+                                                                  dtype=torch.float64), tets))
+    ref = sd_density_reference(verts, tets, ri)
+    assert torch.allclose(ops.sd_density(verts, tets, ri), ref, rtol=1e-12)
+    for wrapper in ops.sd_density._backend_fns.values():
+        hook = getattr(wrapper.__wrapped__, "__dynamo_disable")
+        assert hook.__kwdefaults__["_disabled"], "the dynamo-disabled path was not taken"

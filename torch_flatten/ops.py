@@ -13,6 +13,8 @@ of the same dtype as ``verts``.
 """
 from __future__ import annotations
 
+import sys
+
 import torch
 from torch import Tensor
 
@@ -24,6 +26,17 @@ from .template import template_density_backward_reference, template_density_refe
 
 __all__ = ["sd_density", "sd_density_backward", "template_density", "flip_free_step",
            "sd_energy", "sd_hessian_vector", "sd_energy_fused", "sd_energy_and_grad"]
+
+
+def _check(cond, message):
+    """``torch._check`` (a ``RuntimeError`` with ``message()``), without its first-call
+    import of the symbolic-shapes machinery (sympy, about a second) when ``cond`` is a
+    plain bool, as it is outside tracing."""
+    if isinstance(cond, bool):
+        if not cond:
+            raise RuntimeError(message())
+        return
+    torch._check(cond, message)
 
 
 def _kernel(name: str, device: torch.device):
@@ -46,35 +59,35 @@ def _check_mesh_args(op, verts, tets, rest_inv=None, *, vname="verts", any_float
     kernels' own checks word them).  The index-range check reads the data, so it is
     skipped for fake / meta tensors.
     """
-    torch._check(verts.dim() == 2 and verts.shape[1] == 3,
+    _check(verts.dim() == 2 and verts.shape[1] == 3,
                  lambda: f"{op}: {vname} must be (N, 3), got {list(verts.shape)}")
     if any_float:                 # flip_free_step computes in float64 whatever it gets
-        torch._check(verts.dtype.is_floating_point,
+        _check(verts.dtype.is_floating_point,
                      lambda: f"{op}: verts and direction must be floating point")
     else:
-        torch._check(verts.dtype in (torch.float32, torch.float64),
+        _check(verts.dtype in (torch.float32, torch.float64),
                      lambda: f"{op}: {vname} must be float32 or float64, got {verts.dtype}")
-    torch._check(tets.dim() == 2 and tets.shape[1] == 4,
+    _check(tets.dim() == 2 and tets.shape[1] == 4,
                  lambda: f"{op}: tets must be (K, 4), got {list(tets.shape)}")
-    torch._check(tets.dtype == torch.int64, lambda: f"{op}: tets must be int64, got {tets.dtype}")
-    torch._check(tets.device == verts.device, lambda: f"{op}: all tensors must be on one device")
+    _check(tets.dtype == torch.int64, lambda: f"{op}: tets must be int64, got {tets.dtype}")
+    _check(tets.device == verts.device, lambda: f"{op}: all tensors must be on one device")
     if rest_inv is not None:
         _check_frame(op, "rest_inv", rest_inv, tets, verts, vname)
     _check_indices(op, tets, verts.shape[0])
 
 
 def _check_frame(op, name, f, tets, verts, vname="verts"):
-    torch._check(f.dim() == 3 and f.shape[0] == tets.shape[0] and f.shape[1:] == (3, 3),
+    _check(f.dim() == 3 and f.shape[0] == tets.shape[0] and f.shape[1:] == (3, 3),
                  lambda: f"{op}: {name} must be (K, 3, 3), got {list(f.shape)}")
-    torch._check(f.dtype == verts.dtype, lambda: f"{op}: {name} dtype must match {vname}")
-    torch._check(f.device == verts.device, lambda: f"{op}: all tensors must be on one device")
+    _check(f.dtype == verts.dtype, lambda: f"{op}: {name} dtype must match {vname}")
+    _check(f.device == verts.device, lambda: f"{op}: all tensors must be on one device")
 
 
 def _check_per_tet(op, name, t, tets, verts):
-    torch._check(t.dim() == 1 and t.shape[0] == tets.shape[0],
+    _check(t.dim() == 1 and t.shape[0] == tets.shape[0],
                  lambda: f"{op}: {name} must be (K,), got {list(t.shape)}")
-    torch._check(t.dtype == verts.dtype, lambda: f"{op}: {name} dtype must match verts")
-    torch._check(t.device == verts.device, lambda: f"{op}: all tensors must be on one device")
+    _check(t.dtype == verts.dtype, lambda: f"{op}: {name} dtype must match verts")
+    _check(t.device == verts.device, lambda: f"{op}: all tensors must be on one device")
 
 
 def _check_indices(op, tets, n_verts):
@@ -213,8 +226,8 @@ def _(verts, tets, rest_inv, weights):
 @torch.library.custom_op("torch_flatten::template_density", mutates_args=())
 def template_density(verts: Tensor, target: Tensor, weight: Tensor) -> Tensor:
     """(N,) per-vertex template term ``weight * (z - target)^2``."""
-    torch._check(verts.dim() == 2 and verts.shape[1] == 3, lambda: "verts must be (N, 3)")
-    torch._check(target.shape == verts.shape[:1] and weight.shape == verts.shape[:1],
+    _check(verts.dim() == 2 and verts.shape[1] == 3, lambda: "verts must be (N, 3)")
+    _check(target.shape == verts.shape[:1] and weight.shape == verts.shape[:1],
                  lambda: "target and weight must be (N,)")
     return template_density_reference(verts, target, weight)
 
@@ -247,11 +260,11 @@ def flip_free_step(verts: Tensor, direction: Tensor, tets: Tensor) -> Tensor:
     Computed in float64 whatever the input precision.
     """
     _check_mesh_args("flip_free_step", verts, tets, any_float=True)
-    torch._check(direction.shape == verts.shape,
+    _check(direction.shape == verts.shape,
                  lambda: "flip_free_step: direction must have verts' shape")
-    torch._check(direction.dtype.is_floating_point,
+    _check(direction.dtype.is_floating_point,
                  lambda: "flip_free_step: verts and direction must be floating point")
-    torch._check(direction.device == verts.device,
+    _check(direction.device == verts.device,
                  lambda: "flip_free_step: all tensors must be on one device")
     k = _kernel("flip_free_step", verts.device)
     if k is not None:
@@ -283,3 +296,37 @@ def sd_hessian_vector(v: Tensor, tets: Tensor, u: Tensor, rv: Tensor, lam_sym: T
 @sd_hessian_vector.register_fake
 def _(v, tets, u, rv, lam_sym, lam_anti):
     return torch.empty_like(v)
+
+
+# ---- first call without torch._dynamo ----------------------------------------------------
+def _defer_dynamo_import(op) -> None:
+    """Let ``op``'s backends run without importing ``torch._dynamo`` until it is loaded.
+
+    ``torch.library`` wraps every backend function in ``torch._disable_dynamo``, which
+    imports ``torch._dynamo`` on the op's first call (about 3 s of CPU, the whole of a
+    small solve) so that a compiled region never traces into the backend.  No compiled
+    region can run before ``torch._dynamo`` is imported, so until then the backend is
+    called directly; once it is loaded (``torch.compile``, ``opcheck``) the call goes
+    through ``torch._dynamo.disable`` as torch intends.  The hook is the attribute that
+    ``_disable_dynamo`` caches its wrapper in; without it (another torch) nothing changes.
+    """
+    for wrapper in getattr(op, "_backend_fns", {}).values():
+        raw = getattr(wrapper, "__wrapped__", None)
+        if raw is None or hasattr(raw, "__dynamo_disable"):
+            continue
+        disabled = []
+
+        def call(*args, _raw=raw, _disabled=disabled, **kwargs):
+            if "torch._dynamo" not in sys.modules:
+                return _raw(*args, **kwargs)
+            if not _disabled:
+                import torch._dynamo
+                _disabled.append(torch._dynamo.disable(_raw, recursive=True, wrapping=False))
+            return _disabled[0](*args, **kwargs)
+
+        raw.__dynamo_disable = call
+
+
+for _op in (sd_density, sd_density_backward, sd_energy_fused, sd_energy_and_grad,
+            template_density, flip_free_step, sd_hessian_vector):
+    _defer_dynamo_import(_op)
