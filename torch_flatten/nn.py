@@ -168,37 +168,12 @@ def flatten_energy_gradient(x: Tensor, rest: Tensor, lam: Tensor, top: _Topology
 
 
 def exact_hessian_frames(x, tets, rest_inv, weights):
-    """Per-tet eigensystem of the weighted symmetric Dirichlet Hessian, *not* clamped.
-
-    The analytic eigenvalues of :func:`~torch_flatten.symmetric_dirichlet.
-    sd_projected_hessian_frames` without the clamp of the twist modes at 0: with them
-    :func:`torch_flatten.ops.sd_hessian_vector` applies the exact Hessian.  Same returns
-    ``(u, rv, lam_sym, lam_anti)``.
+    """Per-tet eigensystem of the weighted symmetric Dirichlet Hessian, *not* clamped:
+    :func:`~torch_flatten.symmetric_dirichlet.sd_projected_hessian_frames` with
+    ``clamp=False``, so that :func:`torch_flatten.ops.sd_hessian_vector` applies the
+    exact Hessian.  Same returns ``(u, rv, lam_sym, lam_anti)``.
     """
-    f = edge_matrices(x, tets) @ rest_inv
-    u, s, vh = torch.linalg.svd(f)
-    v = vh.transpose(1, 2)
-    du, dv = det3(u), det3(v)              # +-1: cofactors are cheaper than an LU here
-    one = torch.ones_like(du)
-    u = u * torch.stack([one, one, du], -1)[:, None, :]
-    v = v * torch.stack([one, one, dv], -1)[:, None, :]
-    s = s * torch.stack([one, one, du * dv], -1)
-    w = weights[:, None]
-    pairs = [(0, 1), (0, 2), (1, 2)]
-    si = torch.stack([s[:, i] for i, _ in pairs], 1)
-    sj = torch.stack([s[:, j] for _, j in pairs], 1)
-    p3 = (si * sj) ** 3
-    lam_flip = w * (2.0 + 2.0 * (si * si + si * sj + sj * sj) / p3)
-    lam_twist = w * (2.0 - 2.0 * (si * si - si * sj + sj * sj) / p3)
-    k = f.shape[0]
-    lam_sym = torch.zeros(k, 3, 3, dtype=f.dtype, device=f.device)
-    lam_anti = torch.zeros_like(lam_sym)
-    idx = torch.arange(3, device=f.device)
-    lam_sym[:, idx, idx] = w * (2.0 + 6.0 * s ** -4)
-    for m, (i, j) in enumerate(pairs):
-        lam_sym[:, i, j] = lam_sym[:, j, i] = lam_flip[:, m]
-        lam_anti[:, i, j] = lam_anti[:, j, i] = lam_twist[:, m]
-    return u.contiguous(), (rest_inv @ v).contiguous(), lam_sym, lam_anti
+    return sd_projected_hessian_frames(x, tets, rest_inv, weights, clamp=False)
 
 
 # ---- the gauge: template axes in torch and the in-plane Procrustes ------------------------

@@ -93,7 +93,7 @@ def sd_density_backward_reference(grad_density, verts, tets, rest_inv):
     return scatter_edge_gradients(g_edges, tets, verts.shape[0])
 
 
-def sd_projected_hessian_frames(verts, tets, rest_inv, weights):
+def sd_projected_hessian_frames(verts, tets, rest_inv, weights, clamp=True):
     """Per-tet eigensystem of the weighted symmetric Dirichlet Hessian, projected to PSD.
 
     With ``F = U diag(s) V^T`` (proper rotations; det F > 0), the Hessian of
@@ -104,7 +104,8 @@ def sd_projected_hessian_frames(verts, tets, rest_inv, weights):
       ``2 + 2 (s_i^2 + s_i s_j + s_j^2) / (s_i s_j)^3`` (always > 0);
     * twist modes ``(e_i e_j^T - e_j e_i^T)/sqrt2``:
       ``2 - 2 (s_i^2 - s_i s_j + s_j^2) / (s_i s_j)^3``, the only ones that can be
-      negative: clamped at 0.
+      negative: clamped at 0 (``clamp=False`` keeps them: the exact Hessian, as the
+      implicit gradient of :mod:`torch_flatten.nn` needs).
 
     Returns
     -------
@@ -122,7 +123,8 @@ def sd_projected_hessian_frames(verts, tets, rest_inv, weights):
     sj = torch.stack([s[:, j] for _, j in pairs], 1)
     p3 = (si * sj) ** 3
     lam_flip = w * (2.0 + 2.0 * (si * si + si * sj + sj * sj) / p3)
-    lam_twist = w * torch.clamp(2.0 - 2.0 * (si * si - si * sj + sj * sj) / p3, min=0.0)
+    twist = 2.0 - 2.0 * (si * si - si * sj + sj * sj) / p3
+    lam_twist = w * (torch.clamp(twist, min=0.0) if clamp else twist)
     k = f.shape[0]
     lam_sym = torch.zeros(k, 3, 3, dtype=f.dtype, device=f.device)
     lam_anti = torch.zeros_like(lam_sym)
