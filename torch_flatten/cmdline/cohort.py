@@ -81,7 +81,8 @@ def build_parser(prog="flatten_cohort.py"):
                     "input listing, 130 interrupted.",
         epilog="Folder naming rule: <id>_seg.nii.gz (+ optional <id>_image.nii.gz; .nii "
                "also), or one sub-folder <id>/ holding seg.nii.gz (+ image.nii.gz). Manifest: "
-               "CSV with columns id,seg,image (paths relative to the CSV). Ids: "
+               "CSV with columns id,seg,image[,landmark] (paths relative to the CSV; landmark: "
+               "'x,y,z' world mm or a mask file, fixing the flat map's in-plane frame). Ids: "
                "[A-Za-z0-9._-], unique. Under torchrun subjects are sharded by rank.")
     p.add_argument("input", metavar="INPUT", nargs="?", default=None,
                    help="folder or CSV manifest (default: generate the demo cohort)")
