@@ -24,6 +24,7 @@ from typing import Optional
 import numpy as np
 
 from .errors import ArgumentError
+from .mesh import tet_signed_volumes
 from .metrics import tet_jacobians
 
 __all__ = ["InPlaneFrame", "LandmarkLocation", "AXES", "MIN_AXIS_ANGLE_DEG",
@@ -156,15 +157,10 @@ def locate_landmark(point, verts, tets, faces, *, reach_mm=LANDMARK_REACH_MM,
     return LandmarkLocation("surface", faces[f].astype(np.int64), w / w.sum(), d)
 
 
-def _flat_volumes(flat, tets):
-    e = flat[tets[:, 1:]] - flat[tets[:, :1]]
-    return np.linalg.det(e) / 6.0
-
-
 def flat_centroid(flat, tets):
     """(3,) volume-weighted centroid of the flat map (the flat solid's centre of mass)."""
     flat = np.asarray(flat, np.float64)
-    vol = _flat_volumes(flat, tets)
+    vol = tet_signed_volumes(flat, tets)
     return (vol[:, None] * flat[tets].mean(1)).sum(0) / vol.sum()
 
 
@@ -173,7 +169,7 @@ def mean_jacobian(rest, flat, tets):
     linear map that carries a rest direction into the flat map on average."""
     rest = np.asarray(rest, np.float64)
     j = tet_jacobians(rest, np.asarray(flat, np.float64), tets)
-    vol = np.abs(_flat_volumes(rest, tets))
+    vol = np.abs(tet_signed_volumes(rest, tets))
     return (vol[:, None, None] * j).sum(0) / vol.sum()
 
 
@@ -304,7 +300,7 @@ def in_plane_frame(rest, flat, tets, faces, landmark=None, *, location=None,
                                                                      faces, name=name)
         q = loc.position(flat) - shift
         # In-plane RMS radius of the flat solid about its centroid (flat volumes).
-        vol = _flat_volumes(flat, tets)
+        vol = tet_signed_volumes(flat, tets)
         c = flat[tets].mean(1) - shift
         rms = math.sqrt(float((vol * (c[:, 0] ** 2 + c[:, 1] ** 2)).sum() / vol.sum()))
         r = math.hypot(q[0], q[1])
