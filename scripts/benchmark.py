@@ -356,9 +356,7 @@ from torch_flatten import ops
 imp = time.perf_counter() - t0
 if sys.argv[1] == "torch":
     ops._check = torch._check
-    for op in (ops.sd_density, ops.sd_density_backward, ops.sd_energy_fused,
-               ops.sd_energy_and_grad, ops.template_density, ops.flip_free_step,
-               ops.sd_hessian_vector):
+    for op in ops._CUSTOM_OPS:
         for f in op._backend_fns.values():
             if hasattr(f.__wrapped__, "__dynamo_disable"):
                 delattr(f.__wrapped__, "__dynamo_disable")

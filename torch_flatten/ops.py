@@ -327,6 +327,8 @@ def _defer_dynamo_import(op) -> None:
         raw.__dynamo_disable = call
 
 
-for _op in (sd_density, sd_density_backward, sd_energy_fused, sd_energy_and_grad,
-            template_density, flip_free_step, sd_hessian_vector):
+#: Every ``torch.library.custom_op`` of this module.
+_CUSTOM_OPS = (sd_density, sd_density_backward, sd_energy_fused, sd_energy_and_grad,
+               template_density, flip_free_step, sd_hessian_vector)
+for _op in _CUSTOM_OPS:
     _defer_dynamo_import(_op)
