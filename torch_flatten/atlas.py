@@ -63,8 +63,6 @@ ATLAS_FILES = ("mean.nii.gz", "std.nii.gz", "count.nii.gz", "stack.npy", "subjec
 ATLAS_OUTPUT = outputs.OutputKind("atlas", ATLAS_FILES, "atlas.json", "atlas")
 #: The largest common grid accepted (voxels), against a spacing typed in the wrong unit.
 MAX_GRID_VOXELS = 1 << 26
-_SUBJECT_FILES = ("flat_image.nii.gz", "flat_mask.nii.gz", "flat_labels.nii.gz",
-                  "metrics.json")
 # Snap resampling points this close to a voxel centre onto it: coinciding grids then
 # resample exactly instead of blending in 1e-16 of a neighbour.
 _SNAP = 1e-6
@@ -300,7 +298,7 @@ def load_aligned(subject_dir, grid, sid=None, *, image=True, coords=False) -> di
     """
     import torch
 
-    from .data import SampleReadError, load_sample
+    from .data import SAMPLE_FILES, SampleReadError, load_sample
 
     sid = sid if sid is not None else os.path.basename(os.path.normpath(subject_dir))
     s = load_sample(subject_dir, sid, image=image, coords=coords)
@@ -413,7 +411,7 @@ def _inspect(root, sid, summary_status, error, frame, include_suspect):
     coordinates)`` or a :class:`LeftOut`.  Reads every voxel once (a truncated file is
     found here, not half-way through the statistics)."""
     from .cohort_cache import status_of as _status_of, written
-    from .data import SampleReadError, load_sample
+    from .data import SAMPLE_FILES, SampleReadError, load_sample
 
     if summary_status is not None and not written({"status": summary_status}):
         return LeftOut(sid, summary_status or "unknown",
@@ -421,7 +419,7 @@ def _inspect(root, sid, summary_status, error, frame, include_suspect):
     d = os.path.join(root, sid)
     if os.path.sep in sid or sid in ("", ".", ".."):
         return LeftOut(sid, summary_status or "unknown", "not a subject id")
-    missing = [f for f in _SUBJECT_FILES if not os.path.isfile(os.path.join(d, f))]
+    missing = [f for f in SAMPLE_FILES if not os.path.isfile(os.path.join(d, f))]
     if missing:
         return LeftOut(sid, summary_status or "unknown",
                        "missing files: " + ", ".join(missing))

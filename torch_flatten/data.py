@@ -34,9 +34,12 @@ import torch
 from .errors import InputError
 
 __all__ = ["FlattenedCohort", "FlattenTransform", "load_sample", "crop_or_pad",
-           "SampleReadError"]
+           "SampleReadError", "SAMPLE_FILES"]
 
-_NEEDED = ("flat_image.nii.gz", "flat_mask.nii.gz", "flat_labels.nii.gz", "metrics.json")
+#: The files of a subject folder that :func:`load_sample` reads (``coords.nii.gz`` too
+#: when asked for).
+SAMPLE_FILES = ("flat_image.nii.gz", "flat_mask.nii.gz", "flat_labels.nii.gz",
+                "metrics.json")
 
 
 def crop_or_pad(arr, shape, fill=0):
@@ -155,7 +158,7 @@ def _status(d):
 
 
 def _complete(d, coords):
-    need = _NEEDED + (("coords.nii.gz",) if coords else ())
+    need = SAMPLE_FILES + (("coords.nii.gz",) if coords else ())
     return all(os.path.isfile(os.path.join(d, f)) for f in need)
 
 
