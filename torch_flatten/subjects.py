@@ -8,6 +8,7 @@ rewritten (:func:`sanitize_id`).
 from __future__ import annotations
 
 import csv
+import math
 import os
 import re
 from dataclasses import dataclass, field, fields
@@ -73,7 +74,7 @@ def parse_landmark(text, base, where):
         nums = [float(p) for p in parts]
     except ValueError:
         return os.path.normpath(text if os.path.isabs(text) else os.path.join(base, text))
-    if len(nums) != 3 or not all(map(lambda v: v == v and abs(v) != float("inf"), nums)):
+    if len(nums) != 3 or not all(map(math.isfinite, nums)):
         raise ListingError(f"{where}: landmark {text!r} must be three finite numbers "
                            "x,y,z (world mm) or the path of a landmark mask")
     return tuple(nums)
