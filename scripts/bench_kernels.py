@@ -8,6 +8,8 @@ Times, at 10k / 100k / 1M tets (``--sizes``):
 - ``energy+grad 1-pass``: fused ``torch_flatten_C.sd_energy_and_grad`` (one pass) against
   the same torch path;
 - ``flip_free_step``: ``torch_flatten_C.flip_free_step`` vs ``flip_free_step_reference``;
+- ``sd_hessian_frames``: the projected Newton eigensystem, ``torch_flatten_C.sd_hessian_frames``
+  vs ``sd_projected_hessian_frames`` (``rotation_svd3``);
 on CPU, and on CUDA when available (``--device``).  Reports median times, the ratio
 torch/fused, and the fused kernels' achieved bandwidth against a large tensor copy
 measured in the same run.
@@ -16,7 +18,8 @@ Byte model (compulsory traffic of one fused evaluation, s = sizeof(dtype)):
 per tet 32 B of indices, 9 s of rest_inv and 12 s of gathered coordinates are read;
 sd_density writes s per tet; sd_density_backward also reads s (grad_density) per tet and
 writes 3 s per vertex; sd_energy_and_grad reads s (weight) per tet and writes 3 s per
-vertex; flip_free_step reads 32 B + 24 s per tet (coordinates and direction) and writes 8 B.
+vertex; flip_free_step reads 32 B + 24 s per tet (coordinates and direction) and writes 8 B;
+sd_hessian_frames reads 32 B + 22 s per tet and writes 36 s.
 Intermediate buffers (the (K, 4, 3) corner gradients of the deterministic CPU gather) are
 *not* counted, so the figure is a lower bound of the real traffic.  The copy reference
 counts read + write.
@@ -30,7 +33,9 @@ max_iter=300)`` on a ~20k-tet curved slab phantom with and without the kernels (
 by monkeypatching ``torch_flatten._ext.has_kernel``).
 
 Usage: ``python scripts/bench_kernels.py [--device cpu|cuda|all] [--sizes 10000,100000,1000000]
-[--dtype float64] [--json PATH] [--solver]``
+[--dtype float64] [--ops energy,bound,frames] [--json PATH] [--solver]``; the eigensystem
+alone on one thread: ``python scripts/bench_kernels.py --device cpu --ops frames --threads 1
+--sizes 3000,30000,300000``.
 """
 from __future__ import annotations
 
@@ -49,7 +54,12 @@ from torch_flatten import _ext  # noqa: E402
 from torch_flatten.step_bound import flip_free_step_reference  # noqa: E402
 from torch_flatten.symmetric_dirichlet import (edge_matrices,  # noqa: E402
                                                sd_density_backward_reference,
-                                               sd_density_reference)
+                                               sd_density_reference,
+                                               sd_projected_hessian_frames)
+
+# Groups of cases selectable with --ops.
+OPS = {"energy+grad": "energy", "energy+grad 1-pass": "energy", "flip_free_step": "bound",
+       "sd_hessian_frames": "frames"}
 
 
 # ---- inputs ------------------------------------------------------------------------------
@@ -147,7 +157,7 @@ def copy_bandwidth(device, nbytes=256 << 20):
 
 
 # ---- benchmark ---------------------------------------------------------------------------
-def bench_device(device, sizes, dtype, shuffle, budget_s):
+def bench_device(device, sizes, dtype, shuffle, budget_s, ops=("energy", "bound", "frames")):
     C = torch.ops.torch_flatten_C
     s = torch.finfo(dtype).bits // 8
     bw = copy_bandwidth(device)
@@ -174,8 +184,12 @@ def bench_device(device, sizes, dtype, shuffle, budget_s):
             ("energy+grad 1-pass", torch_eg, fused_1pass, k * (per_tet + s) + 3 * s * nv),
             ("flip_free_step", lambda: flip_free_step_reference(x, p, tets),
              lambda: C.flip_free_step(x, p, tets), k * (32 + 24 * s + 8)),
+            ("sd_hessian_frames", lambda: sd_projected_hessian_frames(x, tets, ri, w),
+             lambda: C.sd_hessian_frames(x, tets, ri, w, True), k * (32 + 58 * s)),
         ]
         for name, f_torch, f_fused, nbytes in cases:
+            if OPS[name] not in ops:
+                continue
             t_torch, t_fused, m_torch, m_fused = paired_times(f_torch, f_fused, device,
                                                               budget_s)
             rows.append(dict(device=device.type, dtype=str(dtype).replace("torch.", ""),
@@ -265,6 +279,9 @@ def main(argv=None):
     ap.add_argument("--sizes", default="10000,100000,1000000",
                     help="comma-separated tet counts (default 10k, 100k, 1M)")
     ap.add_argument("--dtype", default="float64", choices=["float64", "float32"])
+    ap.add_argument("--ops", default="energy,bound,frames",
+                    help="comma-separated groups: energy (sd_density + backward, one pass), "
+                         "bound (flip_free_step), frames (sd_hessian_frames)")
     ap.add_argument("--shuffle", action="store_true",
                     help="random vertex and tet order (worst-case locality)")
     ap.add_argument("--budget", type=float, default=1.0,
@@ -296,7 +313,8 @@ def main(argv=None):
             return 1
     rows = []
     for dev in devices:
-        rows += bench_device(dev, sizes, dtype, args.shuffle, args.budget)
+        rows += bench_device(dev, sizes, dtype, args.shuffle, args.budget,
+                             tuple(o.strip() for o in args.ops.split(",")))
     solver_rows = bench_solver(max_iter=args.solver_iters) if args.solver else []
     cpu = platform.processor() or platform.machine()
     header = (f"## torch_flatten kernels: torch {torch.__version__}, {cpu}, "

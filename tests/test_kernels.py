@@ -15,8 +15,11 @@ import torch
 
 from torch_flatten import _ext, ops
 from torch_flatten.step_bound import det_cubic_coefficients, flip_free_step_reference
-from torch_flatten.symmetric_dirichlet import (edge_matrices, sd_density_backward_reference,
-                                               sd_density_reference, sd_energy_fused_reference)
+from torch_flatten.symmetric_dirichlet import (edge_matrices, jacobians,
+                                               sd_density_backward_reference,
+                                               sd_density_reference, sd_energy_fused_reference,
+                                               sd_hessian_vector_reference,
+                                               sd_projected_hessian_frames)
 
 from kernel_params import C, DEVICES, DTYPES, RTOL, requires_extension
 
@@ -422,3 +425,225 @@ def test_cpu_kernels_are_bitwise_deterministic_across_runs_and_thread_counts():
     # The gather sums every vertex in tet order: the same as a serial index_add_.
     e, g = first[3], first[4]
     assert torch.equal(first[1], g) and e.item() == first[5].item()
+
+
+# ---- sd_hessian_frames -------------------------------------------------------------------
+def _frames_ref(x, tets, ri, w, clamp=True):
+    return sd_projected_hessian_frames(x, tets, ri, w, clamp=clamp)
+
+
+def _hvp(frames, x, tets, seed=4):
+    """The Hessian-vector product of ``frames`` on a fixed random field (the reference
+    product, so only the frames differ)."""
+    g = torch.Generator().manual_seed(seed)
+    v = torch.randn(x.shape, generator=g, dtype=torch.float64).to(x.dtype).to(x.device)
+    return sd_hessian_vector_reference(v, tets, *frames)
+
+
+def _assert_field_close(got, exp, rtol, what):
+    err = (got - exp).abs().max().item()
+    scale = exp.abs().max().item()
+    assert err <= rtol * scale, f"{what}: max err {err:.3e} vs scale {scale:.3e}"
+
+
+def _singular_gap(x, tets, ri):
+    """(K,) smallest relative gap between the singular values of each tet's F."""
+    s = torch.linalg.svdvals(jacobians(x.double().cpu(), tets.cpu(), ri.double().cpu()))
+    return torch.minimum(s[:, 0] - s[:, 1], s[:, 1] - s[:, 2]) / s[:, 0]
+
+
+# Frames: kernel and reference run the same Jacobi rotations in the same order, except
+# that the kernel skips a rotation whose off-diagonal is below eps of its diagonal
+# (a_pq^2 <= eps^2 a_pp a_qq) and stops per tet, where the reference rotates every pair
+# until the whole batch has converged.  In float64, where the singular values are distinct,
+# they agree to rounding (measured <= 8e-15 per tet); the Hessian-vector product they
+# define agrees for every tet, repeated singular values included.  In float32 both are
+# only as accurate as F's conditioning allows (up to 2e-3 of the product here, against the
+# float64 reference), so the kernel is held to the reference's own float32 error.
+FRAME_RTOL = 1e-10
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("clamp", [True, False])
+def test_sd_hessian_frames_matches_reference(kind, clamp, dtype, device):
+    x, tets, ri = make_case(kind, dtype, device)
+    g = torch.Generator().manual_seed(2)
+    w = torch.rand(tets.shape[0], generator=g, dtype=torch.float64).to(dtype).to(device)
+    got = C.sd_hessian_frames(x, tets, ri, w, clamp)
+    exp = _frames_ref(x, tets, ri, w, clamp)
+    for a, b, name in zip(got, exp, ("u", "rv", "lam_sym", "lam_anti")):
+        assert a.shape == b.shape == (tets.shape[0], 3, 3) and a.dtype == dtype, name
+        assert a.device == x.device and a.is_contiguous(), name
+    if clamp:
+        assert (got[3] >= 0).all()
+    if dtype == torch.float64:
+        distinct = _singular_gap(x, tets, ri) > 1e-2
+        assert distinct.sum() > tets.shape[0] // 4
+        # Per tet, relative to the tet's largest entry (the eigenvalues span 1e-8..1e24).
+        for a, b, name in zip(got, exp, ("u", "rv", "lam_sym", "lam_anti")):
+            a, b = a.cpu()[distinct], b.cpu()[distinct]
+            scale = b.abs().amax((1, 2), keepdim=True).clamp_min(1e-300)
+            err = ((a - b).abs() / scale).max().item()
+            assert err <= FRAME_RTOL, f"{name}: max rel err {err:.3e}"
+        _assert_field_close(_hvp(got, x, tets), _hvp(exp, x, tets), 1e-10, "H v")
+    else:
+        # Products in float64 of float32 frames, against the float64 reference frames.
+        x64, ri64, w64 = x.double(), ri.double(), w.double()
+        truth = _hvp(_frames_ref(x64, tets, ri64, w64, clamp), x64, tets)
+        scale = truth.abs().max().item()
+        err_k = (_hvp([f.double() for f in got], x64, tets) - truth).abs().max().item()
+        err_r = (_hvp([f.double() for f in exp], x64, tets) - truth).abs().max().item()
+        assert err_k <= 2 * err_r + 1e-5 * scale, (err_k / scale, err_r / scale)
+
+
+def _tets_with_singular_values(sig, seed=0, dtype=torch.float64, reflect=False):
+    """Disjoint tets with F_k = P_k diag(sig_k) Q_k^T (P, Q random rotations; both
+    reflections when ``reflect``, so det F > 0 still): (x, tets, rest_inv, F)."""
+    g = torch.Generator().manual_seed(seed)
+    sig = torch.as_tensor(sig, dtype=torch.float64)
+    k = sig.shape[0]
+
+    def rot():
+        q, _ = torch.linalg.qr(torch.randn(k, 3, 3, generator=g, dtype=torch.float64))
+        d = torch.linalg.det(q)
+        q[:, :, 0] *= (d * (-1.0 if reflect else 1.0)).sign()[:, None]
+        return q
+
+    f = rot() @ torch.diag_embed(sig) @ rot().transpose(1, 2)
+    rest = torch.tensor([[0.0, 0, 0], [1, 0, 0], [0.3, 0.9, 0], [0.2, 0.3, 0.8]],
+                        dtype=torch.float64)
+    rest = rest[None] + 0.1 * torch.rand(k, 4, 3, generator=g, dtype=torch.float64)
+    cur = rest @ f.transpose(1, 2) + torch.rand(k, 1, 3, generator=g, dtype=torch.float64)
+    tets = torch.arange(4 * k).reshape(k, 4)
+    ri = torch.linalg.inv(edge_matrices(rest.reshape(-1, 3), tets))
+    return cur.reshape(-1, 3).to(dtype), tets, ri.to(dtype), f
+
+
+def _expected_eigenvalues(s, w, clamp=True):
+    """lam_sym, lam_anti (K, 3, 3) of singular values s (K, 3), written out per entry."""
+    k = s.shape[0]
+    ls = torch.zeros(k, 3, 3, dtype=torch.float64)
+    la = torch.zeros(k, 3, 3, dtype=torch.float64)
+    for i in range(3):
+        ls[:, i, i] = w * (2 + 6 / s[:, i] ** 4)
+        for j in range(i + 1, 3):
+            a, b = s[:, i], s[:, j]
+            ls[:, i, j] = ls[:, j, i] = w * (2 + 2 * (a * a + a * b + b * b) / (a * b) ** 3)
+            t = 2 - 2 * (a * a - a * b + b * b) / (a * b) ** 3
+            la[:, i, j] = la[:, j, i] = w * (t.clamp_min(0) if clamp else t)
+    return ls, la
+
+
+SPECIAL = {
+    "identity": [[1.0, 1.0, 1.0]] * 4,
+    "repeated": [[2.0, 2.0, 1.0], [1.0, 0.5, 0.5], [0.7, 0.7, 0.7], [3.0, 1.0, 1.0]],
+    "near-repeated": [[1.0, 1.0 + 1e-9, 0.5], [2.0, 1.0, 1.0 - 1e-7], [1.5, 1.5 + 1e-5, 1.5]],
+    "flat": [[1.0, 1.0, 1e-4], [2.0, 0.5, 1e-3], [1.0, 0.9, 1e-5]],
+    "compressed": [[0.5, 0.4, 0.3], [0.9, 0.6, 0.2]],      # twists clamped
+    "distinct": [[1.7, 1.1, 0.6], [3.0, 2.0, 1.0]],
+}
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("case", sorted(SPECIAL))
+@pytest.mark.parametrize("reflect", [False, True])
+def test_sd_hessian_frames_known_singular_values(case, reflect, dtype, device):
+    """F = P diag(s) Q^T with known s: U and V are rotations, U diag(s) V^T = F, the
+    eigenvalues are those of the sorted s, and the Hessian-vector product equals the
+    reference's, whatever basis the kernel picks inside a repeated singular value."""
+    sig = torch.tensor(SPECIAL[case], dtype=torch.float64)
+    x, tets, ri, f = _tets_with_singular_values(sig, seed=len(case), dtype=dtype,
+                                                reflect=reflect)
+    w = 0.5 + torch.arange(len(sig), dtype=torch.float64) / 4
+    x, tets, ri, wd = x.to(device), tets.to(device), ri.to(device), w.to(dtype).to(device)
+    for clamp in (True, False):
+        u, rv, ls, la = (t.cpu().double() for t in C.sd_hessian_frames(x, tets, ri, wd, clamp))
+        v = torch.linalg.inv(ri.cpu().double()) @ rv
+        eye = torch.eye(3, dtype=torch.float64).expand_as(u)
+        tol = 1e-12 if dtype == torch.float64 else 2e-6
+        torch.testing.assert_close(u.transpose(1, 2) @ u, eye, rtol=0, atol=tol)
+        torch.testing.assert_close(v.transpose(1, 2) @ v, eye, rtol=0, atol=50 * tol)
+        assert (torch.linalg.det(u) > 0).all() and (torch.linalg.det(v) > 0).all()
+        s_sorted = sig.sort(1, descending=True).values
+        fk = jacobians(x.cpu().double(), tets.cpu(), ri.cpu().double())
+        rec = u @ torch.diag_embed(s_sorted) @ v.transpose(1, 2)
+        torch.testing.assert_close(rec, fk, rtol=0, atol=(1e-12 if dtype == torch.float64
+                                                          else 1e-5) * 3)
+        els, ela = _expected_eigenvalues(s_sorted, w, clamp)
+        # s_i is accurate to about eps s_0 / s_i, s_i^-4 to four times that.
+        cond = float((s_sorted[:, 0] / s_sorted[:, 2]).max())
+        ertol = 16 * torch.finfo(dtype).eps * cond + 1e-12
+        torch.testing.assert_close(ls, els, rtol=ertol, atol=0)
+        torch.testing.assert_close(la, ela, rtol=ertol, atol=ertol * float(els.abs().max()))
+        got = C.sd_hessian_frames(x, tets, ri, wd, clamp)
+        exp = _frames_ref(x, tets, ri, wd, clamp)
+        _assert_field_close(_hvp(got, x, tets), _hvp(exp, x, tets), ertol, "H v")
+    if case == "identity":              # hand-computed: every scaling and flip 8 w, twists 0
+        torch.testing.assert_close(ls, 8 * w[:, None, None].expand(-1, 3, 3), rtol=1e-6,
+                                   atol=0)
+        assert (la.abs() <= 1e-6).all()
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_sd_hessian_frames_inverted_tet_returns_negative_last_singular_value(device):
+    """Documented for inverted tets (never evaluated by the solver): U, V rotations,
+    F = U diag(s) V^T with s = (s0, s1, -|s2|), eigenvalue formulas at that s."""
+    sig = torch.tensor([[1.5, 1.0, 0.5], [2.0, 0.8, 0.3]], dtype=torch.float64)
+    x, tets, ri, f = _tets_with_singular_values(sig, seed=3)
+    x = x.reshape(2, 4, 3)
+    x[:, 3] = 2 * x[:, :3].mean(1) - x[:, 3]          # apex through the base: det F < 0
+    x = x.reshape(-1, 3)
+    fk = jacobians(x, tets, ri)
+    assert (torch.linalg.det(fk) < 0).all()
+    w = torch.ones(2, dtype=torch.float64)
+    u, rv, ls, la = (t.cpu() for t in C.sd_hessian_frames(x.to(device), tets.to(device),
+                                                           ri.to(device), w.to(device), True))
+    v = torch.linalg.inv(ri) @ rv
+    assert (torch.linalg.det(u) > 0).all() and (torch.linalg.det(v) > 0).all()
+    s = torch.linalg.svdvals(fk)
+    s[:, 2] = -s[:, 2]
+    torch.testing.assert_close(u @ torch.diag_embed(s) @ v.transpose(1, 2), fk, rtol=0,
+                               atol=1e-12)
+    els, ela = _expected_eigenvalues(s, w)
+    torch.testing.assert_close(ls, els, rtol=1e-10, atol=0)
+    torch.testing.assert_close(la, ela, rtol=1e-10, atol=1e-12)
+    assert (ls[:, 1, 2] < 0).any() or (ls[:, 0, 2] < 0).any()      # not PSD there
+    exp = _frames_ref(x, tets, ri, w)
+    for a, b in zip((u, rv, ls, la), exp):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_sd_hessian_frames_empty_and_non_contiguous(dtype, device):
+    x, tets, ri = make_case("grid", dtype, device)
+    w = torch.rand(tets.shape[0], dtype=dtype, device=device)
+    for n in (0, 5):
+        out = C.sd_hessian_frames(x[:n], tets[:0], ri[:0], w[:0], True)
+        assert all(t.shape == (0, 3, 3) and t.dtype == dtype for t in out)
+    xt = x.t().contiguous().t()
+    big = torch.zeros(2 * tets.shape[0], 4, dtype=torch.int64, device=device)
+    big[::2] = tets
+    ri_t = ri.transpose(1, 2).contiguous().transpose(1, 2)
+    wt = torch.stack([w, w], 1)[:, 0]
+    assert not (xt.is_contiguous() or big[::2].is_contiguous() or ri_t.is_contiguous()
+                or wt.is_contiguous())
+    for a, b in zip(C.sd_hessian_frames(xt, big[::2], ri_t, wt, True),
+                    C.sd_hessian_frames(x, tets, ri, w, True)):
+        assert torch.equal(a, b)
+
+
+def test_sd_hessian_frames_bad_arguments_raise():
+    x, tets, ri = make_case("grid", torch.float64, "cpu")
+    w = torch.rand(tets.shape[0], dtype=torch.float64)
+    bad = tets.clone()
+    bad[3, 1] = x.shape[0]
+    with pytest.raises(RuntimeError, match="outside"):
+        C.sd_hessian_frames(x, bad, ri, w, True)
+    with pytest.raises(RuntimeError, match="weights must be"):
+        C.sd_hessian_frames(x, tets, ri, w[:-1], True)
+    with pytest.raises(RuntimeError, match="dtype"):
+        C.sd_hessian_frames(x, tets, ri, w.float(), True)

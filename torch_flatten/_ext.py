@@ -20,7 +20,7 @@ log = logging.getLogger("torch_flatten")
 
 # The schemas of csrc/ext.cpp.
 KERNELS = ("sd_density", "sd_density_backward", "sd_energy_fused", "sd_energy_and_grad",
-           "flip_free_step", "sd_hessian_vector")
+           "flip_free_step", "sd_hessian_vector", "sd_hessian_frames")
 
 _loaded = None
 

@@ -21,11 +21,13 @@ from torch import Tensor
 from . import _ext
 from .step_bound import flip_free_step_reference
 from .symmetric_dirichlet import (sd_density_backward_reference, sd_density_reference,
-                                  sd_energy_fused_reference, sd_hessian_vector_reference)
+                                  sd_energy_fused_reference, sd_hessian_vector_reference,
+                                  sd_projected_hessian_frames)
 from .template import template_density_backward_reference, template_density_reference
 
 __all__ = ["sd_density", "sd_density_backward", "template_density", "flip_free_step",
-           "sd_energy", "sd_hessian_vector", "sd_energy_fused", "sd_energy_and_grad"]
+           "sd_energy", "sd_hessian_vector", "sd_hessian_frames", "sd_energy_fused",
+           "sd_energy_and_grad"]
 
 
 def _check(cond, message):
@@ -298,6 +300,59 @@ def _(v, tets, u, rv, lam_sym, lam_anti):
     return torch.empty_like(v)
 
 
+# ---- projected Newton: the per-tet eigensystem ------------------------------------------
+@torch.library.custom_op("torch_flatten::sd_hessian_frames", mutates_args=())
+def sd_hessian_frames(verts: Tensor, tets: Tensor, rest_inv: Tensor, weights: Tensor,
+                      clamp: bool = True) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Per-tet eigensystem of the weighted symmetric Dirichlet Hessian, the frames that
+    :func:`sd_hessian_vector` applies.
+
+    One fused pass per tet (``csrc/sd_hessian_frames``); the reference is
+    :func:`torch_flatten.symmetric_dirichlet.sd_projected_hessian_frames`, whose conventions
+    it follows (rotation-variant SVD ``F = U diag(s) V^T`` with ``det U = det V = +1``,
+    ``|s|`` decreasing).  Not differentiable (the frames of a Hessian).
+
+    Parameters
+    ----------
+    verts : (N, 3) float32 or float64, current positions.
+    tets : (K, 4) int64.
+    rest_inv : (K, 3, 3), ``(Z_k B)^{-1}``, dtype of ``verts``.
+    weights : (K,), per-tet weights, dtype of ``verts``.
+    clamp : clamp the twist eigenvalues at 0 (the PSD projection); ``False`` keeps the
+        exact Hessian.
+
+    Returns
+    -------
+    u, rv, lam_sym, lam_anti : each (K, 3, 3) of the dtype of ``verts``: left rotations
+        ``U``; ``rest_inv @ V``; the weights of ``sym(U^T dF V)`` (scaling modes on the
+        diagonal, flips off it) and of its skew part (twists), times ``weights``.
+
+    Notes
+    -----
+    An inverted tet (``det F < 0``) gets ``s[2] < 0`` and the eigenvalue formulas
+    evaluated there: its flip eigenvalues that involve ``s[2]`` can be negative, so its
+    frames are not PSD even with ``clamp``.  A collapsed tet (``det F = 0``) gets
+    non-finite eigenvalues.  The solver never evaluates either (its energy is ``inf``
+    there).  Within a repeated singular value the vectors may differ between the
+    backends; the Hessian they define does not.
+    """
+    _check_mesh_args("sd_hessian_frames", verts, tets, rest_inv)
+    _check_per_tet("sd_hessian_frames", "weights", weights, tets, verts)
+    k = _kernel("sd_hessian_frames", verts.device)
+    if k is not None:
+        return k(verts.contiguous(), tets.contiguous(), rest_inv.contiguous(),
+                 weights.contiguous(), clamp)
+    u, rv, lam_sym, lam_anti = sd_projected_hessian_frames(verts, tets, rest_inv, weights,
+                                                           clamp=clamp)
+    return u, rv, lam_sym, lam_anti
+
+
+@sd_hessian_frames.register_fake
+def _(verts, tets, rest_inv, weights, clamp=True):
+    k = tets.shape[0]
+    return tuple(verts.new_empty(k, 3, 3) for _ in range(4))
+
+
 # ---- first call without torch._dynamo ----------------------------------------------------
 def _defer_dynamo_import(op) -> None:
     """Let ``op``'s backends run without importing ``torch._dynamo`` until it is loaded.
@@ -329,6 +384,6 @@ def _defer_dynamo_import(op) -> None:
 
 #: Every ``torch.library.custom_op`` of this module.
 _CUSTOM_OPS = (sd_density, sd_density_backward, sd_energy_fused, sd_energy_and_grad,
-               template_density, flip_free_step, sd_hessian_vector)
+               template_density, flip_free_step, sd_hessian_vector, sd_hessian_frames)
 for _op in _CUSTOM_OPS:
     _defer_dynamo_import(_op)
