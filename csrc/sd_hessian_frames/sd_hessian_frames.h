@@ -115,7 +115,7 @@ TF_HD void rotation_svd3(const scalar_t f[3][3], scalar_t u[3][3], scalar_t sv[3
   for (int sweep = 0; sweep < kJacobiSweeps; ++sweep) {
     bool rotated = false;
     scalar_t c, s, t, x, y;
-    if (a01 * a01 > eps2 * (a00 * a11)) {                 // plane (0, 1)
+    if (a01 != scalar_t(0) && a01 * a01 > eps2 * (a00 * a11)) {                 // plane (0, 1)
       jacobi_rotation(a00, a11, a01, c, s, t);
       a00 = a00 - t * a01;
       a11 = a11 + t * a01;
@@ -127,7 +127,7 @@ TF_HD void rotation_svd3(const scalar_t f[3][3], scalar_t u[3][3], scalar_t sv[3
       rotate_columns(v, 0, 1, c, s);
       rotated = true;
     }
-    if (a02 * a02 > eps2 * (a00 * a22)) {                 // plane (0, 2)
+    if (a02 != scalar_t(0) && a02 * a02 > eps2 * (a00 * a22)) {                 // plane (0, 2)
       jacobi_rotation(a00, a22, a02, c, s, t);
       a00 = a00 - t * a02;
       a22 = a22 + t * a02;
@@ -139,7 +139,7 @@ TF_HD void rotation_svd3(const scalar_t f[3][3], scalar_t u[3][3], scalar_t sv[3
       rotate_columns(v, 0, 2, c, s);
       rotated = true;
     }
-    if (a12 * a12 > eps2 * (a11 * a22)) {                 // plane (1, 2)
+    if (a12 != scalar_t(0) && a12 * a12 > eps2 * (a11 * a22)) {                 // plane (1, 2)
       jacobi_rotation(a11, a22, a12, c, s, t);
       a11 = a11 - t * a12;
       a22 = a22 + t * a12;
