@@ -32,6 +32,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from . import ops
 from .energy import FlattenEnergy
 from .errors import ArgumentError
 from .flatten import check_labels, check_positive, flatten_batch
@@ -39,8 +40,7 @@ from .mesh import MeshError, TetMesh
 from .optim import DirectionContext, NewtonDirection
 from .sides import label_sides
 from .symmetric_dirichlet import (adjugate3, det3, edge_matrices,
-                                  sd_density_backward_reference, sd_density_reference,
-                                  sd_projected_hessian_frames)
+                                  sd_density_backward_reference, sd_density_reference)
 from .template import FETAL, MATERNAL
 
 __all__ = ["Flatten", "FlattenOutput", "flatten_energy", "flatten_energy_gradient",
@@ -169,11 +169,11 @@ def flatten_energy_gradient(x: Tensor, rest: Tensor, lam: Tensor, top: _Topology
 
 def exact_hessian_frames(x, tets, rest_inv, weights):
     """Per-tet eigensystem of the weighted symmetric Dirichlet Hessian, *not* clamped:
-    :func:`~torch_flatten.symmetric_dirichlet.sd_projected_hessian_frames` with
+    :func:`~torch_flatten.ops.sd_hessian_frames` with
     ``clamp=False``, so that :func:`torch_flatten.ops.sd_hessian_vector` applies the
     exact Hessian.  Same returns ``(u, rv, lam_sym, lam_anti)``.
     """
-    return sd_projected_hessian_frames(x, tets, rest_inv, weights, clamp=False)
+    return ops.sd_hessian_frames(x, tets, rest_inv, weights, clamp=False)
 
 
 # ---- the gauge: template axes in torch and the in-plane Procrustes ------------------------
@@ -315,7 +315,7 @@ class _System:
             return hv
         if self.frames is None:
             e = self.energy
-            make = exact_hessian_frames if self.kind == "exact" else sd_projected_hessian_frames
+            make = exact_hessian_frames if self.kind == "exact" else ops.sd_hessian_frames
             self.frames = make(self.x.detach(), e.tets, e.rest_inv, e.tet_weight)
         return self.direction.hessian_vector(v, self.frames)
 

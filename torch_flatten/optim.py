@@ -239,7 +239,7 @@ class NewtonDirection(LaplacianDirection):
     energy, clamped to PSD, solved inexactly by conjugate gradients preconditioned with
     the rest Laplacian (its factorisation reused every iteration).
 
-    The eigensystem (:func:`~torch_flatten.symmetric_dirichlet.sd_projected_hessian_frames`)
+    The eigensystem (:func:`~torch_flatten.ops.sd_hessian_frames`)
     is computed once per iteration; the Hessian is applied matrix-free (gather, 3x3
     algebra, scatter), so the solve runs on the tensors' device; only the preconditioner
     is a CPU sparse solve.
@@ -267,8 +267,7 @@ class NewtonDirection(LaplacianDirection):
         self.cg_iterations = []
 
     def _eigensystem(self, x):
-        from .symmetric_dirichlet import sd_projected_hessian_frames
-        return sd_projected_hessian_frames(x, self.tets, self.rest_inv, self.tet_weight)
+        return ops.sd_hessian_frames(x, self.tets, self.rest_inv, self.tet_weight)
 
     def hessian_vector(self, v, eig):
         """Projected Hessian of the whole objective times ``v`` (N, 3)."""
