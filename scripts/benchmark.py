@@ -312,7 +312,7 @@ def cmd_profile(args):
         its = max(prow["iterations"], 1)
         cg = list(getattr(opt.direction, "cg_iterations", []))
         ph = {k: _cum(st, *spec)[0] for k, spec in {
-            "eigensystem": ("sd_projected_hessian_frames",),
+            "eigensystem": ("_eigensystem", "optim"),
             "cg_hessian_vector": ("hessian_vector", "optim"),
             "preconditioner_solves": ("apply_inverse",),
             "factorisation": ("splu",),
