@@ -385,6 +385,8 @@ def test_opcheck_custom_ops_with_extension(device):
                           (x, tets, ri, w.requires_grad_(True)))
     torch.library.opcheck(torch.ops.torch_flatten.sd_energy_and_grad.default,
                           (x.detach(), tets, ri, w.detach()))
+    torch.library.opcheck(torch.ops.torch_flatten.sd_hessian_frames.default,
+                          (x.detach(), tets, ri, w.detach(), True))
 
 
 def test_autograd_through_ops_uses_kernel_and_matches_finite_differences():
@@ -410,7 +412,9 @@ def test_cpu_kernels_are_bitwise_deterministic_across_runs_and_thread_counts():
     def run():
         return (C.sd_density(cur, tets, ri), C.sd_density_backward(gd, cur, tets, ri),
                 C.flip_free_step(cur, p, tets), *C.sd_energy_and_grad(cur, tets, ri, gd),
-                C.sd_energy_fused(cur, tets, ri, gd))
+                C.sd_energy_fused(cur, tets, ri, gd),
+                *C.sd_hessian_frames(cur, tets, ri, gd, True),
+                *C.sd_hessian_frames(cur.float(), tets, ri.float(), gd.float(), False))
 
     first = run()
     try:

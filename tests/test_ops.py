@@ -177,9 +177,8 @@ def _dense(matvec, n):
 
 
 def _projected_and_true_hessians(x, tets, rinv, w, dev):
-    from torch_flatten.symmetric_dirichlet import sd_projected_hessian_frames
     n = x.shape[0]
-    frames = sd_projected_hessian_frames(x.to(dev), tets.to(dev), rinv.to(dev), w.to(dev))
+    frames = ops.sd_hessian_frames(x.to(dev), tets.to(dev), rinv.to(dev), w.to(dev))
     hp = _dense(lambda v: ops.sd_hessian_vector(v.to(dev), tets.to(dev), *frames).cpu(), n)
     ht = torch.autograd.functional.hessian(
         lambda v: sd_energy_by_hand(v.reshape(n, 3), tets, rinv, w), x.reshape(-1))
@@ -249,8 +248,10 @@ def test_opcheck(dtype, backend, monkeypatch):
     torch.library.opcheck(ops.sd_density_backward,
                           (torch.rand(10, dtype=dtype, device=dev), x, tets, rinv))
     torch.library.opcheck(ops.flip_free_step, (x, p, tets))
-    from torch_flatten.symmetric_dirichlet import sd_projected_hessian_frames
-    frames = sd_projected_hessian_frames(x, tets, rinv, torch.rand(10, dtype=dtype, device=dev))
+    w = torch.rand(10, dtype=dtype, device=dev)
+    torch.library.opcheck(ops.sd_hessian_frames, (x, tets, rinv, w))
+    torch.library.opcheck(ops.sd_hessian_frames, (x, tets, rinv, w, False))
+    frames = ops.sd_hessian_frames(x, tets, rinv, w)
     torch.library.opcheck(ops.sd_hessian_vector, (p, tets, *frames))
     torch.library.opcheck(ops.template_density,
                           (x.clone().requires_grad_(), torch.zeros(len(x), dtype=dtype, device=dev),
@@ -264,6 +265,8 @@ def test_empty_and_noncontiguous():
     assert ops.flip_free_step(x, x, empty_t).shape == (0,)
     assert torch.equal(ops.sd_density_backward(torch.zeros(0, dtype=x.dtype), x, empty_t, rinv[:0]),
                        torch.zeros_like(x))
+    assert all(f.shape == (0, 3, 3) for f in
+               ops.sd_hessian_frames(x, empty_t, rinv[:0], torch.zeros(0, dtype=x.dtype)))
     xt = x.T.contiguous().T                        # same values, column-major strides
     assert not xt.is_contiguous()
     assert torch.allclose(ops.sd_density(xt, tets, rinv), ops.sd_density(x, tets, rinv))
@@ -358,8 +361,9 @@ def _raw_kernel_args(name, device):
     frames = (rinv, rinv, rinv, rinv)
     args = {"sd_density": (x, tets, rinv), "sd_density_backward": (w, x, tets, rinv),
             "sd_energy_fused": (x, tets, rinv, w), "sd_energy_and_grad": (x, tets, rinv, w),
-            "flip_free_step": (x, x, tets), "sd_hessian_vector": (x, tets, *frames)}[name]
-    return tuple(a.to(device) for a in args)
+            "flip_free_step": (x, x, tets), "sd_hessian_vector": (x, tets, *frames),
+            "sd_hessian_frames": (x, tets, rinv, w, True)}[name]
+    return tuple(a.to(device) if isinstance(a, torch.Tensor) else a for a in args)
 
 
 def test_kernel_lookup_follows_the_dispatcher():
@@ -426,6 +430,14 @@ def _bad_inputs():
         (lambda: ops.flip_free_step(x, x[:-1], tets), "flip_free_step: direction must have verts' shape"),
         (lambda: ops.sd_hessian_vector(x, tets, frames[0][:-1], *frames[1:]),
          "sd_hessian_vector: u must be (K, 3, 3)"),
+        (lambda: ops.sd_hessian_frames(x, big, rinv, w),
+         f"sd_hessian_frames: tets[4] has a vertex index {out}"),
+        (lambda: ops.sd_hessian_frames(x, tets, rinv[:-1], w),
+         "sd_hessian_frames: rest_inv must be (K, 3, 3)"),
+        (lambda: ops.sd_hessian_frames(x, tets, rinv, w[:-1]),
+         "sd_hessian_frames: weights must be (K,)"),
+        (lambda: ops.sd_hessian_frames(x, tets, rinv, w.float()),
+         "sd_hessian_frames: weights dtype must match verts"),
     ]
 
 
