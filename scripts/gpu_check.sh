@@ -1,7 +1,10 @@
 #!/usr/bin/env bash
 # GPU check of the fused kernels (run on a machine with an NVIDIA GPU and a CUDA torch).
 # Builds torch_flatten._C WITH_CUDA, runs the kernel, Hessian-kernel and op tests (CUDA
-# params included) and the CUDA benchmark.  Logs and results go to $OUT (default
+# params included) and the CUDA benchmark of every kernel: sd_density,
+# sd_density_backward, sd_energy_fused, sd_energy_and_grad, flip_free_step,
+# sd_hessian_vector and sd_hessian_frames (the projected Newton eigensystem; its CUDA
+# tests are the cuda params of tests/test_kernels.py -k frames).  Logs and results go to $OUT (default
 # ./gpu_check_out).
 # Usage: OUT=/some/dir bash scripts/gpu_check.sh
 set -uo pipefail
@@ -22,7 +25,7 @@ cat "$OUT/backend.log"
 tests=(tests/test_kernels.py tests/test_hessian_kernel.py tests/test_ops.py)
 python -m pytest "${tests[@]}" -q -rs >"$OUT/pytest.log" 2>&1; rc_test=$?
 tail -5 "$OUT/pytest.log"
-python scripts/bench_kernels.py --device cuda --json "$OUT/bench_cuda.json" \
+python scripts/bench_kernels.py --device cuda --ops energy,bound,frames --json "$OUT/bench_cuda.json" \
   >"$OUT/bench_cuda.md" 2>&1; rc_bench=$?
 cat "$OUT/bench_cuda.md"
 echo "pytest rc=$rc_test bench rc=$rc_bench" | tee "$OUT/status.log"
