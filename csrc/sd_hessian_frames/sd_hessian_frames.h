@@ -17,8 +17,11 @@
 //
 // Per tet, in registers: F = E rest_inv; the rotation-variant SVD F = U diag(s) V^T of
 // rotation_svd3 (cyclic Jacobi on F^T F in the planes (0,1), (0,2), (1,2) with NR's update
-// formulas, stopping when off^2 <= eps^2 scale^2 for the dtype's eps or after 8 sweeps; a
-// sorting network on the eigenvalues, decreasing, that negates one column per swap; U by
+// formulas; a plane is rotated only while a_pq^2 > eps^2 a_pp a_qq for the dtype's eps,
+// which keeps the small eigenvalues' relative accuracy: in float32, a test relative to
+// the whole matrix, as the reference's, gave about 200x the reference's error on
+// 1e4-aspect tets; at most 8 sweeps, stopping after a sweep without rotation; a sorting
+// network on the eigenvalues, decreasing, that negates one column per swap; U by
 // Gram-Schmidt of F V with u2 = u0 x u1; s_i = u_i . F v_i), so det U = det V = +1 and
 // |s_0| >= |s_1| >= |s_2| (an inverted tet gets s_2 < 0, a collapsed one s_2 = 0: its
 // eigenvalues are then those formulas at that s, negative or non-finite; the solver never
@@ -28,11 +31,11 @@
 // 2 - 2 (s_i^2 - s_i s_j + s_j^2) / (s_i s_j)^3 (off-diagonal of lam_anti, clamped at 0
 // when clamp; NaN stays NaN), all times the tet's weight; rv = rest_inv V.
 //
-// The Jacobi stopping test is per tet (the reference tests the whole batch), so a tet may
-// take fewer sweeps than in the reference: the frames agree to rounding where the singular
-// values are distinct; within a repeated singular value the vectors may differ, the
-// Hessian they define does not.  No reduction: bitwise reproducible on CPU and CUDA,
-// whatever the thread count.
+// The Jacobi test is per plane and per tet (the reference rotates every plane until the
+// whole batch has converged), so a tet may take fewer rotations than in the reference:
+// the frames agree to rounding where the singular values are distinct; within a repeated
+// singular value the vectors may differ, the Hessian they define does not.  No
+// reduction: bitwise reproducible on CPU and CUDA, whatever the thread count.
 #pragma once
 
 #include <ATen/core/Tensor.h>
