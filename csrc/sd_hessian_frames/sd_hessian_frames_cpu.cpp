@@ -3,8 +3,8 @@
 // ext.cpp).  One pass over the tets with at::parallel_for, in blocks of kLanes tets held
 // in lane arrays: the SVD is a chain of dependent divisions and square roots per tet, so
 // it is latency-bound one tet at a time; across the lanes of a block the same steps are
-// independent, and the core overlaps them (3x faster than tet by tet, measured at 30k
-// tets on one thread).  Each lane computes exactly what tet::sd_hessian_frames_of
+// independent, and the core overlaps them (tet by tet: 94 ms at 30k tets, one thread;
+// in lanes: 33 ms, wall-clock medians, load 9-11 on 2 cores).  Each lane computes exactly what tet::sd_hessian_frames_of
 // computes for its tet alone (a rotation a lane does not need is the identity, applied
 // exactly), so the result does not depend on the blocking or the thread count.
 // Method operators only (no ATen/Functions.h): keeps the compile light.
