@@ -284,7 +284,7 @@ def _(verts, direction, tets):
 def sd_hessian_vector(v: Tensor, tets: Tensor, u: Tensor, rv: Tensor, lam_sym: Tensor,
                       lam_anti: Tensor) -> Tensor:
     """(N, 3) projected SD Hessian times ``v``; the per-tet frames come from
-    :func:`torch_flatten.symmetric_dirichlet.sd_projected_hessian_frames`."""
+    :func:`sd_hessian_frames`."""
     _check_mesh_args("sd_hessian_vector", v, tets, vname="v")
     for name, f in (("u", u), ("rv", rv), ("lam_sym", lam_sym), ("lam_anti", lam_anti)):
         _check_frame("sd_hessian_vector", name, f, tets, v, "v")

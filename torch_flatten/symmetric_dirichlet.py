@@ -96,6 +96,9 @@ def sd_density_backward_reference(grad_density, verts, tets, rest_inv):
 def sd_projected_hessian_frames(verts, tets, rest_inv, weights, clamp=True):
     """Per-tet eigensystem of the weighted symmetric Dirichlet Hessian, projected to PSD.
 
+    The torch reference of the fused op :func:`torch_flatten.ops.sd_hessian_frames`
+    (which the solver calls), and its fallback where no kernel is compiled.
+
     With ``F = U diag(s) V^T`` (proper rotations; det F > 0), the Hessian of
     ``sum_i s_i^2 + s_i^-2`` acting on ``R = U^T dF V`` (Smith, de Goes & Kim 2019) has
 
