@@ -3,6 +3,7 @@
 
     python scripts/evaluate_families.py [--seeds 5] [--first-seed 0] [--families spur ...]
                                         [--out families_out] [--mesher lattice]
+                                        [--dtype float64|float32] [--tets 6500]
 
 Each subject is written by :func:`torch_flatten.phantoms.write_phantom` (images with
 amniotic fluid and the uterine wall around the organ) and flattened by
@@ -10,8 +11,11 @@ amniotic fluid and the uterine wall around the organ) and flattened by
 the side accuracy against the phantom's truth (boundary vertices labelled fetal or
 maternal whose true side is fetal or maternal; artefacts and cut faces left out), the rim
 share of the boundary area, distortion above the minimum, the template distance, the
-QC status, the mesh quality and the seconds per stage; every subject's row goes to
-``OUT/families.json``.
+QC status, the mesh quality, the solver's outcome (iterations, converged, final |g|,
+energy, flipped tets) and the seconds per stage; every subject's row goes to
+``OUT/families.json``.  ``--dtype float32`` solves in single precision (the rest of the
+pipeline is unchanged); :func:`torch_flatten.evaluation.compare_precisions` puts two such
+runs side by side (``--compare A/families.json B/families.json``).
 """
 import argparse
 import json
@@ -23,19 +27,10 @@ import warnings
 import numpy as np
 
 
-def score_sides(ph, raster, rest, tets, labels):
-    """(accuracy, n scored) of the side labels against ``ph.boundary_truth``."""
-    from torch_flatten.mesh import boundary_faces
-    bv = np.unique(boundary_faces(tets))
-    truth = ph.boundary_truth(rest[bv], raster)
-    lab = labels[bv]
-    sel = np.isin(lab, (1, 2)) & np.isin(truth, (1, 2))
-    return (float((lab[sel] == truth[sel]).mean()) if sel.any() else float("nan"),
-            int(sel.sum()))
-
-
-def run_one(family, seed, out, mesher):
+def run_one(family, seed, out, mesher, dtype="float64", target_tets=6500):
+    import torch
     from torch_flatten import phantoms as P
+    from torch_flatten.evaluation import boundary_side_accuracy
     from torch_flatten.pipeline import flatten_subject
     ph = P.make_family(family, seed)
     sid = f"{family}_{seed}"
@@ -44,10 +39,11 @@ def run_one(family, seed, out, mesher):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         r = flatten_subject(files["seg"], files["image"], os.path.join(out, sid),
-                            force=True, mesher=mesher)
+                            force=True, mesher=mesher, target_tets=target_tets,
+                            solver_options={"dtype": getattr(torch, dtype)})
     wall = time.perf_counter() - t0
     m, res = r["metrics"], r["result"]
-    acc, n = score_sides(ph, ph.rasterize(), res.rest_verts, res.tets, res.labels)
+    acc, n = boundary_side_accuracy(ph, ph.rasterize(), res.rest_verts, res.tets, res.labels)
     s = m["seconds"]
     return {"family": family, "seed": seed, "status": m["status"],
             "reasons": m["qc"]["reasons"], "side_accuracy": acc, "scored_vertices": n,
@@ -56,11 +52,17 @@ def run_one(family, seed, out, mesher):
             "distortion_above_min": m["distortion_above_min"],
             "template_distance_median_vox": m["template_distance_vox"]["median"],
             "template_distance_p95_vox": m["template_distance_vox"]["p95"],
-            "iterations": m["iterations"], "n_tets": m["n_tets"],
+            "iterations": m["iterations"], "converged": m["converged"],
+            "stop_reason": m["stop_reason"], "grad_norm": m["grad_norm"],
+            "energy": m["energy"], "flipped_tets": m["flipped_tets"],
+            "dtype": m.get("dtype", dtype), "h_mm": m["h_mm"], "n_tets": m["n_tets"],
             "min_dihedral_deg": m["mesh"].get("min_dihedral_deg"),
             "min_radius_ratio": m["mesh"].get("min_radius_ratio"),
             "seconds": {k: s[k] for k in ("mesh", "labels", "solve", "resample", "write",
-                                          "total")}, "wall_seconds": wall}
+                                          "total")}, "wall_seconds": wall,
+            # Per iteration, to tell a stalled line search from slow progress.
+            "grad_history": [float(h["grad_norm"]) for h in res.history],
+            "step_history": [float(h["step"]) for h in res.history]}
 
 
 def table(rows):
@@ -97,18 +99,33 @@ def main(argv=None):
     p.add_argument("--families", nargs="*", default=list(FAMILIES), choices=FAMILIES)
     p.add_argument("--out", default="families_out")
     p.add_argument("--mesher", default="lattice", choices=("lattice", "ftetwild"))
+    p.add_argument("--dtype", default="float64", choices=("float64", "float32"),
+                   help="solver precision (default float64)")
+    p.add_argument("--tets", type=int, default=6500,
+                   help="target tets per subject (default 6500, the pipeline's)")
+    p.add_argument("--compare", nargs=2, metavar=("A", "B"), default=None,
+                   help="print the per-subject comparison of two families.json files "
+                        "(e.g. float64 and float32 runs) and exit")
     a = p.parse_args(argv)
+    if a.compare:
+        from torch_flatten.evaluation import compare_precisions, format_comparison
+        rows = [json.load(open(f)) for f in a.compare]
+        print(format_comparison(compare_precisions(*rows)))
+        return 0
     rows = []
     for f in a.families:
         for seed in range(a.first_seed, a.first_seed + a.seeds):
             try:
-                row = run_one(f, seed, a.out, a.mesher)
+                row = run_one(f, seed, a.out, a.mesher, a.dtype, a.tets)
             except Exception as exc:       # a refused or failed subject is a result too
-                row = {"family": f, "seed": seed, "status": "failed",
+                row = {"family": f, "seed": seed, "status": "failed", "dtype": a.dtype,
                        "reasons": [f"{type(exc).__name__}: {exc}"]}
             rows.append(row)
             print(f"{f} seed {seed}: {row['status']}"
                   + (f" accuracy {row['side_accuracy']:.3f}" if "side_accuracy" in row else "")
+                  + (f", {row['iterations']} iterations, |g| {row['grad_norm']:.2e}"
+                     + ("" if row["converged"] else " NOT converged")
+                     if "iterations" in row else "")
                   + (f" ({'; '.join(row['reasons'])})" if row["reasons"] else ""),
                   file=sys.stderr, flush=True)
     os.makedirs(a.out, exist_ok=True)

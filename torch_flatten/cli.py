@@ -5,6 +5,7 @@ Flatten one subject::
     torch-flatten SEG [--image IMG] --out DIR [--label N | --threshold T]
                   [--device cpu|cuda] [--lam L] [--tets N] [--template-voxel MM]
                   [--mesher lattice|ftetwild] [--mesh PATH] [--h MM] [--max-iter N]
+                  [--dtype float64|float32]
                   [--swap-sides] [--landmark X,Y,Z | --landmark-mask FILE]
                   [--force] [--no-preview] [--quiet]
 
@@ -52,7 +53,7 @@ EXIT_SUSPECT = 3
 _OPTION = {"device": "--device", "lam": "--lam", "target_tets": "--tets",
            "voxel_size": "--template-voxel", "h": "--h", "max_iter": "--max-iter",
            "label": "--label", "threshold": "--threshold", "out_dir": "--out",
-           "swap_sides": "--swap-sides", "landmark": "--landmark"}
+           "swap_sides": "--swap-sides", "landmark": "--landmark", "dtype": "--dtype"}
 
 
 def _err(msg):
@@ -150,6 +151,10 @@ def build_parser():
                         "distance transform only starts that fit")
     p.add_argument("--max-iter", type=_int_at_least(1), default=None, metavar="N",
                    help="solver iteration cap (default: the solver's)")
+    p.add_argument("--dtype", default="float64", choices=("float64", "float32"),
+                   help="solver precision (default float64); float32 converges to a "
+                        "tolerance that means the same (docs/solver.md) and is recorded "
+                        "as metrics.json dtype")
     p.add_argument("--swap-sides", action="store_true",
                    help="exchange the fetal and maternal sides of the automatic labelling "
                         "(for a placenta that came out upside down; pair it with --mesh "
@@ -268,7 +273,8 @@ def _summary(out):
         f"  mesh        {m['n_verts']} vertices, {m['n_tets']} tets ({m['mesh'].get('source')})",
         f"  solver      {m['iterations']} iterations, "
         f"{'converged' if m['converged'] else 'NOT converged'} ({m.get('stop_reason', '')}), "
-        f"|grad| {m['grad_norm']:.3g}, backend {m.get('backend')}, device {m.get('device')}",
+        f"|grad| {m['grad_norm']:.3g}, backend {m.get('backend')}, device {m.get('device')}, "
+        f"{m.get('dtype', 'float64')}",
         f"  template    h = {m['h_mm']:.2f} mm ({m['h_source']}), grid {tuple(m['template']['shape'])} "
         f"at {m['template']['spacing_mm']:g} mm",
         f"  distance    template distance (voxels) median {td['median']:.2f}, p95 {td['p95']:.2f}, "
@@ -319,7 +325,9 @@ def main(argv=None) -> int:
     def show(message, category, filename, lineno, file=None, line=None):
         print(f"{PROG}: warning: {message}", file=sys.stderr, flush=True)
 
-    opts = {}
+    import torch
+
+    opts = {"dtype": getattr(torch, args.dtype)}
     if args.max_iter is not None:
         opts["max_iter"] = args.max_iter
     if args.swap_sides:

@@ -22,7 +22,8 @@ from dataclasses import dataclass, field
 from .subjects import MESH_CACHE
 
 __all__ = ["content_sha256", "subject_hashes", "OUTPUT_MODULES", "code_fingerprint",
-           "CohortOptions", "mesh_cache_path", "subject_status", "WRITTEN", "written",
+           "CohortOptions", "DTYPES", "solver_dtype", "mesh_cache_path", "subject_status",
+           "WRITTEN", "written",
            "status_of", "cohort_record", "PrepareTask", "PrepareResult", "prepare_task",
            "warnings_caught", "describe_error"]
 
@@ -99,7 +100,17 @@ def code_fingerprint(package_dir=None) -> str:
 @dataclass
 class CohortOptions:
     """Per-subject flattening options shared by a cohort (as
-    :func:`torch_flatten.pipeline.flatten_subject`)."""
+    :func:`torch_flatten.pipeline.flatten_subject`).
+
+    ``solver_options`` are keywords of :func:`torch_flatten.flatten_batch`; its
+    ``"dtype"`` (a name of :data:`DTYPES` or a torch dtype, stored as the torch dtype)
+    is the solver precision, also :attr:`dtype` by name.
+
+    Raises
+    ------
+    ArgumentError
+        ``solver_options["dtype"]`` is not float32 or float64.
+    """
 
     lam: float = 1.0
     target_tets: int = 6500
@@ -115,14 +126,30 @@ class CohortOptions:
     # Per subject, so it is checked per subject on resume, not part of result_key.
     swap_sides: frozenset = frozenset()
 
+    def __post_init__(self):
+        # The solver precision lives in solver_options["dtype"] as a torch dtype (what
+        # flatten_batch takes); a name ("float32") is accepted and converted.
+        opts = dict(self.solver_options)
+        if "dtype" in opts:
+            opts["dtype"] = solver_dtype(opts["dtype"], "solver_options['dtype']")
+        self.solver_options = opts
+
+    @property
+    def dtype(self) -> str:
+        """The solver precision, ``"float32"`` or ``"float64"`` (the default)."""
+        return str(self.solver_options.get("dtype", "torch.float64")).replace("torch.", "")
+
     def result_key(self) -> dict:
         """Options that change every subject's outputs (not device / workers / batch
-        size, which change results only at rounding level; not ``swap_sides``)."""
+        size, which change results only at rounding level; not ``swap_sides``).  The
+        solver precision is ``dtype``, always present, so that float32 and float64
+        results never pass for each other on resume."""
         from . import __version__
         return {"lam": float(self.lam), "target_tets": int(self.target_tets),
                 "label": self.label, "voxel_size": self.voxel_size, "h": self.h,
                 "solver_options": {k: self.solver_options[k]
-                                   for k in sorted(self.solver_options)},
+                                   for k in sorted(self.solver_options) if k != "dtype"},
+                "dtype": self.dtype,
                 "preview": bool(self.preview), "torch_flatten": __version__,
                 "mesher": self.mesher,
                 "code": code_fingerprint(),
@@ -133,6 +160,30 @@ class CohortOptions:
     def result_hash(self) -> str:
         return hashlib.sha256(json.dumps(self.result_key(), sort_keys=True,
                                          default=str).encode()).hexdigest()
+
+
+#: Solver precisions by name (the ``--dtype`` choices of the command lines).
+DTYPES = ("float32", "float64")
+
+
+def solver_dtype(value, name="dtype"):
+    """The torch dtype of a solver precision given as a name (``"float32"``,
+    ``"float64"``) or a torch dtype.
+
+    Raises
+    ------
+    ArgumentError
+        ``value`` is neither float32 nor float64 (``name`` names the argument).
+    """
+    import torch
+
+    from .errors import ArgumentError
+    if isinstance(value, str) and value in DTYPES:
+        return getattr(torch, value)
+    if value in (torch.float32, torch.float64):
+        return value
+    raise ArgumentError(name, f"must be one of {', '.join(DTYPES)} (or the torch dtype), "
+                              f"got {value!r}")
 
 
 def mesh_cache_path(out, hashes, options) -> str:

@@ -157,6 +157,7 @@ class FlattenEnergy:
         :func:`~torch_flatten.ops.sd_density_backward`.  The template term is a few
         vector ops.  Equal to ``self(x)`` and its autograd gradient to rounding, except on
         inverted tets of zero weight (none in a prepared energy), which count 0 here.
+        Below float64 the energy is ``self(x)`` exactly (one more pass over the tets).
         """
         x = x.detach()
         if self.n_meshes == 1:
@@ -174,6 +175,11 @@ class FlattenEnergy:
         if self.h_row is not None:            # target = side_sign * h: d/dh = -side_sign * gz
             fitted = self.h_row >= 0
             g[:, 2].index_add_(0, self.h_row[fitted], -(self.side_sign * gz)[fitted])
+        if x.dtype != torch.float64:
+            # The line search compares this energy with its trials, self(x): in float32
+            # both must be the one float64 sum of the same terms (the fused kernel
+            # rounds its sum to float32, 4.8e-7 apart at E = 6).
+            e = self(x)
         return e, g
 
     def laplacian(self) -> sp.csr_matrix:

@@ -3,7 +3,8 @@
 
     python scripts/flatten_cohort.py [INPUT] [--out DIR] [--device cpu|cuda] [--workers N]
         [--batch-size B] [--no-resume] [--lam L] [--tets N] [--label N] [--voxel-size MM]
-        [--h MM] [--threshold T] [--max-iter N] [--tol T] [--method M] [--no-preview]
+        [--h MM] [--threshold T] [--max-iter N] [--tol T] [--method M]
+        [--dtype float64|float32] [--no-preview]
         [--swap-sides IDS] [--demo-dir DIR] [--dist-timeout S] [--quiet]
 
 INPUT is a folder or a CSV manifest (:func:`torch_flatten.subjects.discover`); without INPUT a small demo cohort
@@ -27,7 +28,7 @@ import sys
 import time
 
 from ..cohort import PROG, run_cohort
-from ..cohort_cache import CohortOptions
+from ..cohort_cache import DTYPES, CohortOptions
 from ..cohort_dist import Dist, clean_stale_staging, dist_env, out_lock, rank_file
 from ..cohort_summary import (cohort_stats, format_table, reconcile, write_report,
                               write_summary)
@@ -130,6 +131,10 @@ def build_parser(prog="flatten_cohort.py"):
                         "(not reproducible, minutes on fine grids)")
     p.add_argument("--method", default=None, choices=sorted(DIRECTIONS),
                    help="solver direction (default newton; gd is the paper's plain descent)")
+    p.add_argument("--dtype", default="float64", choices=DTYPES,
+                   help="solver precision (default float64; float32 converges to a "
+                        "tolerance that means the same, docs/solver.md); part of the "
+                        "options resume checks, so float32 and float64 results never mix")
     p.add_argument("--no-preview", action="store_true", help="no preview.png per subject")
     p.add_argument("--swap-sides", metavar="IDS", action="append", default=[],
                    help="comma-separated subject ids whose fetal/maternal labels are "
@@ -156,6 +161,7 @@ def _options(args):
         solver["tol"] = float(args.tol)
     if args.method is not None:
         solver["method"] = args.method
+    solver["dtype"] = args.dtype
     swaps = frozenset(i.strip() for a in args.swap_sides for i in a.split(",") if i.strip())
     return CohortOptions(lam=args.lam, target_tets=args.tets, label=args.label,
                          voxel_size=args.voxel_size, h=args.h, solver_options=solver,
