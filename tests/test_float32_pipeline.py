@@ -160,12 +160,14 @@ def test_float32_line_search_reference_is_the_float64_sum(monkeypatch):
 
 # ---- the whole pipeline in float32 ---------------------------------------------------
 
-# Small meshes keep the two solves per family within seconds.
-PIPELINE_TETS = 2500
+# Small meshes keep the two solves per family within seconds (about 6 s of CPU each).
+# Spur and bridge are the families that take the most Newton iterations (12-15 here,
+# 21-39 at the pipeline's 6,500 tets), in both precisions.
+PIPELINE_TETS = 1500
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("family", ["spur", "fov_cut"])
+@pytest.mark.parametrize("family", ["spur", "bridge"])
 def test_float32_pipeline_converges_like_float64_on_a_hard_family(tmp_path, family):
     """NIfTI -> mask -> mesh -> sides -> solve -> resample -> outputs in float32: the
     solve reaches the float64 tolerance within twice the float64 iterations on the same
