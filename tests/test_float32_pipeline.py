@@ -92,13 +92,30 @@ def test_torch_flatten_dtype_option_is_validated(capsys):
     assert "--dtype" in err and "bf16" in err
 
 
-def test_metrics_record_the_solver_dtype():
+def test_torch_flatten_passes_the_dtype_to_the_solver(monkeypatch):
+    from torch_flatten import pipeline
+    from torch_flatten.errors import InputError
+    seen = []
+
+    def fake(*args, **kw):
+        seen.append(kw["solver_options"])
+        raise InputError("s.nii.gz", "stop here")
+    monkeypatch.setattr(pipeline, "flatten_subject", fake)
+    assert main(["s.nii.gz", "--out", "o", "--dtype", "float32", "--quiet"]) == 2
+    assert main(["s.nii.gz", "--out", "o", "--quiet"]) == 2
+    assert [o["dtype"] for o in seen] == [torch.float32, torch.float64]
+
+
+def test_metrics_record_the_solver_dtype_and_float32_is_deterministic():
     import torch_flatten as tf
     from torch_flatten import phantoms as P
     v, t, _ = P.phantom_mesh(P.make_phantom("flat", 0, scale=0.3), spacing=8.0, layers=1)
-    r32 = tf.flatten_mesh(v, t, voxel_size=3.0, dtype=torch.float32, max_iter=2)
-    r64 = tf.flatten_mesh(v, t, voxel_size=3.0, max_iter=2)
+    r32 = tf.flatten_mesh(v, t, voxel_size=3.0, dtype=torch.float32, max_iter=3)
+    again = tf.flatten_mesh(v, t, voxel_size=3.0, dtype=torch.float32, max_iter=3)
+    r64 = tf.flatten_mesh(v, t, voxel_size=3.0, max_iter=3)
     assert (r32.metrics["dtype"], r64.metrics["dtype"]) == ("float32", "float64")
+    assert np.array_equal(r32.verts, again.verts) and r32.h == again.h
+    assert r32.metrics["energy"] == again.metrics["energy"]
 
 
 # ---- what a float32 solve can resolve ------------------------------------------------
