@@ -178,7 +178,7 @@ class FlattenEnergy:
         if x.dtype != torch.float64:
             # The line search compares this energy with its trials, self(x): in float32
             # both must be the one float64 sum of the same terms (the fused kernel
-            # rounds its sum to float32, 4.8e-7 apart at E = 6).
+            # rounds its sum to float32: up to 2.4e-7 off at E = 6).
             e = self(x)
         return e, g
 
