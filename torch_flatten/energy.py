@@ -202,9 +202,10 @@ def rest_laplacian(rest_inv, tets, weights, n_verts) -> sp.csr_matrix:
     rest pose for stretches.
     """
     r = rest_inv.detach().cpu().double().numpy()
-    g = np.einsum("ij,kjl->kil", _B, r)                     # (K, 4, 3)
+    # Batched matmuls rather than einsum: its generic loop costs 3x more here.
+    g = np.matmul(_B, r)                                    # (K, 4, 3)
     w = weights.detach().cpu().double().numpy()
-    local = np.einsum("kil,kjl->kij", g, g) * w[:, None, None]
+    local = np.matmul(g, g.transpose(0, 2, 1)) * w[:, None, None]
     t = tets.detach().cpu().numpy()
     rows = np.repeat(t, 4, axis=1).ravel()
     cols = np.tile(t, (1, 4)).ravel()
