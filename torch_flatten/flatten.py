@@ -11,7 +11,7 @@ from typing import Optional
 import numpy as np
 import torch
 
-from . import _ext
+from . import _ext, ops
 from .align import template_frame
 from .energy import FlattenEnergy, per_mesh_sum
 from .errors import ArgumentError
@@ -594,6 +594,27 @@ def flatten_mesh(verts, tets, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
                          callback=callback, progress=progress)[0]
 
 
+class _DirichletEnergy(FlattenEnergy):
+    """The energy of :func:`relax`: the weighted symmetric Dirichlet term of one mesh
+    alone (no template term), so an evaluation is one fused pass over the tets.
+
+    ``__call__`` (the line search) runs :func:`~torch_flatten.ops.sd_energy_fused`, which
+    sums in float64; in float32 its scalar would be rounded to float32, so float32 keeps
+    the float64-summed path of :class:`~torch_flatten.energy.FlattenEnergy`.
+    """
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        if self.n_meshes != 1 or x.dtype != torch.float64:
+            return super().__call__(x)
+        return ops.sd_energy_fused(x, self.tets, self.rest_inv, self.tet_weight).reshape(1)
+
+    def energy_and_grad(self, x: torch.Tensor):
+        if self.n_meshes != 1:
+            return super().energy_and_grad(x)
+        e, g = ops.sd_energy_and_grad(x.detach(), self.tets, self.rest_inv, self.tet_weight)
+        return e.reshape(1).double(), g
+
+
 @dataclass
 class RelaxResult:
     """Outcome of :func:`relax`: ``verts`` (N, 3), ``energy`` (normalised, minimum 6),
@@ -675,7 +696,7 @@ def relax(init_verts, tets, rest_verts, *, fixed=None, tol=1e-8, max_iter=1000,
         raise MeshError(f"the start map is not injective: {n_bad} inverted tets")
     part = {"rest": rest.verts, "tets": rest.tets, "tet_weight": rest.normalized_volumes(),
             "target": np.zeros(rest.n_verts), "vert_weight": np.zeros(rest.n_verts)}
-    energy = FlattenEnergy.concatenate([part], device=device, dtype=dtype)
+    energy = _DirichletEnergy.concatenate([part], device=device, dtype=dtype)
     x0 = torch.as_tensor(init, dtype=dtype, device=device)
     x, opt, gnorm, final = _run(energy, x0, method=method, tol=tol, rtol=0.0,
                                 max_iter=max_iter, target_energy=target_energy, fixed=fixed,
