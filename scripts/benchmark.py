@@ -13,7 +13,8 @@ Subcommands
 ``slim``     against libigl's SLIM (``pip install libigl``): the same injective but
              distorted start (a phantom twisted 90 degrees about its long axis and
              compressed), each timed to E - 6 < 1e-3 of the volume-weighted symmetric
-             Dirichlet energy.
+             Dirichlet energy, in wall and process CPU seconds (SLIM runs on one thread
+             whatever ``--threads``); ``--load N`` runs N CPU-bound processes alongside.
 ``scale``    one large phantom (default ~1M tets): time, iterations and peak memory.
 ``kernels``  fused kernels vs the torch path (``scripts/bench_kernels.py``).
 ``firstcall`` the first solve in a fresh process against the second (CPU seconds), in
@@ -172,49 +173,140 @@ def sd_energy_np(rest, x, tets):
     return float((vol * d).sum() / vol.sum())
 
 
+def _busy_processes(n):
+    """``n`` CPU-bound child processes (a busy machine); the caller terminates them."""
+    import subprocess
+    return [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
+
+
 def cmd_slim(args):
     import igl
     rows = []
-    for size in args.sizes.split(","):
-        v, t, _ = phantom("bowl", size, seed=args.seed)
-        mesh = tf.TetMesh(v, t)
-        rest, tets = mesh.verts, mesh.tets
-        start = twisted_start(rest)
-        # The twist of the principal frame may be a reflection: keep tets positive.
-        if np.linalg.det(np.linalg.svd(rest - rest.mean(0))[2]) < 0:
-            start[:, 2] *= -1
-        e0 = sd_energy_np(rest, start, tets)
-        target = 6.0 + args.target
-        for method in args.methods.split(","):
-            t0 = time.perf_counter()
-            r = tf.relax(start, tets, rest, target_energy=target, tol=0.0, method=method,
-                         max_iter=args.max_iter, device=args.device)
-            rows.append({"size": size, "tets": len(tets), "solver": f"torch_flatten:{method}",
-                         "iterations": r.iterations, "seconds": time.perf_counter() - t0,
-                         "E-6": r.energy - 6.0, "reached": r.energy <= target, "E0-6": e0 - 6})
-            print(f"  {size} {method}: {r.iterations} it {rows[-1]['seconds']:.2f} s", file=sys.stderr)
-        # SLIM: time only its own calls; our energy evaluation is excluded.
-        t0 = time.perf_counter()
-        data = igl.slim_precompute(np.asfortranarray(rest), np.asfortranarray(tets.astype(np.int32)),
-                                   np.asfortranarray(start), igl.MappingEnergyType.SYMMETRIC_DIRICHLET,
-                                   np.zeros(0, np.int32), np.zeros((0, 3)), 0.0)
-        spent = time.perf_counter() - t0
-        it, e = 0, e0
-        while it < args.max_iter and e > target:
-            t0 = time.perf_counter()
-            x = igl.slim_solve(data, 1)
-            spent += time.perf_counter() - t0
-            it += 1
-            e = sd_energy_np(rest, np.asarray(x), tets)
-        rows.append({"size": size, "tets": len(tets), "solver": "libigl SLIM", "iterations": it,
-                     "seconds": spent, "E-6": e - 6.0, "reached": e <= target, "E0-6": e0 - 6})
-        print(f"  {size} SLIM: {it} it {spent:.2f} s", file=sys.stderr)
+    busy = _busy_processes(args.load)
+    try:
+        for size in args.sizes.split(","):
+            rows += _slim_rows(igl, size, args)
+    finally:
+        for proc in busy:
+            proc.terminate()
+        for proc in busy:
+            proc.wait()
     for r in rows:
         slim = [s for s in rows if s["size"] == r["size"] and s["solver"] == "libigl SLIM"]
         if slim:
             r["speedup_vs_slim"] = f"{slim[0]['seconds'] / r['seconds']:.1f}x"
-    print(fmt_table(rows, ["size", "tets", "solver", "iterations", "seconds", "speedup_vs_slim",
-                           "E0-6", "E-6", "reached"]))
+            r["cpu_speedup_vs_slim"] = f"{slim[0]['cpu_seconds'] / r['cpu_seconds']:.1f}x"
+    print(f"threads {torch.get_num_threads()}, busy processes {args.load}, "
+          f"load average {os.getloadavg()[0]:.1f}")
+    print(fmt_table(rows, ["size", "tets", "solver", "iterations", "runs", "seconds", "cpu_seconds",
+                           "speedup_vs_slim", "cpu_speedup_vs_slim", "E0-6", "E-6", "reached"]))
+    return rows
+
+
+def _relax_profile(start, tets, rest, target, method, args):
+    """Where one ``relax`` spends its CPU time (``cProfile`` with a CPU timer), in
+    milliseconds: the set-up phases per solve, the solver phases per iteration, and one
+    fused energy-and-gradient evaluation of the same mesh (``eval_ms``) as the unit.
+    Function names that exist in earlier trees too, so another checkout can be profiled."""
+    import cProfile
+    import pstats
+    from torch_flatten.energy import FlattenEnergy
+    part = {"rest": rest, "tets": tets, "tet_weight": tf.TetMesh(rest, tets).normalized_volumes(),
+            "target": np.zeros(len(rest)), "vert_weight": np.zeros(len(rest))}
+    unit = _eval_unit(FlattenEnergy.concatenate([part], device=args.device), n=20)["fused"]
+    prof = cProfile.Profile(time.process_time)
+    prof.enable()
+    r = tf.relax(start, tets, rest, target_energy=target, tol=0.0, method=method,
+                 max_iter=args.max_iter, device=args.device)
+    prof.disable()
+    st = pstats.Stats(prof).stats
+    its = max(r.iterations, 1)
+    cum = lambda *spec: _cum(st, *spec)[0]  # noqa: E731
+    total, steps = cum("relax", "flatten"), cum("step", "optim")
+    setup = {"setup_mesh_checks_ms": cum("__post_init__", "mesh") + cum("count_flipped", "metrics"),
+             "setup_energy_ms": cum("concatenate", "energy"),
+             "setup_laplacian_ms": cum("rest_laplacian", "energy"),
+             "setup_factorisation_ms": cum("splu")}
+    setup["setup_other_and_final_ms"] = total - steps - sum(setup.values())
+    out = {"iterations": r.iterations, "eval_ms": 1e3 * unit, "total_ms": 1e3 * total}
+    out.update({k: 1e3 * v for k, v in setup.items()})
+    sec, calls = _cum(st, "energy_and_grad")
+    grads = sec * (calls - 1) / max(calls, 1)          # the last one is at the returned point
+    line = cum("_evaluate", "optim") - grads
+    bound = cum("flip_free_step", "ops")
+    solves = cum("apply_inverse", "optim")
+    direction = cum("__call__", "optim")
+    per_it = {"it_energy_grad_ms": grads, "it_line_search_ms": line, "it_bound_ms": bound,
+              "it_preconditioner_ms": solves, "it_direction_other_ms": direction - solves,
+              "it_python_other_ms": steps - grads - line - bound - direction}
+    out.update({k: 1e3 * v / its for k, v in per_it.items()})
+    out["it_total_ms"] = 1e3 * steps / its
+    return out
+
+
+def _slim_rows(igl, size, args):
+    """``relax`` and SLIM from the same twisted start to the same energy, in wall and
+    process CPU seconds.  SLIM runs once, timed on its own calls only; each ``relax``
+    method runs ``args.repeat`` times, spread over SLIM's run (one run every
+    ``args.interleave`` SLIM iterations, the rest after it), so that both see the same
+    machine, and counts with its median."""
+    v, t, _ = phantom("bowl", size, seed=args.seed)
+    mesh = tf.TetMesh(v, t)
+    rest, tets = mesh.verts, mesh.tets
+    start = twisted_start(rest)
+    # The twist of the principal frame may be a reflection: keep tets positive.
+    if np.linalg.det(np.linalg.svd(rest - rest.mean(0))[2]) < 0:
+        start[:, 2] *= -1
+    e0 = sd_energy_np(rest, start, tets)
+    target = 6.0 + args.target
+    methods = args.methods.split(",")
+    runs = {m: [] for m in methods}
+
+    def ours():
+        for method in methods:
+            t0, c0 = time.perf_counter(), time.process_time()
+            r = tf.relax(start, tets, rest, target_energy=target, tol=0.0, method=method,
+                         max_iter=args.max_iter, device=args.device)
+            runs[method].append((time.perf_counter() - t0, time.process_time() - c0, r))
+
+    ours()
+    # SLIM: time only its own calls; our energy evaluation is excluded.
+    t0, c0 = time.perf_counter(), time.process_time()
+    data = igl.slim_precompute(np.asfortranarray(rest), np.asfortranarray(tets.astype(np.int32)),
+                               np.asfortranarray(start), igl.MappingEnergyType.SYMMETRIC_DIRICHLET,
+                               np.zeros(0, np.int32), np.zeros((0, 3)), 0.0)
+    spent, spent_cpu = time.perf_counter() - t0, time.process_time() - c0
+    it, e = 0, e0
+    while it < args.max_iter and e > target:
+        t0, c0 = time.perf_counter(), time.process_time()
+        x = igl.slim_solve(data, 1)
+        spent += time.perf_counter() - t0
+        spent_cpu += time.process_time() - c0
+        it += 1
+        e = sd_energy_np(rest, np.asarray(x), tets)
+        if it % args.interleave == 0 and len(runs[methods[0]]) < args.repeat:
+            ours()
+    while len(runs[methods[0]]) < args.repeat:
+        ours()
+    rows = []
+    for method in methods:
+        wall, cpu, r = zip(*runs[method])
+        r = r[-1]
+        rows.append({"size": size, "tets": len(tets), "solver": f"torch_flatten:{method}",
+                     "iterations": r.iterations, "seconds": float(np.median(wall)),
+                     "cpu_seconds": float(np.median(cpu)), "runs": len(wall),
+                     "E-6": r.energy - 6.0, "reached": r.energy <= target, "E0-6": e0 - 6})
+        print(f"  {size} {method}: {r.iterations} it, median {rows[-1]['seconds']:.3f} s "
+              f"({rows[-1]['cpu_seconds']:.3f} s CPU) of {len(wall)} runs", file=sys.stderr)
+        if args.profile:
+            prof = _relax_profile(start, tets, rest, target, method, args)
+            rows[-1]["profile"] = prof
+            print("  profile " + json.dumps({k: round(x, 3) for k, x in prof.items()}),
+                  file=sys.stderr, flush=True)
+    rows.append({"size": size, "tets": len(tets), "solver": "libigl SLIM", "iterations": it,
+                 "seconds": spent, "cpu_seconds": spent_cpu, "runs": 1, "E-6": e - 6.0,
+                 "reached": e <= target, "E0-6": e0 - 6})
+    print(f"  {size} SLIM: {it} it {spent:.2f} s ({spent_cpu:.2f} s CPU)", file=sys.stderr)
     return rows
 
 
@@ -416,6 +508,13 @@ def main(argv=None):
     c.add_argument("--methods", default="newton,lbfgs")
     c.add_argument("--target", type=float, default=1e-3, help="stop at E - 6 below this")
     c.add_argument("--max-iter", type=int, default=500)
+    c.add_argument("--repeat", type=int, default=7, help="relax runs per method (median)")
+    c.add_argument("--interleave", type=int, default=10,
+                   help="one relax run per method every this many SLIM iterations")
+    c.add_argument("--profile", action="store_true",
+                   help="one more relax per method under cProfile: set-up and per-iteration phases")
+    c.add_argument("--load", type=int, default=0,
+                   help="CPU-bound processes to run alongside (a busy machine)")
     d = sub.add_parser("scale", parents=[common])
     d.add_argument("--size", default="1M", choices=sorted(SIZES))
     d.add_argument("--shape", default="bowl")
