@@ -15,7 +15,8 @@ namespace torch_flatten {
 // indices in order and adds the entries of its own range.  The summation order of every
 // vertex is the tet order whatever P or the thread count, so the result is bitwise
 // reproducible (and equal to a serial index_add_ in that order).  Each task reads the 4K
-// indices once; P is capped so the redundant index reads stay small beside the kernel.
+// indices once; P is capped so the redundant index reads stay small beside the kernel,
+// and is 1 below 32768 tets, the kernels' grain (a preempted task stalls the join).
 template <typename scalar_t>
 void gather_corner_grads(const scalar_t* buf, const int64_t* tets, int64_t n_tets,
                          int64_t n_verts, scalar_t* out) {
@@ -24,7 +25,7 @@ void gather_corner_grads(const scalar_t* buf, const int64_t* tets, int64_t n_tet
   if (n_tets == 0) return;
   const int64_t n_entries = 4 * n_tets;
   int64_t parts = std::min<int64_t>(at::get_num_threads(), 8);
-  parts = std::max<int64_t>(1, std::min(parts, (n_entries + 65535) / 65536));
+  parts = std::max<int64_t>(1, std::min(parts, (n_entries + 4 * 32768 - 1) / (4 * 32768)));
   at::parallel_for(0, parts, 1, [&](int64_t p0, int64_t p1) {
     for (int64_t p = p0; p < p1; ++p) {
       const int64_t v0 = n_verts * p / parts, v1 = n_verts * (p + 1) / parts;

@@ -15,6 +15,11 @@
 namespace torch_flatten {
 namespace {
 
+// Tets per parallel task: a mesh below it (a few ms of work) runs on one thread.  On a
+// busy machine a preempted worker stalls the join for longer than splitting less
+// saves (docs/solver.md, "relax against SLIM").
+constexpr int64_t kGrain = 32768;
+
 at::Tensor flip_free_step_cpu(const at::Tensor& verts_, const at::Tensor& direction_,
                               const at::Tensor& tets_) {
   auto [v, d] = flip_free_step_inputs(verts_, direction_, tets_);
@@ -28,7 +33,7 @@ at::Tensor flip_free_step_cpu(const at::Tensor& verts_, const at::Tensor& direct
     const scalar_t* p = direction.data_ptr<scalar_t>();
     const int64_t* tp = tets.data_ptr<int64_t>();
     double* o = out.data_ptr<double>();
-    at::parallel_for(0, n_tets, 2048, [&](int64_t k0, int64_t k1) {
+    at::parallel_for(0, n_tets, kGrain, [&](int64_t k0, int64_t k1) {
       for (int64_t k = k0; k < k1; ++k) {
         const int64_t* t = tp + 4 * k;
         check_tet_indices(t, n_verts, k);

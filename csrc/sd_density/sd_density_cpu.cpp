@@ -20,7 +20,10 @@
 namespace torch_flatten {
 namespace {
 
-constexpr int64_t kGrain = 2048;         // tets per parallel task
+// Tets per parallel task: a mesh below it (a few ms of work) runs on one thread.  On a
+// busy machine a preempted worker stalls the join for longer than splitting less
+// saves (docs/solver.md, "relax against SLIM").
+constexpr int64_t kGrain = 32768;
 constexpr int64_t kEnergyChunk = 4096;   // fixed reduction chunk (determinism)
 
 template <typename scalar_t>
@@ -36,7 +39,7 @@ void corner_grads_kernel(const scalar_t* x, const int64_t* tets, const scalar_t*
                          const scalar_t* w, int64_t n_tets, int64_t n_verts, scalar_t* buf,
                          double* partial) {
   const int64_t n_chunks = (n_tets + kEnergyChunk - 1) / kEnergyChunk;
-  at::parallel_for(0, n_chunks, 1, [&](int64_t c0, int64_t c1) {
+  at::parallel_for(0, n_chunks, kGrain / kEnergyChunk, [&](int64_t c0, int64_t c1) {
     for (int64_t c = c0; c < c1; ++c) {
       const int64_t k0 = c * kEnergyChunk, k1 = std::min(n_tets, k0 + kEnergyChunk);
       double acc = 0.0;
@@ -122,7 +125,7 @@ at::Tensor sd_energy_fused_cpu(const at::Tensor& verts_, const at::Tensor& tets_
     const scalar_t* rinv = in.rest_inv.data_ptr<scalar_t>();
     const scalar_t* wp = w.data_ptr<scalar_t>();
     const int64_t* tets = in.tets.data_ptr<int64_t>();
-    at::parallel_for(0, n_chunks, 1, [&](int64_t c0, int64_t c1) {
+    at::parallel_for(0, n_chunks, kGrain / kEnergyChunk, [&](int64_t c0, int64_t c1) {
       for (int64_t c = c0; c < c1; ++c) {
         const int64_t k0 = c * kEnergyChunk, k1 = std::min(n_tets, k0 + kEnergyChunk);
         double acc = 0.0;

@@ -17,7 +17,10 @@
 namespace torch_flatten {
 namespace {
 
-constexpr int64_t kGrain = 2048;  // tets per parallel task
+// Tets per parallel task: a mesh below it (a few ms of work) runs on one thread.  On a
+// busy machine a preempted worker stalls the join for longer than splitting less
+// saves (docs/solver.md, "relax against SLIM").
+constexpr int64_t kGrain = 32768;
 
 template <typename scalar_t>
 inline void load3x3(const scalar_t* p, scalar_t r[3][3]) {
