@@ -174,8 +174,12 @@ def sd_energy_np(rest, x, tets):
 
 
 def _busy_processes(n):
-    """``n`` CPU-bound child processes (a busy machine); the caller terminates them."""
+    """``n`` CPU-bound child processes (a busy machine); the caller terminates them.  A
+    SIGTERM then exits through the caller's ``finally`` rather than orphaning them."""
+    import signal
     import subprocess
+    if n:
+        signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     return [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
 
 
