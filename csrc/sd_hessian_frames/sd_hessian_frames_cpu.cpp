@@ -45,7 +45,9 @@ inline double lane_sqrt(double x) { return std::sqrt(x); }
 inline float lane_sqrt(float x) { return std::sqrt(x); }
 #endif
 
-constexpr int64_t kGrain = 2048;  // tets per parallel task
+// A frame costs about four energy evaluations per tet, so this grain is the work of the
+// other kernels' 32768 tets: smaller meshes run on one thread (csrc/README.md).
+constexpr int64_t kGrain = 8192;
 constexpr int kLanes = 8;         // tets per block
 
 // The lane arrays of one block: m[row][col][lane].
