@@ -187,6 +187,71 @@ def test_flipfreegd_generic_closure_never_inverts():
     assert opt.history[-1]["energy"].item() < e0
 
 
+class _ShortStep:
+    """A deliberately short descent direction (-0.002 g) with a unit first step."""
+    name, unit_step, needs_laplacian, needs_energy = "short", True, False, False
+
+    def __init__(self, expand):
+        self.expand_step = expand
+
+    def setup(self, ctx):
+        pass
+
+    def __call__(self, x, g):
+        return -0.002 * g
+
+    def update(self, s, y, accepted):
+        pass
+
+    def reset(self, meshes):
+        pass
+
+
+@pytest.mark.parametrize("expand", [False, True])
+def test_accepted_unit_steps_expand_while_the_energy_falls(expand):
+    """With expand_step the accepted step t is doubled while E(x0 + t p) keeps falling:
+    checked by evaluating the energy at t/2, t and 2t directly."""
+    v, t, _ = curved_slab_mesh(shape="flat", **SMALL)
+    tets = torch.from_numpy(t)
+    rest = torch.from_numpy(v)
+    rinv = torch.linalg.inv((rest[tets][:, 1:] - rest[tets][:, :1]).transpose(1, 2))
+    w = torch.full((len(t),), 1e-3, dtype=torch.float64)
+    x = rest.clone().requires_grad_(True)
+    opt = tf.FlipFreeGD([x], tets, _ShortStep(expand))
+
+    def energy_at(y):
+        return (ops.sd_energy(y, tets, rinv, w) + (y[:, 2] ** 2).sum()).item()
+
+    def closure():
+        e = ops.sd_energy(x, tets, rinv, w) + (x[:, 2] ** 2).sum()
+        if torch.is_grad_enabled():
+            e.backward()
+        return e
+
+    for _ in range(3):
+        x0 = x.detach().clone()
+        opt.zero_grad()
+        closure()
+        p = -0.002 * x.grad.detach()
+        opt.zero_grad()
+        opt.step(closure)
+        step = float(opt.history[-1]["step"])
+        bound = float(opt.history[-1]["max_step"])
+        assert min_det(x.detach(), t) > 0
+        assert torch.allclose(x.detach(), x0 + step * p, rtol=0, atol=1e-12)
+        if not expand:
+            assert step == 1.0
+            continue
+        assert step in (1.0, 2.0, 4.0, 8.0, 16.0)
+        e = energy_at(x0 + step * p)
+        if step > 1:
+            assert e < energy_at(x0 + step / 2 * p)
+        if step < 16 and 2 * step <= opt.fraction * bound:
+            assert energy_at(x0 + 2 * step * p) >= e
+    if expand:
+        assert float(opt.history[0]["step"]) > 1     # the short step did grow
+
+
 def test_relax_recovers_rigid_map_from_twist():
     v, t, _ = curved_slab_mesh(semi_axes=(30.0, 15.0), half_thickness=5.0, spacing=5.0,
                                layers=2, shape="flat")

@@ -68,6 +68,8 @@ class Direction(Protocol):
     ``g``; ``update(s, y, accepted)`` sees every step ``s``, gradient change ``y`` and the
     (B,) bool meshes that accepted it; ``reset(meshes)`` forgets the memory of (B,) bool
     meshes.  ``timings`` (seconds by phase) is read by the profile, when present.
+    ``expand_step`` (optional, default False) lets the line search double an accepted
+    unit step while the energy keeps falling (:meth:`FlipFreeGD._expand`).
     """
 
     name: str
@@ -299,6 +301,7 @@ class NewtonDirection(LaplacianDirection):
 
     name = "newton"
     needs_energy = True
+    expand_step = True
 
     def __init__(self, cg_max: int = 60, forcing: float = 0.5, scale: float = 8.0):
         super().__init__(scale)
@@ -466,6 +469,9 @@ class FlipFreeGD(torch.optim.Optimizer):
     add_param_group = getattr(torch.optim.Optimizer.add_param_group, "__wrapped__",
                               torch.optim.Optimizer.add_param_group)
 
+    # Doublings of an accepted unit step at most (x16), for directions with expand_step.
+    MAX_EXPANSIONS = 4
+
     def __init__(self, params, tets, direction="preconditioned", *, vert_mesh=None,
                  tet_mesh=None, n_meshes=1, laplacian=None, vert_weight=None, energy=None,
                  fraction=0.9,
@@ -558,6 +564,33 @@ class FlipFreeGD(torch.optim.Optimizer):
         finally:
             self._tick("step", t_step)
 
+    def _expand(self, closure, x0, p, t, accepted, energy, new_energy, slope, bound):
+        """Double the accepted unit steps while the energy keeps falling.
+
+        In a region where the projected Hessian overestimates the curvature (clamped
+        negative modes), Newton's unit step is accepted but short, and the solve crawls
+        for tens of iterations; trying 2t, 4t, ... (each within the flip-free bound and
+        passing Armijo, so injectivity and descent hold as for the first trial) costs one
+        energy evaluation a try.  Where 2t does not lower the energy, t stands.
+
+        Returns ``(t, new_energy, moved)``; ``moved`` says whether ``x`` was written.
+        """
+        x = self.x
+        grow = accepted & (t >= 1)
+        moved = False
+        for _ in range(self.MAX_EXPANSIONS):
+            t2 = t * 2.0
+            grow = grow & (t2 <= self.fraction * bound)
+            if not bool(grow.any()):
+                break
+            x.copy_(x0 + self._spread(torch.where(grow, t2, t).to(x.dtype)) * p)
+            moved = True
+            e = self._evaluate(closure, grad=False)
+            grow = grow & torch.isfinite(e) & (e < new_energy) & (e <= energy + self.armijo * t2 * slope)
+            t = torch.where(grow, t2, t)
+            new_energy = torch.where(grow, e, new_energy)
+        return t, new_energy, moved
+
     def _step(self, closure, t0):
         x, vm, b = self.x, self.vert_mesh, self.n_meshes
         energy = self._evaluate(closure, grad=True)
@@ -630,6 +663,10 @@ class FlipFreeGD(torch.optim.Optimizer):
             t = torch.where(done, t, t * self.backtrack)
         failed = active & ~accepted
         t = torch.where(accepted, t, torch.zeros_like(t))
+        if getattr(self.direction, "expand_step", False) and bool(accepted.any()):
+            t, new_energy, moved = self._expand(closure, x0, p, t, accepted, energy,
+                                                new_energy, slope, bound)
+            settled = settled and not moved
         if not settled:
             x.copy_(x0 + self._spread(t.to(x.dtype)) * p)
         self._tick("line_search", t0)
