@@ -20,6 +20,7 @@ from .frame import (InPlaneFrame, LandmarkLocation, check_landmark, in_plane_fra
 from .mesh import MeshError, TetMesh
 from .metrics import count_flipped, map_metrics
 from .optim import DIRECTIONS, FlipFreeGD, make_direction
+from .precondition import check_preconditioner
 from .sides import label_sides, swap_sides as _swap_sides
 from .template import FETAL, INTERIOR, MATERNAL, RIM, half_height_from_mesh, template_targets
 
@@ -162,13 +163,14 @@ def check_labels(labels, mesh: TetMesh, name="labels"):
 
 def check_solver_args(*, lam=1.0, voxel_size=1.0, h=None, h_init=None, tol=0.0, rtol=0.0,
                       max_iter=None, rim_voxels=5.0, method="newton", dtype=torch.float64,
-                      device=None):
+                      device=None, preconditioner="auto"):
     """Validate the solver arguments of :func:`flatten_batch`; return them normalised.
 
     Raises :class:`~torch_flatten.errors.ArgumentError` naming the argument and the
     allowed range: ``lam``, ``voxel_size``, ``rim_voxels`` finite > 0; ``h``, ``h_init``
     finite > 0 when given; ``tol``, ``rtol`` finite >= 0; ``max_iter`` int >= 1 (or None);
-    ``method`` known; ``dtype`` float32/float64; ``device`` available.
+    ``method`` known; ``dtype`` float32/float64; ``device`` available; ``preconditioner``
+    one of ``"auto"``, ``"lu"``, ``"amg"``.
     """
     return {"lam": check_positive("lam", lam),
             "voxel_size": check_positive("voxel_size", voxel_size),
@@ -178,7 +180,8 @@ def check_solver_args(*, lam=1.0, voxel_size=1.0, h=None, h_init=None, tol=0.0, 
             "max_iter": check_max_iter(max_iter),
             "rim_voxels": check_positive("rim_voxels", rim_voxels),
             "method": check_method(method), "dtype": check_dtype(dtype),
-            "device": check_device(device)}
+            "device": check_device(device),
+            "preconditioner": check_preconditioner(preconditioner)}
 
 
 _OVERRIDES = ("labels", "h", "h_init", "voxel_size", "lam", "swap_sides", "landmark")
@@ -375,13 +378,13 @@ def _side_metrics(info):
 
 
 def _run(energy, x0, *, method, tol, rtol, max_iter, target_energy=None, fixed=None,
-         callback=None, progress=False):
+         callback=None, progress=False, preconditioner="auto"):
     x = x0.clone().requires_grad_(True)
     direction = make_direction(method)
     opt = FlipFreeGD([x], energy.tets, direction, vert_mesh=energy.vert_mesh,
                      tet_mesh=energy.tet_mesh, n_meshes=energy.n_meshes,
                      energy=energy, tol=tol, rtol=rtol,
-                     target_energy=target_energy, fixed=fixed)
+                     target_energy=target_energy, fixed=fixed, preconditioner=preconditioner)
 
     def closure():
         # The solver's one energy path: energy and gradient in one fused pass.
@@ -424,7 +427,8 @@ def _split_history(history, b):
 def flatten_batch(meshes, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
                   method="newton", tol=1e-4, rtol=0.0, max_iter=None, device=None,
                   dtype=torch.float64, rim_voxels=5.0, h_init=None, fit_h=None,
-                  swap_sides=False, landmark=None, callback=None, progress=False):
+                  swap_sides=False, landmark=None, callback=None, progress=False,
+                  preconditioner="auto"):
     """Flatten several meshes in one solver run (concatenated, per-mesh convergence).
 
     Parameters
@@ -450,7 +454,8 @@ def flatten_batch(meshes, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
     """
     args = check_solver_args(lam=lam, voxel_size=voxel_size, h=h, h_init=h_init, tol=tol,
                              rtol=rtol, max_iter=max_iter, rim_voxels=rim_voxels,
-                             method=method, dtype=dtype, device=device)
+                             method=method, dtype=dtype, device=device,
+                             preconditioner=preconditioner)
     lam, voxel_size, h, h_init = args["lam"], args["voxel_size"], args["h"], args["h_init"]
     tol, rtol, max_iter, rim_voxels = args["tol"], args["rtol"], args["max_iter"], args["rim_voxels"]
     device = args["device"]
@@ -481,7 +486,8 @@ def flatten_batch(meshes, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
     t_prep = time.perf_counter() - t0
     t1 = time.perf_counter()
     x, opt, gnorm, final = _run(energy, energy.rest, method=method, tol=tol, rtol=rtol,
-                                max_iter=max_iter, callback=callback, progress=progress)
+                                max_iter=max_iter, callback=callback, progress=progress,
+                                preconditioner=preconditioner)
     t_solve = time.perf_counter() - t1
     x = x.cpu().double().numpy()
     vm = energy.vert_mesh.cpu().numpy()
@@ -528,7 +534,7 @@ def flatten_mesh(verts, tets, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
                  method="newton", tol=1e-4, rtol=0.0, max_iter=None, device=None,
                  dtype=torch.float64, rim_voxels=5.0, h_init=None, fit_h=None,
                  swap_sides=False, rim_vertices=None, landmark=None, callback=None,
-                 progress=False):
+                 progress=False, preconditioner="auto"):
     """Flatten one placenta tet mesh onto the two-plane template.
 
     Parameters
@@ -566,6 +572,10 @@ def flatten_mesh(verts, tets, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
         +x axis seen from the map's centre.  Without it, the patient's superior axis
         points along +y (docs/frame.md).  It must lie within 20 mm of the mesh.
     callback : ``callback(iteration, x, optimizer)`` after every iteration.
+    preconditioner : how the rest-Laplacian metric is inverted by ``"newton"``,
+        ``"lbfgs"`` and ``"preconditioned"``: ``"lu"`` (exact sparse LU), ``"amg"`` (one
+        algebraic-multigrid V-cycle, linear cost for large meshes) or ``"auto"`` (AMG from
+        :data:`~torch_flatten.precondition.AMG_MIN_VERTS` vertices on; docs/solver.md).
 
     Returns
     -------
@@ -580,7 +590,8 @@ def flatten_mesh(verts, tets, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
         A bad argument value: ``lam``, ``voxel_size``, ``rim_voxels`` must be finite and
         > 0, ``h`` / ``h_init`` finite and > 0 when given, ``tol`` and ``rtol`` finite and
         >= 0, ``max_iter`` an integer >= 1, ``method`` a known name, ``dtype`` float32 or
-        float64, ``device`` one that exists; ``labels`` as :func:`check_labels` says;
+        float64, ``device`` one that exists, ``preconditioner`` not ``"auto"``, ``"lu"``
+        or ``"amg"``; ``labels`` as :func:`check_labels` says;
         ``landmark`` not three finite numbers or farther than 20 mm from the mesh.
     MeshError
         A mesh that cannot be flattened: tets of both orientations (a tangled mesh),
@@ -591,7 +602,8 @@ def flatten_mesh(verts, tets, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
                          voxel_size=voxel_size, method=method, tol=tol, rtol=rtol,
                          max_iter=max_iter, device=device, dtype=dtype, rim_voxels=rim_voxels,
                          h_init=h_init, fit_h=fit_h, swap_sides=swap_sides,
-                         callback=callback, progress=progress)[0]
+                         callback=callback, progress=progress,
+                         preconditioner=preconditioner)[0]
 
 
 @dataclass
@@ -610,7 +622,8 @@ class RelaxResult:
 
 
 def relax(init_verts, tets, rest_verts, *, fixed=None, tol=1e-8, max_iter=1000,
-          target_energy=None, method="lbfgs", device=None, dtype=torch.float64, callback=None):
+          target_energy=None, method="lbfgs", device=None, dtype=torch.float64, callback=None,
+          preconditioner="auto"):
     """Minimise the volume-weighted symmetric Dirichlet energy alone from an injective map.
 
     Parameters
@@ -624,6 +637,7 @@ def relax(init_verts, tets, rest_verts, *, fixed=None, tol=1e-8, max_iter=1000,
     target_energy : stop once the energy (normalised so its minimum is 6) is at or below.
     method : direction (``"lbfgs"`` default: fastest from twisted starts, see
         ``scripts/benchmark.py slim``; ``"newton"``, ``"preconditioned"``, ``"gd"``).
+    preconditioner : ``"auto"``, ``"lu"`` or ``"amg"``, as in :func:`flatten_mesh`.
 
     Returns
     -------
@@ -634,7 +648,7 @@ def relax(init_verts, tets, rest_verts, *, fixed=None, tol=1e-8, max_iter=1000,
     ArgumentError
         ``tol`` < 0 or not finite, ``max_iter`` < 1, an unknown ``method``, a ``dtype``
         other than float32/float64, an unavailable ``device``, a non-finite
-        ``target_energy`` or ``fixed`` indices out of range.
+        ``target_energy``, ``fixed`` indices out of range or an unknown ``preconditioner``.
     MeshError
         An unusable rest mesh or a start that is not injective.
     """
@@ -644,6 +658,7 @@ def relax(init_verts, tets, rest_verts, *, fixed=None, tol=1e-8, max_iter=1000,
     if max_iter is None:
         max_iter = DEFAULT_MAX_ITER.get(method if isinstance(method, str) else "", 1000)
     check_method(method)
+    check_preconditioner(preconditioner)
     dtype = check_dtype(dtype)
     device = check_device(device)
     if target_energy is not None:
@@ -679,7 +694,7 @@ def relax(init_verts, tets, rest_verts, *, fixed=None, tol=1e-8, max_iter=1000,
     x0 = torch.as_tensor(init, dtype=dtype, device=device)
     x, opt, gnorm, final = _run(energy, x0, method=method, tol=tol, rtol=0.0,
                                 max_iter=max_iter, target_energy=target_energy, fixed=fixed,
-                                callback=callback)
+                                callback=callback, preconditioner=preconditioner)
     return RelaxResult(verts=x.cpu().double().numpy(), energy=float(final[0]),
                        iterations=int(opt.iterations[0]), converged=bool(opt.converged[0]),
                        stop_reason=opt.stop_reason[0], grad_norm=float(gnorm[0]),

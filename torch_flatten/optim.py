@@ -18,12 +18,12 @@ from typing import Optional, Protocol, runtime_checkable
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 import torch
 
 from . import ops
 from .energy import per_mesh_sum
 from .errors import ArgumentError
+from .precondition import check_preconditioner, make_preconditioner
 
 __all__ = ["FlipFreeGD", "Direction", "DirectionContext", "GradientDirection", "LaplacianDirection", "LBFGSDirection",
            "NewtonDirection",
@@ -46,6 +46,8 @@ class DirectionContext:
     energy : the :class:`~torch_flatten.energy.FlattenEnergy`; set when
         ``direction.needs_energy``.
     fixed : (F,) int64 numpy indices of vertices that do not move, or None.
+    preconditioner : how the Laplacian directions apply ``P^{-1}``: ``"auto"``, ``"lu"``
+        or ``"amg"`` (:func:`torch_flatten.precondition.make_preconditioner`).
     """
 
     vert_mesh: torch.Tensor
@@ -55,6 +57,7 @@ class DirectionContext:
     template_hessian: Optional[sp.spmatrix] = None
     energy: Optional[object] = None
     fixed: Optional[np.ndarray] = None
+    preconditioner: str = "auto"
 
 
 @runtime_checkable
@@ -119,8 +122,9 @@ class LaplacianDirection:
     Hessian at the identity for stretches, so the natural first trial step is 1.  One
     factorisation serves all three coordinates (``T`` is small next to ``c L`` and only
     keeps z regular): it halves the set-up and the solves against a separate x/y factor,
-    for a few more CG iterations (``docs/solver.md``).  Sparse LU in symmetric mode with a
-    minimum-degree ordering of ``P + P^T`` (less fill than the default column ordering);
+    for a few more CG iterations (``docs/solver.md``).  ``P^{-1}`` is applied by the
+    preconditioner that ``ctx.preconditioner`` names (:mod:`torch_flatten.precondition`:
+    an exact sparse LU factor, or one algebraic-multigrid V-cycle for large meshes);
     fixed vertices get identity rows.
 
     Parameters
@@ -150,18 +154,18 @@ class LaplacianDirection:
         m = (lap + tpl + sp.diags(np.full(n, eps))).tocsr()
         if ctx.fixed is not None:
             m = _identity_rows(m, ctx.fixed)
-        self.solve = spla.splu(sp.csc_matrix(m), permc_spec="MMD_AT_PLUS_A",
-                               diag_pivot_thresh=0.0, options=dict(SymmetricMode=True)).solve
+        self.preconditioner = make_preconditioner(ctx.preconditioner, m)
         self._tick("factorisation", t0)
 
     def _tick(self, phase, t0):
         self.timings[phase] = self.timings.get(phase, 0.0) + time.perf_counter() - t0
 
     def apply_inverse(self, g):
-        """``P^{-1} g`` for (N, 3) ``g`` (solved on the CPU, returned on g's device)."""
+        """``P^{-1} g`` for (N, 3) ``g`` (solved on the CPU, returned on g's device; an
+        approximation of it with ``"amg"``)."""
         t0 = time.perf_counter()
         a = g.detach().cpu().double().numpy()
-        out = torch.from_numpy(self.solve(a)).to(device=g.device, dtype=g.dtype)
+        out = torch.from_numpy(self.preconditioner.solve(a)).to(device=g.device, dtype=g.dtype)
         self._tick("preconditioner", t0)
         return out
 
@@ -397,6 +401,10 @@ class FlipFreeGD(torch.optim.Optimizer):
     A bad option raises :class:`~torch_flatten.errors.ArgumentError` naming it.
     target_energy : stop when the energy is at or below it (scalar or (B,)).
     fixed : (F,) indices of vertices that do not move.
+    preconditioner : how the Laplacian directions (``"preconditioned"``, ``"lbfgs"``,
+        ``"newton"``) apply ``P^{-1}``: ``"lu"`` (exact sparse LU), ``"amg"`` (one
+        algebraic-multigrid V-cycle) or ``"auto"`` (AMG from
+        :data:`~torch_flatten.precondition.AMG_MIN_VERTS` vertices on, else LU).
 
     ``step(closure)``: ``closure()`` returns the (B,) energies (or a scalar for B = 1) of the
     current positions and, when ``torch.is_grad_enabled()``, calls ``backward`` on their
@@ -418,7 +426,8 @@ class FlipFreeGD(torch.optim.Optimizer):
                  tet_mesh=None, n_meshes=1, laplacian=None, vert_weight=None, energy=None,
                  fraction=0.9,
                  armijo=1e-4, backtrack=0.5, max_backtracks=60, tol=0.0, rtol=0.0,
-                 target_energy=None, fixed=None):
+                 target_energy=None, fixed=None, preconditioner="auto"):
+        check_preconditioner(preconditioner)
         _check_options(fraction=fraction, armijo=armijo, backtrack=backtrack,
                        max_backtracks=max_backtracks, tol=tol, rtol=rtol, n_meshes=n_meshes)
         super().__init__(params, dict(fraction=fraction))
@@ -458,7 +467,7 @@ class FlipFreeGD(torch.optim.Optimizer):
             vert_weight=(np.zeros(n) if vert_weight is None
                          else np.asarray(torch.as_tensor(vert_weight).cpu().double())),
             template_hessian=tpl, energy=energy,
-            fixed=None if fixed is None else np.asarray(fixed))
+            fixed=None if fixed is None else np.asarray(fixed), preconditioner=preconditioner)
         self.direction.setup(ctx)
         b = self.n_meshes
         self.converged = torch.zeros(b, dtype=torch.bool, device=dev)

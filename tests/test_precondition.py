@@ -1,0 +1,223 @@
+"""The rest-Laplacian preconditioners (LU and algebraic multigrid) and their selection."""
+import numpy as np
+import pytest
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+import torch
+
+import torch_flatten as tf
+from torch_flatten import precondition as pc
+from torch_flatten.energy import FlattenEnergy
+from torch_flatten.metrics import count_flipped
+from torch_flatten.optim import _identity_rows
+from torch_flatten.phantoms import curved_slab_mesh
+
+SMALL = dict(semi_axes=(30.0, 20.0), half_thickness=6.0, layers=2, radius=60.0)
+
+
+@pytest.fixture(scope="module")
+def bowl():
+    return curved_slab_mesh(shape="bowl", spacing=3.0, **SMALL)        # 741 vertices
+
+
+def _metric(v, t, fit_h=False, n=1):
+    """``8 L + T + eps I`` assembled by hand from the energy's parts, as a scipy matrix."""
+    parts = []
+    for b in range(n):
+        sign = np.where(v[:, 2] > v[:, 2].mean(), 1.0, -1.0)
+        w = np.full(len(v), 1.0 / len(v))
+        parts.append({"rest": v * (1 + 0.1 * b), "tets": t,
+                      "tet_weight": np.full(len(t), 1.0 / len(t)), "target": sign * 3.0,
+                      "vert_weight": w, "fit_h": fit_h, "h0": 2.5, "side_sign": sign})
+    e = FlattenEnergy.concatenate(parts)
+    lap = 8.0 * e.laplacian()
+    eps = 1e-9 * float(lap.diagonal().mean())
+    return (lap + e.template_hessian() + eps * sp.identity(lap.shape[0])).tocsr()
+
+
+def _rhs(n, seed=0):
+    return np.random.default_rng(seed).standard_normal((n, 3))
+
+
+def _cg_iterations(m, prec, b):
+    """CG on ``m x = b`` (one column) preconditioned by ``prec``: (x, iterations, info)."""
+    n = m.shape[0]
+    op = spla.LinearOperator((n, n), matvec=lambda y: prec.solve(y.reshape(-1, 1))[:, 0])
+    count = [0]
+    x, info = spla.cg(m, b, M=op, rtol=1e-8, atol=0.0, maxiter=200,
+                      callback=lambda _: count.__setitem__(0, count[0] + 1))
+    return x, count[0], info
+
+
+# ---- the preconditioners against dense linear algebra ------------------------------------
+def test_both_follow_the_protocol(bowl):
+    m = _metric(*bowl[:2])
+    for cls in (pc.LUPreconditioner, pc.AMGPreconditioner):
+        p = cls(m)
+        assert isinstance(p, pc.Preconditioner) and p.name in pc.PRECONDITIONERS
+
+
+def test_lu_is_the_exact_inverse(bowl):
+    m = _metric(*bowl[:2], fit_h=True)
+    b = _rhs(m.shape[0])
+    x = pc.LUPreconditioner(m).solve(b)
+    assert np.allclose(m @ x, b, atol=1e-9 * np.abs(b).max())
+
+
+def test_one_v_cycle_cuts_the_residual_by_a_fixed_factor(bowl):
+    m = _metric(*bowl[:2])
+    amg = pc.AMGPreconditioner(m)
+    assert len(amg.levels) >= 2                  # a real hierarchy, not one dense solve
+    b = _rhs(m.shape[0])
+    r = np.linalg.norm(b - m @ amg.solve(b), axis=0) / np.linalg.norm(b, axis=0)
+    assert np.all(r < 0.3)                       # measured about 0.13 on these meshes
+
+
+@pytest.mark.parametrize("fit_h", [False, True])
+def test_cg_with_one_v_cycle_solves_to_1e_8(bowl, fit_h):
+    m = _metric(*bowl[:2], fit_h=fit_h)
+    amg = pc.AMGPreconditioner(m)
+    assert amg.dense.size == int(fit_h)          # the fitted-h row is split off
+    b = _rhs(m.shape[0], 1)[:, 0]
+    x, its, info = _cg_iterations(m, amg, b)
+    exact = np.linalg.solve(m.toarray(), b)
+    assert info == 0 and its <= 25               # an unpreconditioned CG needs hundreds
+    assert np.linalg.norm(x - exact) <= 1e-6 * np.linalg.norm(exact)
+    assert np.linalg.norm(m @ x - b) <= 1e-8 * np.linalg.norm(b)
+
+
+@pytest.mark.parametrize("fit_h", [False, True])
+def test_v_cycle_is_symmetric_positive_definite(bowl, fit_h):
+    """CG needs an SPD preconditioner: u.M b = b.M u and b.M b > 0."""
+    m = _metric(*bowl[:2], fit_h=fit_h)
+    amg = pc.AMGPreconditioner(m)
+    u, b = _rhs(m.shape[0], 2), _rhs(m.shape[0], 3)
+    ub, bu = np.sum(u * amg.solve(b), 0), np.sum(b * amg.solve(u), 0)
+    assert np.allclose(ub, bu, rtol=1e-10, atol=1e-12 * np.abs(ub).max())
+    assert np.all(np.sum(b * amg.solve(b), 0) > 0)
+
+
+@pytest.mark.parametrize("n", [1, 2])
+def test_dense_rows_are_eliminated_exactly(n):
+    """With a one-level hierarchy the V-cycle is an exact solve, so the split of the
+    fitted-h rows (one per mesh, in separate components) must give exactly P^{-1}."""
+    m = _metric(*curved_slab_mesh(shape="bowl", spacing=5.0, **SMALL)[:2], fit_h=True, n=n)
+    amg = pc.AMGPreconditioner(m, max_coarse=10 ** 6)
+    assert len(amg.levels) == 1 and amg.dense.size == n
+    b = _rhs(m.shape[0], 4)
+    assert np.allclose(amg.solve(b), np.linalg.solve(m.toarray(), b), rtol=1e-7,
+                       atol=1e-9 * np.abs(np.linalg.solve(m.toarray(), b)).max())
+
+
+def test_fixed_vertices_keep_identity_rows(bowl):
+    m = _metric(*bowl[:2])
+    fixed = np.arange(0, m.shape[0], 7)
+    mf = _identity_rows(m, fixed)
+    b = _rhs(m.shape[0], 5)
+    for p in (pc.LUPreconditioner(mf), pc.AMGPreconditioner(mf)):
+        x = p.solve(b)
+        assert np.array_equal(x[fixed], b[fixed]) if p.name == "amg" else \
+            np.allclose(x[fixed], b[fixed], rtol=1e-12)
+    x, its, info = _cg_iterations(mf, pc.AMGPreconditioner(mf), b[:, 0])
+    assert info == 0 and np.linalg.norm(mf @ x - b[:, 0]) <= 1e-8 * np.linalg.norm(b[:, 0])
+
+
+def test_inputs_any_layout_and_empty_columns(bowl):
+    m = _metric(*bowl[:2], fit_h=True)
+    amg = pc.AMGPreconditioner(m)
+    b = _rhs(m.shape[0], 6)
+    ref = amg.solve(b)
+    assert np.array_equal(amg.solve(np.asfortranarray(b)), ref)
+    wide = np.repeat(b, 2, axis=1)[:, ::2]                 # non-contiguous view of b
+    assert not wide.flags.c_contiguous and np.array_equal(amg.solve(wide), ref)
+    assert np.allclose(amg.solve(b[:, 1]), ref[:, 1], rtol=1e-13, atol=0)  # a vector
+    assert amg.solve(np.zeros((m.shape[0], 0))).shape == (m.shape[0], 0)
+    assert np.array_equal(amg.solve(np.zeros_like(b)), np.zeros_like(b))
+
+
+def test_deterministic_set_up_and_application(bowl):
+    m = _metric(*bowl[:2], fit_h=True)
+    b = _rhs(m.shape[0], 7)
+    assert np.array_equal(pc.AMGPreconditioner(m).solve(b), pc.AMGPreconditioner(m).solve(b))
+
+
+# ---- selection and arguments -------------------------------------------------------------
+def test_auto_rule_switches_at_the_threshold():
+    assert pc.choose_preconditioner("auto", pc.AMG_MIN_VERTS - 1) == "lu"
+    assert pc.choose_preconditioner("auto", pc.AMG_MIN_VERTS) == "amg"
+    assert pc.choose_preconditioner("lu", 10 ** 9) == "lu"
+    assert pc.choose_preconditioner("amg", 10) == "amg"
+
+
+def _solver(v, t, preconditioner, method="newton"):
+    """FlipFreeGD on a small energy, to read which preconditioner its direction built."""
+    e = FlattenEnergy.concatenate([{"rest": v, "tets": t, "tet_weight": np.full(len(t), 1.0 / len(t)),
+                                    "target": np.zeros(len(v)), "vert_weight": np.zeros(len(v))}])
+    x = e.rest.clone().requires_grad_(True)
+    return tf.FlipFreeGD([x], e.tets, method, energy=e, preconditioner=preconditioner)
+
+
+def test_solver_builds_the_chosen_preconditioner(bowl, monkeypatch):
+    v, t, _ = bowl
+    assert _solver(v, t, "auto").direction.preconditioner.name == "lu"   # 741 < threshold
+    assert _solver(v, t, "amg", "lbfgs").direction.preconditioner.name == "amg"
+    monkeypatch.setattr(pc, "AMG_MIN_VERTS", 100)
+    assert _solver(v, t, "auto").direction.preconditioner.name == "amg"
+
+
+def test_bad_preconditioner_names_the_argument(bowl):
+    v, t, _ = bowl
+    for call in (lambda: tf.flatten_mesh(v, t, preconditioner="ilu"),
+                 lambda: tf.flatten_batch([(v, t)], preconditioner=None),
+                 lambda: tf.relax(v, t, v, preconditioner="LU"),
+                 lambda: _solver(v, t, 3)):
+        with pytest.raises(tf.ArgumentError, match="preconditioner"):
+            call()
+    m = _metric(v, t)
+    for key, bad in (("sweeps", 0), ("max_coarse", 1.5), ("sweeps", True)):
+        with pytest.raises(tf.ArgumentError, match=key):
+            pc.AMGPreconditioner(m, **{key: bad})
+
+
+# ---- whole solves ------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def coarse_bowl():
+    return curved_slab_mesh(shape="bowl", spacing=5.0, **SMALL)        # 303 vertices
+
+
+@pytest.mark.parametrize("method", ["newton", pytest.param("lbfgs", marks=pytest.mark.slow)])
+def test_amg_solve_reaches_the_lu_minimum_without_a_flip(coarse_bowl, method):
+    v, t, _ = coarse_bowl
+    kw = dict(voxel_size=2.0, method=method, tol=1e-6)
+    lu = tf.flatten_mesh(v, t, preconditioner="lu", **kw)
+    amg = tf.flatten_mesh(v, t, preconditioner="amg", **kw)
+    assert lu.converged and amg.converged and amg.grad_norm < 1e-6
+    assert amg.metrics["flipped_tets"] == 0
+    assert abs(amg.metrics["energy"] - lu.metrics["energy"]) <= 1e-9 * lu.metrics["energy"]
+    assert amg.iterations <= 2 * lu.iterations
+    again = tf.flatten_mesh(v, t, preconditioner="amg", **kw)
+    assert np.array_equal(again.verts, amg.verts)           # deterministic, bitwise
+
+
+def test_amg_batch_equals_single_solves(coarse_bowl):
+    v, t, _ = coarse_bowl
+    v2, t2, _ = curved_slab_mesh(shape="wrap", spacing=5.0, **SMALL)
+    kw = dict(voxel_size=2.0, tol=1e-6, preconditioner="amg")
+    batch = tf.flatten_batch([(v, t), (v2, t2)], **kw)
+    for (vv, tt), b in zip([(v, t), (v2, t2)], batch):
+        s = tf.flatten_mesh(vv, tt, **kw)
+        assert b.converged and b.metrics["flipped_tets"] == 0
+        assert abs(b.metrics["energy"] - s.metrics["energy"]) <= 1e-9 * s.metrics["energy"]
+
+
+def test_relax_with_fixed_vertices_and_amg():
+    v, t, _ = curved_slab_mesh(semi_axes=(20.0, 15.0), half_thickness=5.0, spacing=4.0,
+                               layers=2, shape="flat")
+    start = v * np.array([1.3, 1.0, 0.8])
+    fixed = np.flatnonzero(v[:, 0] == v[:, 0].min())
+    lu = tf.relax(start, t, v, fixed=fixed, tol=1e-7, preconditioner="lu")
+    amg = tf.relax(start, t, v, fixed=fixed, tol=1e-7, preconditioner="amg")
+    assert lu.converged and amg.converged
+    assert np.array_equal(amg.verts[fixed], start[fixed])
+    assert abs(amg.energy - lu.energy) <= 1e-10 * lu.energy
+    assert count_flipped(amg.verts, t) == 0

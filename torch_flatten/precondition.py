@@ -1,0 +1,245 @@
+"""Preconditioners for the rest-Laplacian metric ``P = c L + T + eps I`` of the solver.
+
+The Laplacian-preconditioned directions of :mod:`torch_flatten.optim` apply ``P^{-1}`` to
+(N, 3) fields: once per L-BFGS / preconditioned step and once per CG iteration of a Newton
+step.  Two implementations follow the :class:`Preconditioner` protocol:
+
+- :class:`LUPreconditioner`: the exact inverse, a sparse LU factor (SuperLU).  Cheapest for
+  small meshes; its fill grows superlinearly with the mesh (26 M non-zeros at 59k vertices).
+- :class:`AMGPreconditioner`: one symmetric V-cycle of smoothed-aggregation algebraic
+  multigrid (``pyamg``) on the scalar matrix, applied to x, y and z.  Linear set-up and
+  application cost; an approximation of ``P^{-1}`` that is symmetric positive definite, so
+  CG stays valid.
+
+:func:`make_preconditioner` picks one by name, ``"auto"`` by the number of vertices
+(:data:`AMG_MIN_VERTS`; ``docs/solver.md`` has the crossover measurement).
+"""
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from scipy.sparse.csgraph import connected_components
+
+from .errors import ArgumentError
+
+__all__ = ["Preconditioner", "LUPreconditioner", "AMGPreconditioner", "PRECONDITIONERS",
+           "AMG_MIN_VERTS", "check_preconditioner", "choose_preconditioner",
+           "make_preconditioner"]
+
+#: ``"auto"`` uses algebraic multigrid from this many rows (vertices) of ``P`` on.
+AMG_MIN_VERTS = 40_000
+
+PRECONDITIONERS = ("auto", "lu", "amg")
+
+
+@runtime_checkable
+class Preconditioner(Protocol):
+    """An approximation of ``P^{-1}``, symmetric positive definite, set up from ``P``.
+
+    ``name`` labels it (``"lu"``, ``"amg"``); ``solve(b)`` maps an (N, 3) float64 array
+    to the (N, 3) float64 array ``P^{-1} b`` (or its approximation), one column per
+    coordinate.  The same ``b`` gives the same result, bitwise.
+    """
+
+    name: str
+
+    def solve(self, b: np.ndarray) -> np.ndarray: ...
+
+
+class LUPreconditioner:
+    """Exact ``P^{-1}`` by sparse LU (SuperLU) in symmetric mode.
+
+    A minimum-degree ordering of ``P + P^T`` makes less fill than the default column
+    ordering; the diagonal is taken as pivot (``P`` is symmetric positive definite).
+
+    Parameters
+    ----------
+    m : (N, N) symmetric positive definite sparse matrix.
+    """
+
+    name = "lu"
+
+    def __init__(self, m: sp.spmatrix):
+        self.n = m.shape[0]
+        self._lu = spla.splu(sp.csc_matrix(m), permc_spec="MMD_AT_PLUS_A",
+                             diag_pivot_thresh=0.0, options=dict(SymmetricMode=True))
+
+    @property
+    def nnz(self) -> int:
+        """Non-zeros of the factor (L and U)."""
+        return int(self._lu.L.nnz + self._lu.U.nnz)
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        """(N, 3) ``P^{-1} b`` of (N, 3) float64 ``b``."""
+        return self._lu.solve(np.asarray(b, dtype=np.float64))
+
+
+class AMGPreconditioner:
+    """One V-cycle of smoothed-aggregation multigrid (``pyamg``) per application.
+
+    The hierarchy is built once on the scalar matrix (standard aggregation, symmetric
+    strength, Jacobi-smoothed prolongation with Gershgorin weights, near-null space the
+    constants; no random start, so the set-up is deterministic).  A V-cycle starts from
+    zero, pre-smooths with ``sweeps`` forward Gauss-Seidel sweeps, post-smooths with as
+    many backward ones (the adjoint, so the cycle is a symmetric operator) and solves the
+    coarsest level exactly (dense).  The three columns
+    share the restriction, prolongation and residual products.
+
+    Rows with many more non-zeros than the others (the fitted-``h`` row of the template
+    term couples to every fetal and maternal vertex) would make the coarse levels dense.
+    They are split off: with ``P = [[A, C], [C^T, D]]`` and ``M`` the V-cycle for ``A``,
+    ``solve`` applies the exact inverse of ``[[M^{-1}, C], [C^T, D]]`` through its Schur
+    complement ``D - C^T M C``, which is again symmetric positive definite.
+
+    Parameters
+    ----------
+    m : (N, N) symmetric positive definite sparse matrix.
+    sweeps : Gauss-Seidel sweeps before and after the coarse correction, per level.
+    max_coarse : the coarsest level has at most about this many rows.
+
+    Raises
+    ------
+    ArgumentError
+        ``sweeps`` or ``max_coarse`` not an integer >= 1.
+    """
+
+    name = "amg"
+
+    def __init__(self, m: sp.spmatrix, *, sweeps: int = 1, max_coarse: int = 64):
+        import pyamg                        # set-up only: a small import, kept lazy
+        for key, v in (("sweeps", sweeps), ("max_coarse", max_coarse)):
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise ArgumentError(key, f"must be an integer >= 1, got {v!r}")
+        m = sp.csr_matrix(m, dtype=np.float64)
+        m.sum_duplicates()
+        m.sort_indices()
+        self.n = n = m.shape[0]
+        self.sweeps = int(sweeps)
+        row_nnz = np.diff(m.indptr)
+        dense = np.flatnonzero(row_nnz > max(64, 16 * int(np.median(row_nnz)) if n else 64))
+        self.dense = dense
+        if dense.size:
+            keep = np.ones(n)
+            keep[dense] = 0.0
+            kd = sp.diags(keep)
+            a = (kd @ m @ kd + sp.diags(m.diagonal() * (1.0 - keep))).tocsr()
+            self._c = (kd @ m[:, dense]).tocsr()          # (N, k), zero on the dense rows
+            self._d = m[dense][:, dense].toarray()        # (k, k)
+        else:
+            a = m
+        # Gershgorin ("local") weights for the prolongation smoother: the default global
+        # weight comes from a spectral-radius estimate started from a random vector.
+        ml = pyamg.smoothed_aggregation_solver(
+            a, symmetry="hermitian", max_coarse=int(max_coarse), coarse_solver="pinv",
+            smooth=("jacobi", {"omega": 4.0 / 3.0, "weighting": "local"}),
+            presmoother=("gauss_seidel", {"sweep": "forward"}),
+            postsmoother=("gauss_seidel", {"sweep": "backward"}))
+        self.levels = [(lv.A.tocsr(), getattr(lv, "P", None), getattr(lv, "R", None))
+                       for lv in ml.levels]
+        self._coarse = _coarse_inverse(self.levels[-1][0].toarray())
+        self.operator_complexity = float(ml.operator_complexity())
+        if dense.size:
+            self._w = self._low_rank_columns(a)
+            s = self._d - self._c.T @ self._w
+            s = 0.5 * (s + s.T)
+            self._s_chol = np.linalg.cholesky(s)          # LinAlgError: not SPD
+
+    def _low_rank_columns(self, a):
+        """(N, k) ``M C``.  ``M`` acts on the connected components of ``A`` separately,
+        so dense columns whose supports lie in disjoint components share one V-cycle."""
+        _, comp = connected_components(a, directed=False)
+        c = self._c.tocsc()
+        w = np.zeros((self.n, c.shape[1]))
+        groups = []                                        # [(columns, components used)]
+        for j in range(c.shape[1]):
+            comps = set(comp[c.indices[c.indptr[j]:c.indptr[j + 1]]].tolist())
+            for cols, used in groups:
+                if not (comps & used):
+                    cols.append(j)
+                    used |= comps
+                    break
+            else:
+                groups.append(([j], comps))
+        for cols, _ in groups:
+            mc = self._vcycle(np.asarray(c[:, cols].sum(axis=1)))[:, 0]
+            for j in cols:
+                rows = np.isin(comp, comp[c.indices[c.indptr[j]:c.indptr[j + 1]]])
+                w[rows, j] = mc[rows]
+        return w
+
+    def _vcycle(self, b: np.ndarray) -> np.ndarray:
+        """One V-cycle from zero for (n, q) ``b``; returns (n, q) float64."""
+        from pyamg import amg_core
+        rhs = [np.asfortranarray(b, dtype=np.float64)]
+        xs = []
+        for a, _, r in self.levels[:-1]:
+            x = np.zeros_like(rhs[-1], order="F")
+            bb = rhs[-1]
+            n = a.shape[0]
+            for j in range(bb.shape[1]):
+                xj, bj = x[:, j], bb[:, j]
+                for _ in range(self.sweeps):
+                    amg_core.gauss_seidel(a.indptr, a.indices, a.data, xj, bj, 0, n, 1)
+            xs.append(x)
+            rhs.append(np.asfortranarray(r @ (bb - a @ x)))
+        e = self._coarse @ rhs[-1]
+        for (a, p, _), x, bb in zip(reversed(self.levels[:-1]), reversed(xs), reversed(rhs[:-1])):
+            x += p @ e
+            n = a.shape[0]
+            for j in range(bb.shape[1]):
+                xj, bj = x[:, j], bb[:, j]
+                for _ in range(self.sweeps):
+                    amg_core.gauss_seidel(a.indptr, a.indices, a.data, xj, bj, n - 1, -1, -1)
+            e = x
+        return np.ascontiguousarray(e)
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        """(N, 3) approximation of ``P^{-1} b`` for (N, 3) float64 ``b``."""
+        b = np.asarray(b, dtype=np.float64)
+        if b.ndim == 1:
+            return self.solve(b[:, None])[:, 0]
+        if not self.dense.size:
+            return self._vcycle(b)
+        bi = b.copy()
+        bi[self.dense] = 0.0
+        u = self._vcycle(bi)
+        rhs = b[self.dense] - self._c.T @ u
+        y = np.linalg.solve(self._s_chol.T, np.linalg.solve(self._s_chol, rhs))
+        x = u - self._w @ y
+        x[self.dense] = y
+        return x
+
+
+def _coarse_inverse(a: np.ndarray) -> np.ndarray:
+    """Dense inverse of the coarsest matrix: through Cholesky when it is positive
+    definite, else the pseudo-inverse (a positive semi-definite one)."""
+    from scipy.linalg import cho_factor, cho_solve
+    try:
+        return cho_solve(cho_factor(a, lower=True), np.eye(len(a)))
+    except np.linalg.LinAlgError:
+        return np.linalg.pinv(a, hermitian=True)
+
+
+def check_preconditioner(kind, name: str = "preconditioner") -> str:
+    """``kind`` if it is one of :data:`PRECONDITIONERS`, else :class:`ArgumentError`."""
+    if not isinstance(kind, str) or kind not in PRECONDITIONERS:
+        raise ArgumentError(name, f"must be one of {list(PRECONDITIONERS)}, got {kind!r}")
+    return kind
+
+
+def choose_preconditioner(kind: str, n_rows: int) -> str:
+    """``"lu"`` or ``"amg"``: ``kind`` itself, or for ``"auto"`` AMG from
+    :data:`AMG_MIN_VERTS` rows on (below it the LU factor is cheaper overall)."""
+    kind = check_preconditioner(kind)
+    if kind == "auto":
+        return "amg" if n_rows >= AMG_MIN_VERTS else "lu"
+    return kind
+
+
+def make_preconditioner(kind: str, m: sp.spmatrix) -> Preconditioner:
+    """The preconditioner ``kind`` (``"auto"``, ``"lu"``, ``"amg"``) set up from ``m``."""
+    return {"lu": LUPreconditioner, "amg": AMGPreconditioner}[
+        choose_preconditioner(kind, m.shape[0])](m)
