@@ -14,7 +14,9 @@ Subcommands
              distorted start (a phantom twisted 90 degrees about its long axis and
              compressed), each timed to E - 6 < 1e-3 of the volume-weighted symmetric
              Dirichlet energy.
-``scale``    one large phantom (default ~1M tets): time, iterations and peak memory.
+``scale``    one large phantom (default ~1M tets): time (wall and CPU seconds of the solve,
+             CPU seconds of the mesh build), iterations and peak memory (RSS);
+             ``--preconditioner`` picks the solver's (``auto``, ``lu``, ``amg``).
 ``kernels``  fused kernels vs the torch path (``scripts/bench_kernels.py``).
 ``firstcall`` the first solve in a fresh process against the second (CPU seconds), in
              child processes that alternate the shipped ops with torch's own first-call
@@ -218,18 +220,32 @@ def cmd_slim(args):
     return rows
 
 
+def _solver_kw(args):
+    """Solver options beyond ``method`` that were asked for (none by default, so that
+    ``PYTHONPATH=<older checkout>`` runs against a tree that lacks them)."""
+    pc = getattr(args, "preconditioner", None)
+    return {} if pc in (None, "auto") else {"preconditioner": pc}
+
+
 def cmd_scale(args):
+    c0 = time.process_time()
     v, t, _ = phantom(args.shape, args.size, seed=args.seed)
+    mesh_cpu = time.process_time() - c0
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    row = solve_row(v, t, args.method, device=args.device)
+    c0 = time.process_time()
+    row = solve_row(v, t, args.method, device=args.device, **_solver_kw(args))
+    cpu = time.process_time() - c0
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    row.update(size=args.size, shape=args.shape, peak_rss_mib=rss, rss_before_mib=rss0)
+    row.update(size=args.size, shape=args.shape, peak_rss_mib=rss, rss_before_mib=rss0,
+               cpu_seconds=cpu, mesh_cpu_seconds=mesh_cpu,
+               preconditioner=getattr(args, "preconditioner", None) or "auto")
     if args.device and str(args.device).startswith("cuda"):
         row["peak_cuda_mib"] = torch.cuda.max_memory_allocated() / 2 ** 20
-    print(fmt_table([row], [c for c in ["size", "shape", "tets", "method", "iterations",
-                                        "converged", "seconds", "solve_seconds", "td_median",
-                                        "distortion_above_min", "flipped", "peak_rss_mib",
-                                        "peak_cuda_mib"] if c in row]))
+    print(fmt_table([row], [c for c in ["size", "shape", "tets", "method", "preconditioner",
+                                        "iterations", "converged", "seconds", "solve_seconds",
+                                        "cpu_seconds", "mesh_cpu_seconds", "td_median",
+                                        "distortion_above_min", "flipped", "rss_before_mib",
+                                        "peak_rss_mib", "peak_cuda_mib"] if c in row]))
     return [row]
 
 
@@ -290,10 +306,11 @@ def cmd_profile(args):
 
         fl._run = spy
         try:
-            solve_row(v, t, args.method, max_iter=2)            # warm this mesh's paths
+            kw = _solver_kw(args)
+            solve_row(v, t, args.method, max_iter=2, **kw)      # warm this mesh's paths
             best = None
             for _ in range(args.repeat):                        # unprofiled: the ratio
-                row = solve_row(v, t, args.method)
+                row = solve_row(v, t, args.method, **kw)
                 row["solve_seconds"] = captured["cpu"]
                 unit = _eval_unit(captured["energy"])
                 r = row["solve_seconds"] / unit["autograd"]
@@ -302,7 +319,7 @@ def cmd_profile(args):
             _, row, unit = best
             prof = cProfile.Profile(time.process_time)
             prof.enable()
-            prow = solve_row(v, t, args.method)
+            prow = solve_row(v, t, args.method, **kw)
             prof.disable()
             prow["solve_seconds"] = captured["cpu"]
         finally:
@@ -315,17 +332,23 @@ def cmd_profile(args):
             "eigensystem": ("sd_projected_hessian_frames",),
             "cg_hessian_vector": ("hessian_vector", "optim"),
             "preconditioner_solves": ("apply_inverse",),
-            "factorisation": ("splu",),
+            "factorisation": ("splu",),                        # LU only (older trees)
+            "preconditioner_setup": ("make_preconditioner",),
             "bound": ("flip_free_step", "ops"),
             "evaluations": ("_evaluate",),
             "direction": ("__call__", "optim"),
             "steps": ("step", "optim"),
         }.items()}
+        # The set-up of the preconditioner, LU or AMG; older trees only have splu.
+        ph["factorisation"] = max(ph["factorisation"], ph.pop("preconditioner_setup"))
         ph["cg_other"] = ph["direction"] - ph["eigensystem"] - ph["cg_hessian_vector"] \
             - ph["preconditioner_solves"]
         ph["python_other"] = ph["steps"] - ph["direction"] - ph["bound"] - ph["evaluations"]
         ph["setup_and_final"] = prow["solve_seconds"] - ph["steps"]
-        out = {"size": size, "tets": row["tets"], "iterations": row["iterations"],
+        out = {"size": size, "tets": row["tets"],
+               "preconditioner": getattr(getattr(opt.direction, "preconditioner", None), "name",
+                                         "lu"),
+               "iterations": row["iterations"],
                "converged": row["converged"], "solve_s": row["solve_seconds"],
                "eval_autograd_ms": 1e3 * unit["autograd"],
                "solve_over_eval_autograd": row["solve_seconds"] / unit["autograd"]}
@@ -420,10 +443,12 @@ def main(argv=None):
     d.add_argument("--size", default="1M", choices=sorted(SIZES))
     d.add_argument("--shape", default="bowl")
     d.add_argument("--method", default="newton")
+    d.add_argument("--preconditioner", default="auto", choices=("auto", "lu", "amg"))
     e = sub.add_parser("profile", parents=[common])
     e.add_argument("--sizes", default="3k,25k")
     e.add_argument("--shape", default="bowl")
     e.add_argument("--method", default="newton")
+    e.add_argument("--preconditioner", default="auto", choices=("auto", "lu", "amg"))
     e.add_argument("--repeat", type=int, default=3, help="unprofiled solves; the fastest counts")
     f = sub.add_parser("firstcall", parents=[common])
     f.add_argument("--repeat", type=int, default=4, help="fresh processes per mode")

@@ -30,7 +30,7 @@ __all__ = ["Preconditioner", "LUPreconditioner", "AMGPreconditioner", "PRECONDIT
            "make_preconditioner"]
 
 #: ``"auto"`` uses algebraic multigrid from this many rows (vertices) of ``P`` on.
-AMG_MIN_VERTS = 40_000
+AMG_MIN_VERTS = 50_000
 
 PRECONDITIONERS = ("auto", "lu", "amg")
 
@@ -99,6 +99,8 @@ class AMGPreconditioner:
     m : (N, N) symmetric positive definite sparse matrix.
     sweeps : Gauss-Seidel sweeps before and after the coarse correction, per level.
     max_coarse : the coarsest level has at most about this many rows.
+    options : further keyword arguments of ``pyamg.smoothed_aggregation_solver``
+        (``strength``, ``smooth``, ...), overriding the defaults above.
 
     Raises
     ------
@@ -108,7 +110,7 @@ class AMGPreconditioner:
 
     name = "amg"
 
-    def __init__(self, m: sp.spmatrix, *, sweeps: int = 1, max_coarse: int = 64):
+    def __init__(self, m: sp.spmatrix, *, sweeps: int = 1, max_coarse: int = 64, **options):
         import pyamg                        # set-up only: a small import, kept lazy
         for key, v in (("sweeps", sweeps), ("max_coarse", max_coarse)):
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
@@ -132,11 +134,19 @@ class AMGPreconditioner:
             a = m
         # Gershgorin ("local") weights for the prolongation smoother: the default global
         # weight comes from a spectral-radius estimate started from a random vector.
-        ml = pyamg.smoothed_aggregation_solver(
-            a, symmetry="hermitian", max_coarse=int(max_coarse), coarse_solver="pinv",
-            smooth=("jacobi", {"omega": 4.0 / 3.0, "weighting": "local"}),
-            presmoother=("gauss_seidel", {"sweep": "forward"}),
-            postsmoother=("gauss_seidel", {"sweep": "backward"}))
+        sa = dict(symmetry="hermitian", max_coarse=int(max_coarse), coarse_solver="pinv",
+                  smooth=("jacobi", {"omega": 4.0 / 3.0, "weighting": "local"}),
+                  presmoother=("gauss_seidel", {"sweep": "forward"}),
+                  postsmoother=("gauss_seidel", {"sweep": "backward"}))
+        sa.update(options)
+        # Some pyamg options (evolution strength, diagonal weights) estimate a spectral
+        # radius from np.random's global generator: seed it for the set-up, then restore it.
+        state = np.random.get_state()
+        np.random.seed(0)
+        try:
+            ml = pyamg.smoothed_aggregation_solver(a, **sa)
+        finally:
+            np.random.set_state(state)
         self.levels = [(lv.A.tocsr(), getattr(lv, "P", None), getattr(lv, "R", None))
                        for lv in ml.levels]
         self._coarse = _coarse_inverse(self.levels[-1][0].toarray())
