@@ -74,7 +74,8 @@ OUTPUT_MODULES = frozenset({
     "_ext.py", "align.py", "energy.py", "errors.py", "flatten.py", "frame.py", "labels.py",
     "mask.py",
     "mesh.py", "mesh_io.py", "meshing.py", "metrics.py", "nifti.py", "ops.py", "optim.py",
-    "outputs.py", "pipeline.py", "preview.py", "qc.py", "resample.py", "sides.py",
+    "outputs.py", "pipeline.py", "precondition.py", "preview.py", "qc.py", "resample.py",
+    "sides.py",
     "step_bound.py", "surface.py", "symmetric_dirichlet.py", "template.py"})
 
 
