@@ -221,3 +221,18 @@ def test_relax_with_fixed_vertices_and_amg():
     assert np.array_equal(amg.verts[fixed], start[fixed])
     assert abs(amg.energy - lu.energy) <= 1e-10 * lu.energy
     assert count_flipped(amg.verts, t) == 0
+
+
+def test_rough_coupling_falls_back_to_block_diagonal(bowl, monkeypatch):
+    """A Schur complement that is not positive definite (forced here by inflating M C)
+    drops the dense-row coupling: still SPD, and CG still solves P x = b."""
+    m = _metric(*bowl[:2], fit_h=True)
+    rough = pc.AMGPreconditioner._low_rank_columns
+    monkeypatch.setattr(pc.AMGPreconditioner, "_low_rank_columns",
+                        lambda self, a: 1e3 * rough(self, a))
+    amg = pc.AMGPreconditioner(m)
+    assert not np.any(amg._w)
+    b = _rhs(m.shape[0], 8)
+    assert np.all(np.sum(b * amg.solve(b), 0) > 0)
+    x, its, info = _cg_iterations(m, amg, b[:, 0])
+    assert info == 0 and np.linalg.norm(m @ x - b[:, 0]) <= 1e-8 * np.linalg.norm(b[:, 0])

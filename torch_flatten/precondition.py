@@ -154,8 +154,13 @@ class AMGPreconditioner:
         if dense.size:
             self._w = self._low_rank_columns(a)
             s = self._d - self._c.T @ self._w
-            s = 0.5 * (s + s.T)
-            self._s_chol = np.linalg.cholesky(s)          # LinAlgError: not SPD
+            try:
+                self._s_chol = np.linalg.cholesky(0.5 * (s + s.T))
+            except np.linalg.LinAlgError:
+                # A V-cycle too rough for the coupling: drop it (block-diagonal, still SPD).
+                self._c = sp.csr_matrix(self._c.shape)
+                self._w = np.zeros_like(self._w)
+                self._s_chol = np.linalg.cholesky(self._d)
 
     def _low_rank_columns(self, a):
         """(N, k) ``M C``.  ``M`` acts on the connected components of ``A`` separately,
