@@ -185,7 +185,7 @@ def coarse_bowl():
     return curved_slab_mesh(shape="bowl", spacing=5.0, **SMALL)        # 303 vertices
 
 
-@pytest.mark.parametrize("method", ["newton", pytest.param("lbfgs", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("method", ["newton", "lbfgs"])
 def test_amg_solve_reaches_the_lu_minimum_without_a_flip(coarse_bowl, method):
     v, t, _ = coarse_bowl
     kw = dict(voxel_size=2.0, method=method, tol=1e-6)
