@@ -136,6 +136,11 @@ def test_flipfreegd_bad_options():
 
 def test_helpers_accept_valid_values():
     assert fl.check_positive("lam", np.float32(2)) == 2.0
+    assert fl.check_positive("voxel_size", np.array(2.5)) == 2.5        # 0-d, as np.load gives
+    with pytest.raises(tf.ArgumentError, match="real number"):
+        fl.check_positive("voxel_size", np.array([2.5]))
+    with pytest.raises(tf.ArgumentError, match="real number"):
+        fl.check_positive("voxel_size", np.array("2.5"))
     assert fl.check_positive("h", None, optional=True) is None
     assert fl.check_max_iter(np.int64(3)) == 3 and fl.check_max_iter(None) is None
     assert fl.check_device(None) == torch.device("cpu")

@@ -36,7 +36,9 @@ DEFAULT_MAX_ITER = {"gd": 10000}
 # ---- argument checks (shared with the command lines and the cohort) ---------------------
 def _real(name, value):
     """``value`` as a float, or :class:`ArgumentError` if it is not a real number."""
-    if isinstance(value, bool) or not isinstance(value, (numbers.Real, np.generic, torch.Tensor)):
+    # A 0-d array (what np.load gives back for a saved scalar) is a number too.
+    zero_d = isinstance(value, np.ndarray) and value.ndim == 0 and value.dtype.kind in "iuf"
+    if isinstance(value, bool) or not (zero_d or isinstance(value, (numbers.Real, np.generic, torch.Tensor))):
         raise ArgumentError(name, f"must be a real number, got {value!r}")
     try:
         return float(value)
