@@ -23,17 +23,14 @@
 #include <algorithm>
 #include <tuple>
 
+#include "common/cuda_launch.cuh"
 #include "common/tet_math.h"
 
 namespace torch_flatten {
 namespace {
 
-constexpr int kThreads = 256;
-constexpr int64_t kMaxBlocks = 4096;  // fixed cap: the grid depends on K only
-
-inline int64_t n_blocks(int64_t n) {
-  return std::max<int64_t>(1, std::min<int64_t>((n + kThreads - 1) / kThreads, kMaxBlocks));
-}
+using cuda_launch::kThreads;
+using cuda_launch::n_blocks;
 
 template <typename scalar_t>
 __device__ __forceinline__ void load_tet(const scalar_t* __restrict__ x,

@@ -17,25 +17,15 @@
 
 #include <algorithm>
 
+#include "common/cuda_launch.cuh"
 #include "common/tet_math.h"
 
 namespace torch_flatten {
 namespace {
 
-constexpr int kThreads = 256;
-constexpr int64_t kMaxBlocks = 4096;
-
-inline int64_t n_blocks(int64_t n) {
-  return std::max<int64_t>(1, std::min<int64_t>((n + kThreads - 1) / kThreads, kMaxBlocks));
-}
-
-template <typename scalar_t>
-__device__ __forceinline__ void load3x3(const scalar_t* __restrict__ p, scalar_t r[3][3]) {
-#pragma unroll
-  for (int i = 0; i < 3; ++i)
-#pragma unroll
-    for (int j = 0; j < 3; ++j) r[i][j] = p[3 * i + j];
-}
+using cuda_launch::kThreads;
+using cuda_launch::n_blocks;
+using cuda_launch::load3x3;
 
 template <typename scalar_t>
 __global__ void sd_hessian_vector_kernel(const scalar_t* __restrict__ x,
