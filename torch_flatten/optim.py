@@ -220,13 +220,10 @@ class LBFGSDirection(LaplacianDirection):
 
     def _dot(self, a, b):
         """(B,) per-mesh inner products of (N, 3) fields, in float64."""
-        if self.ctx.n_meshes == 1:
-            return (a * b).double().sum().reshape(1)
-        return super()._dot(a, b)
+        return _mesh_sum((a * b).double(), self.ctx.vert_mesh, self.ctx.n_meshes)
 
     def _per_vertex(self, c):
-        """(B,) per-mesh coefficients broadcast against (N, 3) fields."""
-        return c if self.ctx.n_meshes == 1 else c[self.ctx.vert_mesh, None]
+        return _per_vertex(c, self.ctx.vert_mesh, self.ctx.n_meshes)
 
     def __call__(self, x, g):
         pg = self.apply_inverse(g)
@@ -393,6 +390,11 @@ def _mesh_sum(values: torch.Tensor, index: torch.Tensor, n: int) -> torch.Tensor
     return values.sum().reshape(1) if n == 1 else per_mesh_sum(values, index, n)
 
 
+def _per_vertex(c: torch.Tensor, vert_mesh: torch.Tensor, n: int) -> torch.Tensor:
+    """(B,) per-mesh values broadcast against (N, 3) fields (as they are for one mesh)."""
+    return c if n == 1 else c[vert_mesh, None]
+
+
 def _identity_rows(m: sp.csr_matrix, fixed: np.ndarray) -> sp.csr_matrix:
     """Replace rows and columns of ``fixed`` vertices by the identity."""
     keep = np.ones(m.shape[0])
@@ -557,8 +559,7 @@ class FlipFreeGD(torch.optim.Optimizer):
         return mask
 
     def _spread(self, c):
-        """(B,) per-mesh values broadcast against (N, 3) fields."""
-        return c if self.n_meshes == 1 else c[self.vert_mesh, None]
+        return _per_vertex(c, self.vert_mesh, self.n_meshes)
 
     def _tick(self, phase, t0):
         now = time.perf_counter()
