@@ -68,6 +68,9 @@ def test_dirichlet_energy_equals_the_general_energy(slab, dtype):
     (e1, g1), (e2, g2) = ours.energy_and_grad(x), ref.energy_and_grad(x)
     torch.testing.assert_close(e1, e2, rtol=tol, atol=0)
     torch.testing.assert_close(g1, g2, rtol=tol, atol=tol * float(g2.abs().max()))
+    if dtype == torch.float32:
+        # The Armijo reference (the gradient's energy) is the line search's own float64 sum.
+        assert torch.equal(e1, ours(x))
     # An inverted tet makes the energy inf, as the line search needs.
     bad = x.clone()
     bad[t[0, 0]], bad[t[0, 1]] = x[t[0, 1]], x[t[0, 0]]

@@ -615,16 +615,21 @@ class _DirichletEnergy(FlattenEnergy):
 
     ``__call__`` (the line search) runs :func:`~torch_flatten.ops.sd_energy_fused`, which
     sums in float64; in float32 its scalar would be rounded to float32, so float32 keeps
-    the float64-summed path of :class:`~torch_flatten.energy.FlattenEnergy`.
+    the float64-summed paths of :class:`~torch_flatten.energy.FlattenEnergy`, for the
+    energy and for the gradient's reference energy alike (the line search compares the
+    two).
     """
 
+    def _fused(self, x: torch.Tensor) -> bool:
+        return self.n_meshes == 1 and x.dtype == torch.float64
+
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
-        if self.n_meshes != 1 or x.dtype != torch.float64:
+        if not self._fused(x):
             return super().__call__(x)
         return ops.sd_energy_fused(x, self.tets, self.rest_inv, self.tet_weight).reshape(1)
 
     def energy_and_grad(self, x: torch.Tensor):
-        if self.n_meshes != 1:
+        if not self._fused(x):
             return super().energy_and_grad(x)
         e, g = ops.sd_energy_and_grad(x.detach(), self.tets, self.rest_inv, self.tet_weight)
         return e.reshape(1).double(), g
