@@ -145,6 +145,9 @@ def test_deterministic_set_up_and_application(bowl):
 def test_auto_rule_switches_at_the_threshold():
     assert pc.choose_preconditioner("auto", pc.AMG_MIN_VERTS - 1) == "lu"
     assert pc.choose_preconditioner("auto", pc.AMG_MIN_VERTS) == "amg"
+    n = pc.NEWTON_AMG_MIN_VERTS
+    assert pc.choose_preconditioner("auto", n - 1, n) == "lu"
+    assert pc.choose_preconditioner("auto", n, n) == "amg"
     assert pc.choose_preconditioner("lu", 10 ** 9) == "lu"
     assert pc.choose_preconditioner("amg", 10) == "amg"
 
@@ -161,8 +164,12 @@ def test_solver_builds_the_chosen_preconditioner(bowl, monkeypatch):
     v, t, _ = bowl
     assert _solver(v, t, "auto").direction.preconditioner.name == "lu"   # 741 < threshold
     assert _solver(v, t, "amg", "lbfgs").direction.preconditioner.name == "amg"
-    monkeypatch.setattr(pc, "AMG_MIN_VERTS", 100)
+    # Newton switches to AMG at its own (lower) threshold, the first-order directions not.
+    monkeypatch.setattr(pc, "NEWTON_AMG_MIN_VERTS", 100)
     assert _solver(v, t, "auto").direction.preconditioner.name == "amg"
+    assert _solver(v, t, "auto", "lbfgs").direction.preconditioner.name == "lu"
+    monkeypatch.setattr(pc, "AMG_MIN_VERTS", 100)
+    assert _solver(v, t, "auto", "lbfgs").direction.preconditioner.name == "amg"
 
 
 def test_bad_preconditioner_names_the_argument(bowl):

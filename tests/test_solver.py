@@ -389,3 +389,62 @@ def test_float32_meets_the_float64_tolerance_on_every_family(family):
     assert r32.iterations <= 2 * r64.iterations
     assert r32.metrics["flipped_tets"] == 0 and min_det(r32.verts, t) > 0
     assert abs(r32.metrics["energy"] - r64.metrics["energy"]) < 1e-5 * r64.metrics["energy"]
+
+
+def _newton_cg_steps(v, t, preconditioner, **newton):
+    """The Newton direction after one setup on the bowl's energy, and its (x, g) at rest
+    moved off the minimum (a stretch), for calling it by hand."""
+    from torch_flatten.energy import FlattenEnergy
+    from torch_flatten.optim import DirectionContext, NewtonDirection
+    part = {"rest": v, "tets": t, "tet_weight": np.full(len(t), 1.0 / len(t)),
+            "target": np.zeros(len(v)), "vert_weight": np.zeros(len(v))}
+    energy = FlattenEnergy.concatenate([part])
+    x = torch.from_numpy(v * np.array([1.3, 1.2, 1.1]))
+    _, g = energy.energy_and_grad(x)
+    return energy, x, g, lambda tol: _setup(NewtonDirection(**newton), energy, v, tol,
+                                            preconditioner)
+
+
+def _setup(d, energy, v, tol, preconditioner):
+    from torch_flatten.optim import DirectionContext
+    d.setup(DirectionContext(vert_mesh=energy.vert_mesh, n_meshes=1, energy=energy,
+                             laplacian=energy.laplacian(), vert_weight=np.zeros(len(v)),
+                             preconditioner=preconditioner, tol=tol))
+    return d
+
+
+def test_newton_cg_stops_at_a_share_of_the_gradient_tolerance(bowl):
+    """CG need not drive its residual (about the next gradient) far below the solver's
+    tolerance: with ``tol_share * tol`` above the first residual it stops after one
+    iteration, with no tolerance it runs on to its relative rule."""
+    from torch_flatten.optim import NewtonDirection
+    v, t, _ = bowl
+    energy, x, g, make = _newton_cg_steps(v, t, "lu", forcing=1e-6, tol_share=0.3)
+    gn = float(torch.linalg.norm(g))
+    loose, exact = make(3.0 * gn / 0.3), make(0.0)
+    p_loose, p_exact = loose(x, g), exact(x, g)
+    assert loose.cg_iterations == [1]
+    assert exact.cg_iterations[0] > 1
+    # both are descent directions; the full solve satisfies H p = -g to the forcing
+    assert float((g * p_loose).sum()) < 0 and float((g * p_exact).sum()) < 0
+    eig = exact._eigensystem(x)
+    res = torch.linalg.norm(exact.hessian_vector(p_exact, eig) + g)
+    assert float(res) <= 1e-6 * gn * 1.0001 or exact.cg_iterations[0] == exact.cg_max
+    # and the rule is off when asked: tol_share=0 ignores the tolerance
+    off = _setup(NewtonDirection(forcing=1e-6, tol_share=0.0), energy, v, 3.0 * gn / 0.3, "lu")
+    off(x, g)
+    assert off.cg_iterations == exact.cg_iterations
+
+
+def test_newton_forcing_follows_the_preconditioner(bowl):
+    """One CG iteration with an exact Laplacian solve is a good step; with one V-cycle it
+    is not, so an approximate preconditioner gets the tighter default forcing."""
+    from torch_flatten.optim import FORCING
+    v, t, _ = bowl
+    _, x, g, make = _newton_cg_steps(v, t, "lu")
+    assert make(0.0).forcing == FORCING[True] == 0.5
+    _, x, g, make = _newton_cg_steps(v, t, "amg")
+    d = make(0.0)
+    assert d.preconditioner.exact is False and d.forcing == FORCING[False] < FORCING[True]
+    _, x, g, make = _newton_cg_steps(v, t, "amg", forcing=0.3)
+    assert make(0.0).forcing == 0.3

@@ -578,7 +578,8 @@ def flatten_mesh(verts, tets, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
     preconditioner : how the rest-Laplacian metric is inverted by ``"newton"``,
         ``"lbfgs"`` and ``"preconditioned"``: ``"lu"`` (exact sparse LU), ``"amg"`` (one
         algebraic-multigrid V-cycle, linear cost for large meshes) or ``"auto"`` (AMG from
-        :data:`~torch_flatten.precondition.AMG_MIN_VERTS` vertices on; docs/solver.md).
+        :data:`~torch_flatten.precondition.NEWTON_AMG_MIN_VERTS` vertices on for Newton,
+        :data:`~torch_flatten.precondition.AMG_MIN_VERTS` for the others; docs/solver.md).
 
     Returns
     -------

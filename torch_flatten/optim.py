@@ -23,11 +23,12 @@ import torch
 from . import ops
 from .energy import per_mesh_sum
 from .errors import ArgumentError
+from . import precondition
 from .precondition import check_preconditioner, make_preconditioner
 
 __all__ = ["FlipFreeGD", "Direction", "DirectionContext", "GradientDirection", "LaplacianDirection", "LBFGSDirection",
            "NewtonDirection",
-           "make_direction", "DIRECTIONS"]
+           "make_direction", "DIRECTIONS", "FORCING"]
 
 
 # ---- the direction contract --------------------------------------------------------------
@@ -48,6 +49,8 @@ class DirectionContext:
     fixed : (F,) int64 numpy indices of vertices that do not move, or None.
     preconditioner : how the Laplacian directions apply ``P^{-1}``: ``"auto"``, ``"lu"``
         or ``"amg"`` (:func:`torch_flatten.precondition.make_preconditioner`).
+    tol : the gradient norm at which the solver stops (0: no such rule); an inexact
+        direction need not be solved much below it.
     """
 
     vert_mesh: torch.Tensor
@@ -58,6 +61,7 @@ class DirectionContext:
     energy: Optional[object] = None
     fixed: Optional[np.ndarray] = None
     preconditioner: str = "auto"
+    tol: float = 0.0
 
 
 @runtime_checkable
@@ -156,8 +160,12 @@ class LaplacianDirection:
         m = (lap + tpl + sp.diags(np.full(n, eps))).tocsr()
         if ctx.fixed is not None:
             m = _identity_rows(m, ctx.fixed)
-        self.preconditioner = make_preconditioner(ctx.preconditioner, m)
+        self.preconditioner = make_preconditioner(ctx.preconditioner, m, self._amg_min_verts())
         self._tick("factorisation", t0)
+
+    def _amg_min_verts(self):
+        """Where ``"auto"`` switches from LU to AMG for this direction."""
+        return precondition.AMG_MIN_VERTS
 
     def _tick(self, phase, t0):
         self.timings[phase] = self.timings.get(phase, 0.0) + time.perf_counter() - t0
@@ -176,7 +184,13 @@ class LaplacianDirection:
 
     def _dot(self, a, b):
         """(B,) per-mesh inner products of (N, 3) fields, in float64."""
-        return per_mesh_sum((a * b).double(), self.ctx.vert_mesh, self.ctx.n_meshes)
+        if self.ctx.n_meshes == 1 and a.dtype == torch.float64 and b.dtype == torch.float64:
+            return torch.dot(a.reshape(-1), b.reshape(-1)).reshape(1)
+        return _mesh_sum((a * b).double(), self.ctx.vert_mesh, self.ctx.n_meshes)
+
+    def _per_vertex(self, c):
+        """(B,) per-mesh values broadcast against (N, 3) fields."""
+        return _per_vertex(c, self.ctx.vert_mesh, self.ctx.n_meshes)
 
     def update(self, s, y, accepted):
         pass
@@ -217,13 +231,6 @@ class LBFGSDirection(LaplacianDirection):
         self.gamma = None                     # (B,) scale of H0, None before the first pair
         self._pending = None                  # (s, y, accepted) until P^{-1} g_new is known
         self._pg = None                       # P^{-1} g of the last call
-
-    def _dot(self, a, b):
-        """(B,) per-mesh inner products of (N, 3) fields, in float64."""
-        return _mesh_sum((a * b).double(), self.ctx.vert_mesh, self.ctx.n_meshes)
-
-    def _per_vertex(self, c):
-        return _per_vertex(c, self.ctx.vert_mesh, self.ctx.n_meshes)
 
     def __call__(self, x, g):
         pg = self.apply_inverse(g)
@@ -284,6 +291,11 @@ class LBFGSDirection(LaplacianDirection):
             self._pending = (s, y, acc & keep)
 
 
+#: The default CG forcing constant of :class:`NewtonDirection`, by whether the
+#: preconditioner is exact (LU) or not (one AMG V-cycle).
+FORCING = {True: 0.5, False: 0.05}
+
+
 class NewtonDirection(LaplacianDirection):
     """Projected Newton: the analytic per-tet eigensystem of the symmetric Dirichlet
     energy, clamped to PSD, solved inexactly by conjugate gradients preconditioned with
@@ -297,19 +309,34 @@ class NewtonDirection(LaplacianDirection):
     Parameters
     ----------
     cg_max : CG iterations per Newton step.
-    forcing : CG stops at relative residual ``min(0.5, forcing * sqrt(|g| / |g_0|))``.
+    forcing : CG stops at relative residual ``min(0.5, forcing * sqrt(|g| / |g_0|))``...
+        Default (None): :data:`FORCING` of the preconditioner, 0.5 for an exact one and
+        0.02 for an approximate one.  With the exact Laplacian inverse one CG iteration
+        is already a good step from the rest pose; one V-cycle leaves the smooth modes
+        that the Laplacian solve would have removed, which the 2-norm residual does not
+        see (``docs/solver.md``, "Stopping CG").
+    tol_share : ... or once the residual is below ``tol_share * tol`` (``ctx.tol``, the
+        solver's gradient tolerance): the next gradient is about the residual, and a
+        residual far under the tolerance buys nothing.
     """
 
     name = "newton"
     needs_energy = True
     expand_step = True
 
-    def __init__(self, cg_max: int = 60, forcing: float = 0.5, scale: float = 8.0):
+    def __init__(self, cg_max: int = 60, forcing: Optional[float] = None, scale: float = 8.0,
+                 tol_share: float = 0.3):
         super().__init__(scale)
-        self.cg_max, self.forcing = cg_max, forcing
+        self.cg_max, self.forcing_arg, self.tol_share = cg_max, forcing, tol_share
+        self.forcing = forcing
+
+    def _amg_min_verts(self):
+        return precondition.NEWTON_AMG_MIN_VERTS
 
     def setup(self, ctx: DirectionContext):
         super().setup(ctx)
+        self.forcing = (self.forcing_arg if self.forcing_arg is not None else
+                        FORCING[bool(getattr(self.preconditioner, "exact", False))])
         e = ctx.energy
         self.tets, self.rest_inv, self.tet_weight = e.tets, e.rest_inv, e.tet_weight
         self.template_hv = e.template_hessian_vector
@@ -338,6 +365,8 @@ class NewtonDirection(LaplacianDirection):
         if self.g0 is None:
             self.g0 = torch.clamp(gn, min=1e-300)
         eta = torch.clamp(self.forcing * torch.sqrt(gn / self.g0), max=0.5)
+        if self.tol_share > 0 and self.ctx.tol > 0:
+            eta = torch.maximum(eta, self.tol_share * self.ctx.tol / torch.clamp(gn, min=1e-300))
         # PCG on H p = -g, per mesh (its own alpha, beta and stopping).
         p = torch.zeros_like(g)
         r = -g.clone()
@@ -351,15 +380,19 @@ class NewtonDirection(LaplacianDirection):
             dhd = self._dot(d, hd)
             ok = active & (dhd > 0)
             alpha = torch.where(ok, rz / torch.where(ok, dhd, torch.ones_like(dhd)), torch.zeros_like(rz))
-            p = p + alpha.to(p.dtype)[vm, None] * d
-            r = r - alpha.to(r.dtype)[vm, None] * hd
+            a = self._per_vertex(alpha).to(p.dtype)
+            p.addcmul_(d, a)
+            r.addcmul_(hd, a, value=-1.0)
             active = ok & (torch.sqrt(self._dot(r, r)) > eta * gn)
             if not bool(active.any()):
                 break
             z = self.apply_inverse(r)
             rz_new = self._dot(r, z)
             beta = torch.where(active, rz_new / torch.where(rz != 0, rz, torch.ones_like(rz)), torch.zeros_like(rz))
-            d = torch.where(active[vm, None], z + beta.to(z.dtype)[vm, None] * d, d)
+            if self.ctx.n_meshes == 1:        # active: z is this iteration's own tensor
+                d = z.addcmul_(d, beta.to(z.dtype))
+            else:
+                d = torch.where(active[vm, None], z + beta.to(z.dtype)[vm, None] * d, d)
             rz = torch.where(active, rz_new, rz)
         self.cg_iterations.append(its)
         # A mesh whose CG made no progress falls back to the preconditioned gradient.
@@ -461,7 +494,8 @@ class FlipFreeGD(torch.optim.Optimizer):
     preconditioner : how the Laplacian directions (``"preconditioned"``, ``"lbfgs"``,
         ``"newton"``) apply ``P^{-1}``: ``"lu"`` (exact sparse LU), ``"amg"`` (one
         algebraic-multigrid V-cycle) or ``"auto"`` (AMG from
-        :data:`~torch_flatten.precondition.AMG_MIN_VERTS` vertices on, else LU).
+        :data:`~torch_flatten.precondition.NEWTON_AMG_MIN_VERTS` vertices on for Newton,
+        :data:`~torch_flatten.precondition.AMG_MIN_VERTS` for the others, else LU).
 
     ``step(closure)``: ``closure()`` returns the (B,) energies (or a scalar for B = 1) of the
     current positions and, when ``torch.is_grad_enabled()``, calls ``backward`` on their
@@ -527,7 +561,8 @@ class FlipFreeGD(torch.optim.Optimizer):
             vert_weight=(np.zeros(n) if vert_weight is None
                          else np.asarray(torch.as_tensor(vert_weight).cpu().double())),
             template_hessian=tpl, energy=energy,
-            fixed=None if fixed is None else np.asarray(fixed), preconditioner=preconditioner)
+            fixed=None if fixed is None else np.asarray(fixed), preconditioner=preconditioner,
+            tol=float(tol))
         self.direction.setup(ctx)
         b = self.n_meshes
         self.converged = torch.zeros(b, dtype=torch.bool, device=dev)

@@ -12,7 +12,8 @@ step.  Two implementations follow the :class:`Preconditioner` protocol:
   CG stays valid.
 
 :func:`make_preconditioner` picks one by name, ``"auto"`` by the number of vertices
-(:data:`AMG_MIN_VERTS`; ``docs/solver.md`` has the crossover measurement).
+(:data:`AMG_MIN_VERTS`, :data:`NEWTON_AMG_MIN_VERTS` for projected Newton;
+``docs/solver.md`` has the crossover measurements).
 """
 from __future__ import annotations
 
@@ -26,11 +27,16 @@ from scipy.sparse.csgraph import connected_components
 from .errors import ArgumentError
 
 __all__ = ["Preconditioner", "LUPreconditioner", "AMGPreconditioner", "PRECONDITIONERS",
-           "AMG_MIN_VERTS", "check_preconditioner", "choose_preconditioner",
+           "AMG_MIN_VERTS", "NEWTON_AMG_MIN_VERTS", "check_preconditioner", "choose_preconditioner",
            "make_preconditioner"]
 
-#: ``"auto"`` uses algebraic multigrid from this many rows (vertices) of ``P`` on.
+#: ``"auto"`` uses algebraic multigrid from this many rows (vertices) of ``P`` on, for
+#: the first-order directions (L-BFGS, ``"preconditioned"``), which apply it once a step.
 AMG_MIN_VERTS = 50_000
+
+#: ... and for projected Newton, whose CG stopping rule is made for a V-cycle
+#: (:data:`torch_flatten.optim.FORCING`): from here on AMG is the cheaper whole solve.
+NEWTON_AMG_MIN_VERTS = 4_000
 
 PRECONDITIONERS = ("auto", "lu", "amg")
 
@@ -39,12 +45,14 @@ PRECONDITIONERS = ("auto", "lu", "amg")
 class Preconditioner(Protocol):
     """An approximation of ``P^{-1}``, symmetric positive definite, set up from ``P``.
 
-    ``name`` labels it (``"lu"``, ``"amg"``); ``solve(b)`` maps an (N, 3) float64 array
-    to the (N, 3) float64 array ``P^{-1} b`` (or its approximation), one column per
+    ``name`` labels it (``"lu"``, ``"amg"``); ``exact`` says whether ``solve`` is
+    ``P^{-1}`` itself rather than an approximation; ``solve(b)`` maps an (N, 3) float64
+    array to the (N, 3) float64 array ``P^{-1} b`` (or its approximation), one column per
     coordinate.  The same ``b`` gives the same result, bitwise.
     """
 
     name: str
+    exact: bool
 
     def solve(self, b: np.ndarray) -> np.ndarray: ...
 
@@ -61,6 +69,7 @@ class LUPreconditioner:
     """
 
     name = "lu"
+    exact = True
 
     def __init__(self, m: sp.spmatrix):
         self.n = m.shape[0]
@@ -109,6 +118,7 @@ class AMGPreconditioner:
     """
 
     name = "amg"
+    exact = False
 
     def __init__(self, m: sp.spmatrix, *, sweeps: int = 1, max_coarse: int = 64, **options):
         import pyamg                        # set-up only: a small import, kept lazy
@@ -245,16 +255,20 @@ def check_preconditioner(kind, name: str = "preconditioner") -> str:
     return kind
 
 
-def choose_preconditioner(kind: str, n_rows: int) -> str:
+def choose_preconditioner(kind: str, n_rows: int, amg_min_verts: int | None = None) -> str:
     """``"lu"`` or ``"amg"``: ``kind`` itself, or for ``"auto"`` AMG from
-    :data:`AMG_MIN_VERTS` rows on (below it the LU factor is cheaper overall)."""
+    ``amg_min_verts`` rows on (default :data:`AMG_MIN_VERTS`; below it the LU factor is
+    cheaper overall)."""
     kind = check_preconditioner(kind)
     if kind == "auto":
-        return "amg" if n_rows >= AMG_MIN_VERTS else "lu"
+        limit = AMG_MIN_VERTS if amg_min_verts is None else amg_min_verts
+        return "amg" if n_rows >= limit else "lu"
     return kind
 
 
-def make_preconditioner(kind: str, m: sp.spmatrix) -> Preconditioner:
-    """The preconditioner ``kind`` (``"auto"``, ``"lu"``, ``"amg"``) set up from ``m``."""
+def make_preconditioner(kind: str, m: sp.spmatrix,
+                        amg_min_verts: int | None = None) -> Preconditioner:
+    """The preconditioner ``kind`` (``"auto"``, ``"lu"``, ``"amg"``) set up from ``m``
+    (``amg_min_verts``: as :func:`choose_preconditioner`)."""
     return {"lu": LUPreconditioner, "amg": AMGPreconditioner}[
-        choose_preconditioner(kind, m.shape[0])](m)
+        choose_preconditioner(kind, m.shape[0], amg_min_verts)](m)
