@@ -63,6 +63,27 @@ NARROW_RIM_SHARE = 0.7
 # Eigenvectors tried for the split, in order (the 2nd, 3rd and 4th).
 SPLIT_CANDIDATES = 3
 
+# From this many boundary vertices on, the split's eigenvectors come from the multilevel
+# solver (_multilevel_vectors) instead of ARPACK, whose Lanczos steps grow with the mesh
+# (the low eigenvalues are ~1e-4 apart: 1,196 matvecs at 21k boundary vertices, 2,600 at
+# 55k).  Below it the labels are ARPACK's, bitwise.
+MULTILEVEL_MIN_VERTS = 20_000
+
+# Residual at which both eigenvector paths stop: ||S y - mu y|| / ||y|| of the normalised
+# affinity S (ARPACK's tol relative to mu ~ 1).  Only the sign pattern is used: 1e-6 gave
+# the labels of 1e-10 on a 289k-tet mesh, 1e-5 moved 0.04 % of them.
+SPECTRAL_TOL = 1e-6
+
+# Two ring-1 neighbours are aggregated together only while their normal affinity
+# exp(gamma (n.n - 1)) is at least this share of the larger one around them (0.25: ~25 deg
+# at gamma 20), so that no aggregate crosses a sharp edge between the sides.
+AGGREGATE_AFFINITY = 0.25
+
+# The multilevel hierarchy stops at this many rows (solved dense) or when a level no longer
+# shrinks by a third; LOBPCG gives up (and ARPACK takes over) after this many iterations.
+MULTILEVEL_COARSEST = 400
+MULTILEVEL_MAXITER = 40
+
 # Normal smoothing iterations at most (the diffusion reaches edge * sqrt(iterations)).
 SMOOTH_MAX_ITER = 64
 
@@ -87,9 +108,9 @@ def boundary_adjacency(faces: np.ndarray, n: int, weighted_verts=None) -> sp.csr
     return a
 
 
-def _normalised_affinity(normals, adjacency, gamma, ring):
-    """``S = D^-1/2 W D^-1/2`` of the normal affinity over ``ring``-edge neighbourhoods,
-    with ``D^-1/2`` (M,) and the unit top eigenvector ``sqrt(d)`` (M,) of S."""
+def _affinity(normals, adjacency, gamma, ring) -> sp.csr_matrix:
+    """(M, M) symmetric normal affinity ``W`` over ``ring``-edge neighbourhoods (zero
+    diagonal)."""
     m = len(normals)
     step = (adjacency != 0).astype(np.float64) + sp.identity(m, format="csr")
     reach = step.copy()
@@ -99,7 +120,13 @@ def _normalised_affinity(normals, adjacency, gamma, ring):
     # exp(gamma (n.n - 1)): the constant factor exp(-gamma) cancels in the normalisation.
     w = np.exp(gamma * (np.einsum("ij,ij->i", normals[reach.row], normals[reach.col]) - 1.0))
     wmat = sp.coo_matrix((w, (reach.row, reach.col)), shape=(m, m)).tocsr()
-    wmat = wmat + wmat.T
+    return wmat + wmat.T
+
+
+def _normalised_affinity(normals, adjacency, gamma, ring):
+    """``S = D^-1/2 W D^-1/2`` of the normal affinity over ``ring``-edge neighbourhoods,
+    with ``D^-1/2`` (M,) and the unit top eigenvector ``sqrt(d)`` (M,) of S."""
+    wmat = _affinity(normals, adjacency, gamma, ring)
     d = np.asarray(wmat.sum(axis=1)).ravel()
     dinv = 1.0 / np.sqrt(np.maximum(d, 1e-300))
     s = sp.diags(dinv) @ wmat @ sp.diags(dinv)
@@ -123,9 +150,18 @@ def spectral_vectors(normals: np.ndarray, adjacency: sp.csr_matrix, gamma: float
     Returns
     -------
     (M, k) float, columns in increasing order of the Laplacian's eigenvalue.
+
+    From :data:`MULTILEVEL_MIN_VERTS` vertices on the vectors come from
+    :func:`_multilevel_vectors` (the same eigenvectors to the same residual, in a few
+    preconditioned iterations instead of thousands of Lanczos steps); below it, and
+    wherever that path does not reach the residual, from ARPACK as here.
     """
-    s, dinv, u = _normalised_affinity(normals, adjacency, gamma, ring)
     m = len(normals)
+    if m >= MULTILEVEL_MIN_VERTS and m > 8 * (k + 1):
+        vecs = _multilevel_vectors(normals, adjacency, gamma, ring, k)
+        if vecs is not None:
+            return vecs
+    s, dinv, u = _normalised_affinity(normals, adjacency, gamma, ring)
     # The largest eigenvalue of S (the smallest of L = I - S) is 1, with eigenvector
     # sqrt(d).  Deflate it and take the top of what is left: the 2nd eigenvector of L.
     # Asking ARPACK for the top two of S instead misses the 2nd when it lies within ~tol
@@ -141,6 +177,167 @@ def spectral_vectors(normals: np.ndarray, adjacency: sp.csr_matrix, gamma: float
                             tol=1e-6, maxiter=20 * m)
     order = np.argsort(-vals)[:k]
     return vecs[:, order] * dinv[:, None]
+
+
+def _multilevel_vectors(normals, adjacency, gamma, ring, k):
+    """The 2nd to (k+1)-th eigenvectors of :func:`spectral_vectors` by LOBPCG with a
+    multigrid preconditioner, or None where they do not reach :data:`SPECTRAL_TOL`.
+
+    The generalised problem ``(D - W) x = lambda D x`` (the random-walk form, the same
+    vectors as ARPACK's on ``S`` times ``D^-1/2``) with the constants as constraint.
+    Aggregates of ring-1 neighbours with similar normals (:data:`AGGREGATE_AFFINITY`),
+    aggregated again level by level, give both the start (the coarsest problem solved
+    dense, prolonged level by level with two smoothing steps and a Rayleigh-Ritz step
+    each) and the preconditioner (a symmetric V-cycle of smoothed aggregation on
+    ``D - W + 1e-6 D``, one Gauss-Seidel sweep each way, the coarsest level exact).
+    Deterministic: no random start, no randomised estimate.
+
+    Parameters
+    ----------
+    normals : (M, 3) unit normals.
+    adjacency : (M, M) boundary edge graph.
+    gamma, ring : affinity sharpness and neighbourhood size in edges.
+    k : how many non-trivial eigenvectors.
+
+    Returns
+    -------
+    (M, k) float, columns in increasing order of the eigenvalue, or None.
+    """
+    import warnings
+
+    from scipy.linalg import cho_factor, eigh
+
+    w = _affinity(normals, adjacency, gamma, ring)
+    m = w.shape[0]
+    d = np.asarray(w.sum(axis=1)).ravel()
+    if not np.all(d > 0):
+        return None                              # an isolated vertex: ARPACK copes
+    a = (sp.diags(d) - w).tocsr()
+    # Aggregates: 0/1 maps from each level to the next.
+    coo = adjacency.tocoo()
+    w1 = np.exp(gamma * (np.einsum("ij,ij->i", normals[coo.row], normals[coo.col]) - 1.0))
+    graph = _strong(sp.csr_matrix((w1, (coo.row, coo.col)), shape=(m, m)))
+    maps = []
+    while graph.shape[0] > MULTILEVEL_COARSEST:
+        t = _aggregate(graph)
+        if t.shape[1] > (2 * t.shape[0]) // 3:
+            break
+        maps.append(t)
+        graph = _strong((t.T @ graph @ t).tocsr())
+    if not maps:
+        return None
+    # Start: the piecewise-constant Galerkin problems, coarsest first.
+    ws = [w]
+    for t in maps:
+        ws.append((t.T @ ws[-1] @ t).tocsr())
+    dc = np.asarray(ws[-1].sum(axis=1)).ravel()
+    block = min(2 * (k + 1) + 1, len(dc))
+    _, y = eigh((sp.diags(dc) - ws[-1]).toarray(), np.diag(dc), subset_by_index=[0, block - 1])
+    for t, wl in zip(reversed(maps), reversed(ws[:-1])):
+        dl = np.asarray(wl.sum(axis=1)).ravel()
+        x = t @ y
+        for _ in range(2):
+            x = 0.5 * (x + (wl @ x) / dl[:, None])
+        ar = x.T @ (dl[:, None] * x - wl @ x)
+        br = x.T @ (dl[:, None] * x)
+        _, c = eigh(0.5 * (ar + ar.T), 0.5 * (br + br.T))
+        y = x @ c
+    # Preconditioner: smoothed prolongations (Jacobi, Gershgorin weight), Galerkin levels.
+    levels = []
+    al = (a + sp.diags(1e-6 * d)).tocsr()
+    for t in maps:
+        scale = (4.0 / 3.0) / np.asarray(abs(al).sum(axis=1)).ravel()
+        p = (t - sp.diags(scale) @ (al @ t)).tocsr()
+        r = p.T.tocsr()
+        al.sort_indices()
+        levels.append((al, p, r))
+        al = (r @ al @ p).tocsr()
+    coarse = cho_factor(al.toarray(), lower=True)
+
+    def vcycle(b):
+        return _vcycle(levels, coarse, b)
+
+    # LOBPCG on L = I - S (y = sqrt(d) x), where scipy's stopping test on ||L y - lambda y||
+    # for unit y is the residual of SPECTRAL_TOL; the V-cycle for D - W + 1e-6 D, scaled,
+    # preconditions L + 1e-6 I.
+    root = np.sqrt(d)
+    lap = (sp.identity(m, format="csr") - sp.diags(1.0 / root) @ w @ sp.diags(1.0 / root)).tocsr()
+
+    def prec(b):
+        b = np.asarray(b, dtype=np.float64)
+        flat = b.ndim == 1
+        b = b.reshape(m, -1)
+        out = root[:, None] * vcycle(root[:, None] * b)
+        return out[:, 0] if flat else out
+
+    op = spla.LinearOperator((m, m), matvec=prec, matmat=prec, dtype=np.float64)
+    u = (root / np.linalg.norm(root))[:, None]
+    start = root[:, None] * y[:, 1:k + 2]
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")         # not converged: checked below
+            vals, vecs = spla.lobpcg(lap, np.ascontiguousarray(start), M=op, Y=u,
+                                     largest=False, tol=SPECTRAL_TOL,
+                                     maxiter=MULTILEVEL_MAXITER)
+    except np.linalg.LinAlgError:                   # a degenerate basis: ARPACK instead
+        return None
+    order = np.argsort(vals, kind="stable")[:k]
+    vals, vecs = vals[order], vecs[:, order]
+    res = np.linalg.norm(lap @ vecs - vecs * vals, axis=0)
+    if not np.all(res <= SPECTRAL_TOL * np.linalg.norm(vecs, axis=0)):
+        return None
+    return vecs / root[:, None]
+
+
+def _strong(graph):
+    """``graph`` (zero diagonal) without the entries under :data:`AGGREGATE_AFFINITY`
+    times the smaller of its two ends' largest entry."""
+    graph = sp.csr_matrix(graph)
+    graph.setdiag(0)
+    graph.eliminate_zeros()
+    top = np.asarray(graph.max(axis=1).todense()).ravel()
+    coo = graph.tocoo()
+    keep = coo.data >= AGGREGATE_AFFINITY * np.minimum(top[coo.row], top[coo.col])
+    return sp.csr_matrix((coo.data[keep], (coo.row[keep], coo.col[keep])),
+                         shape=graph.shape)
+
+
+def _aggregate(graph):
+    """(n, n_aggregates) 0/1 map of pyamg's standard aggregation of ``graph``; vertices it
+    leaves out become aggregates of their own."""
+    from pyamg.aggregation import standard_aggregation
+    agg = standard_aggregation(sp.csr_array(graph))[0].tocoo()
+    n = graph.shape[0]
+    col = np.full(n, -1, np.int64)
+    col[agg.row] = agg.col
+    lone = np.flatnonzero(col < 0)
+    col[lone] = agg.shape[1] + np.arange(len(lone))
+    return sp.csr_matrix((np.ones(n), (np.arange(n), col)), shape=(n, agg.shape[1] + len(lone)))
+
+
+def _vcycle(levels, coarse, b):
+    """One symmetric V-cycle from zero for (n, q) ``b``: a forward Gauss-Seidel sweep down,
+    the coarsest level exact, a backward sweep up."""
+    from pyamg import amg_core
+    from scipy.linalg import cho_solve
+    rhs, xs = [np.asfortranarray(b)], []
+    for al, _, r in levels:
+        x = np.zeros_like(rhs[-1], order="F")
+        bb = rhs[-1]
+        n = al.shape[0]
+        for j in range(bb.shape[1]):
+            amg_core.gauss_seidel(al.indptr, al.indices, al.data, x[:, j], bb[:, j], 0, n, 1)
+        xs.append(x)
+        rhs.append(np.asfortranarray(r @ (bb - al @ x)))
+    e = cho_solve(coarse, rhs[-1])
+    for (al, p, _), x, bb in zip(reversed(levels), reversed(xs), reversed(rhs[:-1])):
+        x += p @ e
+        n = al.shape[0]
+        for j in range(bb.shape[1]):
+            amg_core.gauss_seidel(al.indptr, al.indices, al.data, x[:, j], bb[:, j],
+                                  n - 1, -1, -1)
+        e = x
+    return np.ascontiguousarray(e)
 
 
 def spectral_bipartition(normals: np.ndarray, adjacency: sp.csr_matrix, gamma: float = 20.0,
