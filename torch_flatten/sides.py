@@ -2,8 +2,10 @@
 
 Affinity ``w_ij = exp(gamma * n_i . n_j)`` between boundary vertices at most ``ring``
 edges apart, the normalised Laplacian ``L = I - D^-1/2 W D^-1/2``, and the sign of its
-second eigenvector.  The cluster with more boundary area on its convex hull is maternal
-(the uterine side is the convex one; the paper counts hull vertices).  The rim starts
+second eigenvector (ARPACK; on a large boundary, LOBPCG with a multigrid preconditioner to
+the same residual, see :func:`spectral_vectors`).  The cluster with more boundary area on
+its convex hull is maternal (the uterine side is the convex one; the paper counts hull
+vertices).  The rim starts
 as the vertices with a neighbour in the other cluster and is dilated to a geodesic width
 along the boundary; stray pieces of a side beyond it join it, and it is widened until
 neither side falls apart into larger pieces, but never past :data:`MAX_RIM_SHARE` of the
@@ -32,7 +34,8 @@ from .template import FETAL, INTERIOR, MATERNAL, RIM
 __all__ = ["boundary_adjacency", "spectral_bipartition", "spectral_vectors", "smooth_normals",
            "label_sides", "swap_sides", "absorb_small_islands", "keep_largest_pieces",
            "image_side_evidence", "SIDE_MARGIN", "ISLAND_SHARE", "MIN_SIDE_SHARE",
-           "MAX_RIM_SHARE", "NARROW_RIM_SHARE", "EVIDENCE_CONTRAST"]
+           "MAX_RIM_SHARE", "NARROW_RIM_SHARE", "EVIDENCE_CONTRAST", "MULTILEVEL_MIN_VERTS",
+           "SPECTRAL_TOL"]
 
 # Below this difference of hull-area shares (maternal minus fetal, out of 1) the choice of
 # the maternal side is flagged as ambiguous.  Phantom caps, wraps and folds scored 0.76-1.0,
@@ -261,7 +264,8 @@ def _multilevel_vectors(normals, adjacency, gamma, ring, k):
     # for unit y is the residual of SPECTRAL_TOL; the V-cycle for D - W + 1e-6 D, scaled,
     # preconditions L + 1e-6 I.
     root = np.sqrt(d)
-    lap = (sp.identity(m, format="csr") - sp.diags(1.0 / root) @ w @ sp.diags(1.0 / root)).tocsr()
+    scaled = sp.diags(1.0 / root) @ w @ sp.diags(1.0 / root)
+    lap = (sp.identity(m, format="csr") - scaled).tocsr()
 
     def prec(b):
         b = np.asarray(b, dtype=np.float64)
@@ -312,7 +316,8 @@ def _aggregate(graph):
     col[agg.row] = agg.col
     lone = np.flatnonzero(col < 0)
     col[lone] = agg.shape[1] + np.arange(len(lone))
-    return sp.csr_matrix((np.ones(n), (np.arange(n), col)), shape=(n, agg.shape[1] + len(lone)))
+    return sp.csr_matrix((np.ones(n), (np.arange(n), col)),
+                         shape=(n, agg.shape[1] + len(lone)))
 
 
 def _vcycle(levels, coarse, b):
