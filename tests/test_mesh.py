@@ -137,3 +137,88 @@ def test_degenerate_error_names_tets():
     t = np.vstack([t, [[0, 9, 3, 12]]])           # four coplanar vertices of the z = 0 face
     with pytest.raises(MeshError, match=r"1 degenerate tets .*\[%d\]" % (len(t) - 1)):
         TetMesh(v, t)
+
+
+def test_mesh_is_read_only_and_its_caches_cannot_be_corrupted():
+    v, t = cube_mesh(3)
+    m = TetMesh(v, t)
+    assert v.flags.writeable and t.flags.writeable            # the inputs stay writable
+    with pytest.raises(ValueError):
+        m.verts[0, 0] = 5.0
+    with pytest.raises(ValueError):
+        m.tets[0, 0] = 1
+    with pytest.raises(AttributeError, match="build a new TetMesh"):
+        m.verts = v
+    with pytest.raises(ValueError):
+        m.boundary_faces[0, 0] = 0
+    vol = m.volumes()
+    vol[:] = -1.0                                             # a copy: the cache stays
+    assert np.all(m.volumes() > 0) and np.isclose(m.volumes().sum(), 1.0)
+    areas = m.boundary_vertex_areas()
+    areas[:] = 0.0
+    assert np.isclose(m.boundary_vertex_areas().sum(), 6.0)
+    cent = m.tet_centroids()
+    cent[:] = 0.0
+    assert np.allclose(m.tet_centroids(), v[t].mean(1))
+
+
+def test_cached_geometry_equals_plain_references():
+    v, t = cube_mesh(3, size=2.0)
+    v = v + 0.03 * np.sin(5.0 * v[:, [1, 2, 0]])
+    m = TetMesh(v, t)
+    # Boundary faces: the faces whose sorted vertex triple occurs once, in tet order.
+    faces = m.tets[:, [[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]]].reshape(-1, 3)
+    _, inv, cnt = np.unique(np.sort(faces, axis=1), axis=0, return_inverse=True,
+                            return_counts=True)
+    bf = faces[cnt[inv.ravel()] == 1]
+    assert np.array_equal(m.boundary_faces, bf)
+    assert np.array_equal(m.boundary_vertices, np.unique(bf))
+    # Areas and normals: np.add.at in face order gives the same sums, bit for bit.
+    cr = np.cross(v[bf[:, 1]] - v[bf[:, 0]], v[bf[:, 2]] - v[bf[:, 0]])
+    a = 0.5 * np.linalg.norm(cr, axis=1)
+    ref = np.zeros(len(v))
+    np.add.at(ref, bf.ravel(), np.repeat(a / 3.0, 3))
+    assert np.array_equal(m.boundary_vertex_areas(), ref)
+    n = np.zeros((len(v), 3))
+    for c in range(3):
+        np.add.at(n, bf[:, c], cr / np.linalg.norm(cr, axis=1)[:, None] * a[:, None])
+    norm = np.linalg.norm(n, axis=1, keepdims=True)
+    n = np.where(norm > 0, n / np.maximum(norm, 1e-300), 0.0)
+    assert np.array_equal(m.boundary_vertex_normals(), n)
+    assert np.allclose(m.volumes(), np.linalg.det(v[t[:, 1:]] - v[t[:, :1]]) / 6.0,
+                       rtol=1e-13)
+    assert np.allclose(m.tet_centroids(), v[t].mean(1), rtol=0, atol=1e-15)
+
+
+def _half_height_reference(verts, tets, faces, percentile=95.0):
+    """Every tet, every sample (edge midpoints twice, once per face), LAPACK volumes."""
+    from scipy.spatial import cKDTree
+    tri = verts[faces]
+    samples = np.concatenate([verts[np.unique(faces)], tri.mean(1),
+                              0.5 * (tri[:, 0] + tri[:, 1]), 0.5 * (tri[:, 1] + tri[:, 2]),
+                              0.5 * (tri[:, 2] + tri[:, 0])])
+    dist, _ = cKDTree(samples).query(verts[tets].mean(1))
+    vol = np.abs(np.linalg.det(verts[tets[:, 1:]] - verts[tets[:, :1]])) / 6.0
+    order = np.argsort(dist)
+    cdf = np.cumsum(vol[order]) / vol.sum()
+    return float(dist[order][min(np.searchsorted(cdf, percentile / 100.0), len(dist) - 1)])
+
+
+def test_half_height_exact_below_the_sample_size_and_sampled_above():
+    from torch_flatten.phantoms import curved_slab_mesh
+    from torch_flatten.template import half_height_from_mesh
+    v, t, truth = curved_slab_mesh(shape="bowl", radius=100.0, spacing=3.0, layers=6)
+    m = TetMesh(v, t)
+    args = m.verts, m.tets, m.boundary_faces
+    full = half_height_from_mesh(*args)
+    assert len(m.tets) <= 50_000                      # below DEPTH_SAMPLES: every tet
+    # Deduplicated samples give the same nearest distances: the same h.
+    assert full == _half_height_reference(*args)
+    assert full == half_height_from_mesh(*args, volumes=m.volumes(),
+                                         centroids=m.tet_centroids())
+    # Above the threshold (lowered here): a volume-proportional sample of the tets.
+    for n in (len(m.tets) // 4, len(m.tets) // 10):
+        h = half_height_from_mesh(*args, max_samples=n)
+        assert h == half_height_from_mesh(*args, max_samples=n)      # deterministic
+        assert h != full and abs(h / full - 1) < 0.01
+    assert abs(full - truth["h"]) < 0.15 * truth["h"]

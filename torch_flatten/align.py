@@ -25,23 +25,24 @@ def template_frame(mesh: TetMesh, labels=None):
         ``(verts - center) @ rotation.T``; rows are the template x, y, z axes.
     """
     vol = mesh.volumes()
-    cent = mesh.verts[mesh.tets].mean(1)
-    center = (vol[:, None] * cent).sum(0) / vol.sum()
+    cent = mesh.tet_centroids()
+    center = vol @ cent / vol.sum()
     d = cent - center
-    cov = (vol[:, None, None] * d[:, :, None] * d[:, None, :]).sum(0) / vol.sum()
+    cov = (d * vol[:, None]).T @ d / vol.sum()
     _, evecs = np.linalg.eigh(cov)                 # ascending variances
     z = evecs[:, 0]
     if labels is not None:
-        an = mesh.boundary_vertex_normals() * mesh.boundary_vertex_areas()[:, None]
+        areas = mesh.boundary_vertex_areas()
+        an = mesh.boundary_vertex_normals() * areas[:, None]
         up = an[labels == FETAL].sum(0) - an[labels == MATERNAL].sum(0)
-        total = np.abs(mesh.boundary_vertex_areas()[(labels == FETAL) | (labels == MATERNAL)]).sum()
+        total = np.abs(areas[(labels == FETAL) | (labels == MATERNAL)]).sum()
         if np.linalg.norm(up) > 0.2 * total:
             z = up / np.linalg.norm(up)
         elif up @ z < 0:
             z = -z
     # In-plane axes: principal axes of the centroids projected on the plane normal to z.
     proj = d - np.outer(d @ z, z)
-    cov2 = (vol[:, None, None] * proj[:, :, None] * proj[:, None, :]).sum(0)
+    cov2 = (proj * vol[:, None]).T @ proj
     w, v = np.linalg.eigh(cov2)
     x = v[:, 2] - (v[:, 2] @ z) * z
     x /= np.linalg.norm(x)

@@ -24,6 +24,8 @@ import scipy.sparse as sp
 import torch
 
 from . import ops
+from .mat3 import inv3_parts
+from .mesh import tet_corners
 
 __all__ = ["FlattenEnergy", "per_mesh_sum", "rest_laplacian"]
 
@@ -79,12 +81,15 @@ class FlattenEnergy:
         cat = lambda key: np.concatenate([p[key] for p in parts])  # noqa: E731
         tets = np.concatenate([p["tets"] + o for p, o in zip(parts, offs)])
         rest = cat("rest")
-        e = (rest[tets[:, 1:]] - rest[tets[:, :1]]).transpose(0, 2, 1)
+        corners = tet_corners(rest, tets)                   # (3, 4, K)
+        rest_inv, _ = inv3_parts(corners[:, 1:] - corners[:, :1])
+        del corners
+        rest_inv = rest_inv.reshape(9, -1).T.reshape(-1, 3, 3)
         t = lambda a, dt=dtype: torch.as_tensor(np.ascontiguousarray(a), dtype=dt, device=device)  # noqa: E731
         fit = any(p.get("fit_h") for p in parts)
         h_row = (np.concatenate([np.where(p["h_row"] >= 0, p["h_row"] + o, -1)
                                  for p, o in zip(parts, offs)]) if fit else None)
-        return cls(rest=t(rest), tets=t(tets, torch.int64), rest_inv=t(np.linalg.inv(e)),
+        return cls(rest=t(rest), tets=t(tets, torch.int64), rest_inv=t(rest_inv),
                    tet_weight=t(cat("tet_weight")), target=t(cat("target")),
                    vert_weight=t(cat("vert_weight")),
                    vert_mesh=t(np.repeat(np.arange(len(parts)), sizes), torch.int64),
@@ -206,13 +211,42 @@ def rest_laplacian(rest_inv, tets, weights, n_verts) -> sp.csr_matrix:
     ``x^T L x = sum_k w_k ||J_k||_F^2`` for one coordinate: the quadratic part of the
     Dirichlet energy, the Hessian of the symmetric Dirichlet energy (up to a factor) at the
     rest pose for stretches.
+
+    Parameters
+    ----------
+    rest_inv : (K, 3, 3) tensor ``(Z_k B)^{-1}``; tets : (K, 4) int64 tensor;
+    weights : (K,) tensor ``w_k``; n_verts : N.
+
+    Returns
+    -------
+    (N, N) CSR matrix, exactly symmetric, with sorted indices; an entry for every tet edge
+    (exact zeros included) and a diagonal entry for every vertex of a tet.
     """
     r = rest_inv.detach().cpu().double().numpy()
-    # Batched matmuls rather than einsum: its generic loop costs 3x more here.
-    g = np.matmul(_B, r)                                    # (K, 4, 3)
     w = weights.detach().cpu().double().numpy()
-    local = np.matmul(g, g.transpose(0, 2, 1)) * w[:, None, None]
     t = tets.detach().cpu().numpy()
-    rows = np.repeat(t, 4, axis=1).ravel()
-    cols = np.tile(t, (1, 4)).ravel()
-    return sp.coo_matrix((local.ravel(), (rows, cols)), shape=(n_verts, n_verts)).tocsr()
+    # Rows of G_k: g_i = row i-1 of (Z_k B)^{-1} for i = 1..3, g_0 = -(g_1 + g_2 + g_3);
+    # each as a (3, K) array of contiguous components.
+    c = r.reshape(-1, 9).T.copy()
+    g = [None, c[0:3], c[3:6], c[6:9]]
+    g[0] = -(g[1] + g[2] + g[3])
+
+    def entry(a, b):                                        # (K,) w_k g_a . g_b
+        return (g[a][0] * g[b][0] + g[a][1] * g[b][1] + g[a][2] * g[b][2]) * w
+
+    diag = sum(np.bincount(t[:, a], entry(a, a), minlength=n_verts) for a in range(4))
+    used = np.zeros(n_verts, bool)
+    used[t.ravel()] = True
+    idx = np.flatnonzero(used)
+    # Each tet edge once, in the upper triangle; the lower one is its transpose.
+    pairs = ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))
+    vals = np.concatenate([entry(a, b) for a, b in pairs])
+    i = np.concatenate([t[:, a] for a, _ in pairs])
+    j = np.concatenate([t[:, b] for _, b in pairs])
+    lo, hi = np.minimum(i, j), np.maximum(i, j)
+    del i, j
+    upper = sp.coo_matrix((vals, (lo, hi)), shape=(n_verts, n_verts)).tocsr()
+    d = sp.csr_matrix((diag[idx], (idx, idx)), shape=(n_verts, n_verts))
+    out = (upper + upper.T.tocsr() + d).tocsr()
+    out.sort_indices()
+    return out

@@ -342,8 +342,9 @@ def _prepare(item, *, labels, h, lam, voxel_size, dtype, rim_voxels, h_init=None
     t_labels = time.perf_counter() - t0
     fit = h is None and (fit_h is None or fit_h)
     if h is None:
-        h = h_init if h_init is not None else half_height_from_mesh(mesh.verts, mesh.tets,
-                                                                    mesh.boundary_faces)
+        h = h_init if h_init is not None else half_height_from_mesh(
+            mesh.verts, mesh.tets, mesh.boundary_faces, volumes=mesh.volumes(),
+            centroids=mesh.tet_centroids())
     h = float(h)
     if not (np.isfinite(h) and h > 0):        # only the estimate from the mesh gets here
         raise MeshError(f"half height h estimated from the mesh is not positive and finite "

@@ -24,8 +24,9 @@ from typing import Optional
 import numpy as np
 
 from .errors import ArgumentError
-from .mesh import tet_signed_volumes
-from .metrics import tet_jacobians
+from .mat3 import det3_parts, inv3
+from .mesh import tet_corners
+from .metrics import _jacobian_parts
 
 __all__ = ["InPlaneFrame", "LandmarkLocation", "AXES", "MIN_AXIS_ANGLE_DEG",
            "MIN_AXIS_PROJECTION", "LANDMARK_REACH_MM", "LANDMARK_MIN_RADIUS_SHARE",
@@ -121,7 +122,7 @@ def locate_landmark(point, verts, tets, faces, *, reach_mm=LANDMARK_REACH_MM,
     p = np.asarray(point, np.float64)
     verts = np.asarray(verts, np.float64)
     e = (verts[tets[:, 1:]] - verts[tets[:, :1]]).transpose(0, 2, 1)     # (K, 3, 3)
-    b123 = np.einsum("kij,kj->ki", np.linalg.inv(e), p - verts[tets[:, 0]])
+    b123 = np.einsum("kij,kj->ki", inv3(e), p - verts[tets[:, 0]])
     bary = np.concatenate([1.0 - b123.sum(1, keepdims=True), b123], 1)
     depth = bary.min(1)
     k = int(np.argmax(depth))                   # first maximum: deterministic
@@ -157,20 +158,28 @@ def locate_landmark(point, verts, tets, faces, *, reach_mm=LANDMARK_REACH_MM,
     return LandmarkLocation("surface", faces[f].astype(np.int64), w / w.sum(), d)
 
 
+def _volumes_centroids(corners):
+    """(K,) signed volumes and (K, 3) centroids of tets from their (3, 4, K) corners."""
+    return det3_parts(corners[:, 1:] - corners[:, :1]) / 6.0, corners.mean(axis=1).T
+
+
 def flat_centroid(flat, tets):
     """(3,) volume-weighted centroid of the flat map (the flat solid's centre of mass)."""
-    flat = np.asarray(flat, np.float64)
-    vol = tet_signed_volumes(flat, tets)
-    return (vol[:, None] * flat[tets].mean(1)).sum(0) / vol.sum()
+    vol, cent = _volumes_centroids(tet_corners(np.asarray(flat, np.float64), tets))
+    return vol @ cent / vol.sum()
+
+
+def _mean_jacobian(corners_rest, corners_flat):
+    j, rdet = _jacobian_parts(corners_rest, corners_flat)
+    vol = np.abs(rdet) / 6.0
+    return (j.reshape(9, -1) @ vol).reshape(3, 3) / vol.sum()
 
 
 def mean_jacobian(rest, flat, tets):
     """(3, 3) volume-weighted (rest volumes) mean Jacobian of the map rest -> flat: the
     linear map that carries a rest direction into the flat map on average."""
-    rest = np.asarray(rest, np.float64)
-    j = tet_jacobians(rest, np.asarray(flat, np.float64), tets)
-    vol = np.abs(tet_signed_volumes(rest, tets))
-    return (vol[:, None, None] * j).sum(0) / vol.sum()
+    return _mean_jacobian(tet_corners(np.asarray(rest, np.float64), tets),
+                          tet_corners(np.asarray(flat, np.float64), tets))
 
 
 def axis_projections(jac):
@@ -290,9 +299,12 @@ def in_plane_frame(rest, flat, tets, faces, landmark=None, *, location=None,
     landmark = check_landmark(landmark, name)
     rest = np.asarray(rest, np.float64)
     flat = np.asarray(flat, np.float64)
-    centre = flat_centroid(flat, tets)
+    corners = tet_corners(flat, tets)
+    flat_vol, flat_cent = _volumes_centroids(corners)
+    centre = flat_vol @ flat_cent / flat_vol.sum()
     shift = np.array([centre[0], centre[1], 0.0])
-    proj = axis_projections(mean_jacobian(rest, flat, tets))
+    proj = axis_projections(_mean_jacobian(tet_corners(rest, tets), corners))
+    del corners
     shares = {k: v[0] for k, v in proj.items()}
     extra, note = {}, None
     if landmark is not None:
@@ -300,9 +312,9 @@ def in_plane_frame(rest, flat, tets, faces, landmark=None, *, location=None,
                                                                      faces, name=name)
         q = loc.position(flat) - shift
         # In-plane RMS radius of the flat solid about its centroid (flat volumes).
-        vol = tet_signed_volumes(flat, tets)
-        c = flat[tets].mean(1) - shift
-        rms = math.sqrt(float((vol * (c[:, 0] ** 2 + c[:, 1] ** 2)).sum() / vol.sum()))
+        c = flat_cent - shift
+        rms = math.sqrt(float((flat_vol * (c[:, 0] ** 2 + c[:, 1] ** 2)).sum()
+                              / flat_vol.sum()))
         r = math.hypot(q[0], q[1])
         extra = {"landmark_mm": landmark, "landmark_where": loc.where,
                  "landmark_distance_mm": loc.distance_mm}

@@ -14,13 +14,35 @@ import scipy.sparse.csgraph as csgraph
 import torch
 
 from .errors import MeshError
+from .mat3 import det3_parts, inv3
 
-__all__ = ["MeshError", "TetMesh", "tet_signed_volumes", "boundary_faces",
+__all__ = ["MeshError", "TetMesh", "tet_signed_volumes", "tet_corners", "boundary_faces",
            "triangle_areas_normals"]
 
 
 # Faces opposite vertex 0..3, wound outward for a positively oriented tet.
 _LOCAL_FACES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
+
+
+def tet_corners(x: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    """Corner coordinates of tets, coordinate-major (the layout of :mod:`.mat3`'s parts).
+
+    Parameters
+    ----------
+    x : (N, 3) float array
+    tets : (K, 4) int array
+
+    Returns
+    -------
+    (3, 4, K) array, ``[c, i, k] = x[tets[k, i], c]``; ``out[:, 1:] - out[:, :1]`` are the
+    (3, 3, K) edge matrices with columns ``x_i - x_0``.
+    """
+    x = np.asarray(x)
+    idx = np.ascontiguousarray(np.asarray(tets).T)
+    out = np.empty((3,) + idx.shape, x.dtype)
+    for c in range(3):                 # one gather per coordinate: 2x faster than x[tets]
+        np.take(np.ascontiguousarray(x[:, c]), idx, out=out[c])
+    return out
 
 
 def tet_signed_volumes(verts: np.ndarray, tets: np.ndarray) -> np.ndarray:
@@ -36,27 +58,75 @@ def tet_signed_volumes(verts: np.ndarray, tets: np.ndarray) -> np.ndarray:
     (K,) float array, ``det([v1-v0, v2-v0, v3-v0]) / 6``; positive for positively
     oriented tets.
     """
-    v = verts[tets]
-    e = v[:, 1:] - v[:, :1]                      # (K, 3, 3) rows are edges
-    return np.linalg.det(e) / 6.0 if len(tets) else np.zeros(0)
+    if not len(tets):
+        return np.zeros(0)
+    c = tet_corners(verts, tets)
+    return det3_parts(c[:, 1:] - c[:, :1]) / 6.0
 
 
-def _unique_faces(key: np.ndarray):
-    """``np.unique(key, axis=0, return_inverse=True, return_counts=True)[1:]`` for (F, 3)
-    sorted non-negative vertex triples, with ``inverse`` flat.
+def _face_keys(tets: np.ndarray):
+    """One int64 key per local face of every tet (4K,), equal for the same vertex triple
+    whatever its winding, and whether each face is wound as an even permutation of its
+    ascending vertices (4K,) bool; in the order of ``tets[:, _LOCAL_FACES].reshape(-1, 3)``.
 
-    The rows are packed into one int64 each (base ``max + 1``, which keeps their
-    lexicographic order), so the sort is over integers rather than over row views, 10-30x
-    faster; beyond 2^21 vertices, where the packing would overflow, it falls back to rows.
+    A triple ``lo < mid < hi`` is packed as ``(lo * base + mid) * base + hi`` (base: the
+    vertex count), computed on the columns of ``tets``; beyond 2^21 vertices, where that
+    would overflow, the keys are the ranks of the triples among all of them.
     """
-    base = int(key.max()) + 1 if len(key) else 1
-    if base > 1 << 21:
-        _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-        return inverse.reshape(-1), counts
-    k = key.astype(np.int64)
-    packed = (k[:, 0] * base + k[:, 1]) * base + k[:, 2]
-    _, inverse, counts = np.unique(packed, return_inverse=True, return_counts=True)
-    return inverse.reshape(-1), counts
+    n = int(tets.max()) + 1 if tets.size else 1
+    col = [np.ascontiguousarray(tets[:, i]) for i in range(4)]
+    tri = [[col[i] for i in face] for face in _LOCAL_FACES]
+    lo = [np.minimum(np.minimum(a, b), c) for a, b, c in tri]
+    hi = [np.maximum(np.maximum(a, b), c) for a, b, c in tri]
+    mid = [a + b + c - x - y for (a, b, c), x, y in zip(tri, lo, hi)]
+    # Even (a cyclic rotation of the ascending triple) exactly when two of the three
+    # cyclic pairs ascend.
+    even = np.stack([((a < b).view(np.int8) + (b < c).view(np.int8) + (c < a).view(np.int8))
+                     == 2 for a, b, c in tri], axis=1).ravel()
+    if n <= 1 << 21:
+        key = np.stack([(x * n + m) * n + y for x, m, y in zip(lo, mid, hi)], axis=1).ravel()
+    else:
+        rows = np.stack([np.stack(v, axis=1).ravel() for v in (lo, mid, hi)], axis=1)
+        _, key = np.unique(rows, axis=0, return_inverse=True)
+        key = key.reshape(-1)
+    return key, even
+
+
+@dataclass(frozen=True)
+class _FaceGroups:
+    """Equal keys of the (F,) face keys of :func:`_face_keys`.
+
+    Attributes
+    ----------
+    order : (F,) sort order of the keys, equal keys adjacent.
+    start : (G,) position in ``order`` where each group of equal keys begins.
+    counts : (G,) size of each group.
+    count_of : (F,) size of the group of each face.
+    """
+
+    order: np.ndarray
+    start: np.ndarray
+    counts: np.ndarray
+    count_of: np.ndarray
+
+
+def _face_groups(key: np.ndarray) -> _FaceGroups:
+    """Group the equal entries of (F,) int64 ``key``."""
+    n = len(key)
+    order = np.argsort(key)
+    s = key[order]
+    new = np.ones(n, bool)
+    new[1:] = s[1:] != s[:-1]
+    start = np.flatnonzero(new)
+    counts = np.diff(np.append(start, n))
+    count_of = np.empty(n, np.int64)
+    count_of[order] = np.repeat(counts, counts)
+    return _FaceGroups(order, start, counts, count_of)
+
+
+def _faces_at(tets: np.ndarray, index: np.ndarray) -> np.ndarray:
+    """(M, 3) local faces ``index`` (into the 4K faces of ``tets``, 4 per tet), outward."""
+    return tets[index[:, None] // 4, _LOCAL_FACES[index % 4]]
 
 
 def boundary_faces(tets: np.ndarray) -> np.ndarray:
@@ -68,11 +138,13 @@ def boundary_faces(tets: np.ndarray) -> np.ndarray:
 
     Returns
     -------
-    (F, 3) int array.
+    (F, 3) int array, in the order of the tets (and of their local faces).
     """
-    faces = tets[:, _LOCAL_FACES].reshape(-1, 3)
-    inverse, counts = _unique_faces(np.sort(faces, axis=1))
-    return faces[counts[inverse] == 1]
+    tets = np.asarray(tets)
+    if not len(tets):
+        return np.zeros((0, 3), tets.dtype)
+    key, _ = _face_keys(tets)
+    return _faces_at(tets, np.flatnonzero(_face_groups(key).count_of == 1))
 
 
 def _check_faces(tets: np.ndarray) -> np.ndarray:
@@ -83,29 +155,24 @@ def _check_faces(tets: np.ndarray) -> np.ndarray:
     windings.  A face wound the same way by both tets has both on the same side of it
     (the mesh folds over itself there) although each tet alone is positive.
     """
-    faces = tets[:, _LOCAL_FACES].reshape(-1, 3)
-    key = np.sort(faces, axis=1)
-    # Parity of the winding relative to the sorted order: even for a cyclic rotation.
-    rot = (faces == key[:, :1]).argmax(axis=1)
-    even = faces[np.arange(len(faces)), (rot + 1) % 3] == key[:, 1]
-    inverse, counts = _unique_faces(key)
-    tet_of = np.repeat(np.arange(len(tets)), 4)
-    over = counts[inverse] > 2
+    key, even = _face_keys(tets)
+    groups = _face_groups(key)
+    over = groups.count_of > 2
     if over.any():
-        n = int((counts > 2).sum())
+        n = int((groups.counts > 2).sum())
+        tet_of = np.flatnonzero(over) // 4
         raise MeshError(f"{n} faces are shared by more than two tets (a non-manifold mesh; "
-                        f"first tets: {np.unique(tet_of[over])[:10].tolist()})")
-    shared = np.flatnonzero(counts[inverse] == 2)
-    if len(shared):
-        order = shared[np.argsort(inverse[shared], kind="stable")]
-        a, b = order[0::2], order[1::2]            # the two sides of each interior face
+                        f"first tets: {np.unique(tet_of)[:10].tolist()})")
+    pair = groups.start[groups.counts == 2]
+    if len(pair):
+        a, b = groups.order[pair], groups.order[pair + 1]   # the two sides of each face
         same = even[a] == even[b]
         if same.any():
-            bad = np.unique(np.stack([tet_of[a[same]], tet_of[b[same]]], axis=1).ravel())
+            bad = np.unique(np.stack([a[same] // 4, b[same] // 4], axis=1).ravel())
             raise MeshError(f"{int(same.sum())} interior faces are wound the same way by both "
                             "of their tets (they lie on the same side of the face: the mesh "
                             f"folds over itself; first tets: {bad[:10].tolist()})")
-    return faces[counts[inverse] == 1]
+    return _faces_at(tets, np.flatnonzero(groups.count_of == 1))
 
 
 def triangle_areas_normals(verts: np.ndarray, faces: np.ndarray):
@@ -146,8 +213,12 @@ class TetMesh:
 
     Attributes
     ----------
-    verts : (N, 3) float64 numpy array, unused vertices dropped.
-    tets : (K, 4) int64 numpy array, every tet positively oriented.
+    verts : (N, 3) float64 numpy array, unused vertices dropped; read-only.
+    tets : (K, 4) int64 numpy array, every tet positively oriented; read-only.  Neither
+        can be reassigned: the mesh is validated once and what is derived from it
+        (volumes, boundary faces, areas, normals, centroids) is computed once and cached.
+        Cached arrays come back as read-only views (``boundary_faces``,
+        ``boundary_vertices``) or as fresh copies (the methods).
     vertex_map : (N_input,) int64, new index of each input vertex (-1 for dropped ones).
     n_unused : number of input vertices used by no tet (dropped).
     reoriented : True when every input tet was negatively oriented and all were swapped.
@@ -189,7 +260,8 @@ class TetMesh:
             rows = np.flatnonzero(out.any(axis=1))
             raise MeshError(f"{len(rows)} tets have vertex indices outside [0, {len(verts)}) "
                             f"(first tets: {rows[:10].tolist()})")
-        rep = (np.sort(tets, axis=1)[:, 1:] == np.sort(tets, axis=1)[:, :-1]).any(axis=1)
+        t0, t1, t2, t3 = tets.T
+        rep = (t0 == t1) | (t0 == t2) | (t0 == t3) | (t1 == t2) | (t1 == t3) | (t2 == t3)
         if rep.any():
             rows = np.flatnonzero(rep)
             raise MeshError(f"{len(rows)} tets repeat a vertex (degenerate; first tets: "
@@ -200,13 +272,20 @@ class TetMesh:
         self.n_unused = int((~used).sum())
         self.vertex_map = np.full(len(verts), -1, np.int64)
         self.vertex_map[used] = np.arange(int(used.sum()))
-        verts = verts[used]
-        tets = self.vertex_map[tets]
+        verts = verts[used]                                # a copy: the input stays writable
+        if self.n_unused:
+            tets = self.vertex_map[tets]
         # Degenerate tets: relative to the local edge length cubed.
-        vol = tet_signed_volumes(verts, tets)
-        e = verts[tets[:, [1, 2, 3, 2, 3, 3]]] - verts[tets[:, [0, 0, 0, 1, 1, 2]]]
-        lmax = np.linalg.norm(e, axis=2).max(axis=1)
-        degenerate = np.abs(vol) <= 1e-10 * lmax ** 3
+        corners = tet_corners(verts, tets)                  # (3, 4, K)
+        e = corners[:, 1:] - corners[:, :1]
+        vol = det3_parts(e) / 6.0
+        lmax2 = (e * e).sum(axis=0).max(axis=0)
+        for i, j in ((2, 1), (3, 1), (3, 2)):
+            d = corners[:, i] - corners[:, j]
+            np.maximum(lmax2, (d * d).sum(axis=0), out=lmax2)
+        centroids = np.ascontiguousarray(corners.mean(axis=1).T)
+        del corners, e
+        degenerate = np.abs(vol) <= 1e-10 * np.sqrt(lmax2) ** 3
         if degenerate.any():
             rows = np.flatnonzero(degenerate)
             raise MeshError(f"{len(rows)} degenerate tets (zero volume; first tets: "
@@ -225,9 +304,19 @@ class TetMesh:
         tets = tets.copy()
         if self.reoriented:
             tets[:, 2], tets[:, 3] = tets[:, 3].copy(), tets[:, 2].copy()
-        self._cache = {"bf": _check_faces(tets)}
-        self.verts = np.ascontiguousarray(verts)
-        self.tets = np.ascontiguousarray(tets)
+            corners = tet_corners(verts, tets)
+            vol = det3_parts(corners[:, 1:] - corners[:, :1]) / 6.0
+            centroids = np.ascontiguousarray(corners.mean(axis=1).T)
+            del corners
+        bf = _check_faces(tets)
+        # The mesh is immutable once validated: the derived quantities below are cached.
+        verts = np.ascontiguousarray(verts)
+        tets = np.ascontiguousarray(tets)
+        for a in (verts, tets, vol, bf, centroids):
+            a.flags.writeable = False
+        object.__setattr__(self, "verts", verts)
+        object.__setattr__(self, "tets", tets)
+        self._cache = {"vol": vol, "bf": bf, "centroids": centroids}
         if not self.allow_disconnected:
             n_comp, comp = self.components()
             if n_comp > 1:
@@ -235,7 +324,22 @@ class TetMesh:
                 raise MeshError(f"mesh has {n_comp} disconnected pieces (vertex counts "
                                 f"{sorted(sizes.tolist(), reverse=True)[:5]}); flatten one "
                                 "placenta at a time")
-        self._cache = {}
+
+    def __setattr__(self, name, value):
+        # verts and tets are validated once and read-only: another mesh is another TetMesh.
+        if name in ("verts", "tets") and "_cache" in self.__dict__:
+            raise AttributeError(f"TetMesh.{name} cannot be reassigned (the mesh was validated "
+                                 "and its derived quantities cached); build a new TetMesh")
+        super().__setattr__(name, value)
+
+    def _cached(self, key, compute):
+        """The read-only array ``compute()``, computed once per mesh."""
+        if key not in self._cache:
+            out = compute()
+            for a in (out if isinstance(out, tuple) else (out,)):
+                a.flags.writeable = False
+            self._cache[key] = out
+        return self._cache[key]
 
     # ---- sizes -------------------------------------------------------------------
     @property
@@ -249,52 +353,72 @@ class TetMesh:
     # ---- topology ----------------------------------------------------------------
     def components(self):
         """Connected components of the vertex graph: ``(count, (N,) labels)``."""
-        pairs = self.tets[:, [0, 1, 2, 0, 1, 2]].ravel(), self.tets[:, [1, 2, 3, 3, 3, 0]].ravel()
+        # Three edges per tet (corner 0 to the others) connect its four corners.
+        pairs = np.repeat(self.tets[:, 0], 3), self.tets[:, 1:].ravel()
         n = self.n_verts
-        g = sp.coo_matrix((np.ones(len(pairs[0])), pairs), shape=(n, n))
+        g = sp.coo_matrix((np.ones(len(pairs[0]), np.int8), pairs), shape=(n, n))
         return csgraph.connected_components(g, directed=False)
 
     @property
     def boundary_faces(self) -> np.ndarray:
-        """(F, 3) outward-wound boundary triangles."""
-        if "bf" not in self._cache:
-            self._cache["bf"] = boundary_faces(self.tets)
-        return self._cache["bf"]
+        """(F, 3) outward-wound boundary triangles (read-only, computed once)."""
+        return self._cached("bf", lambda: boundary_faces(self.tets))
 
     @property
     def boundary_vertices(self) -> np.ndarray:
-        """(M,) sorted indices of vertices on the boundary."""
-        return np.unique(self.boundary_faces)
+        """(M,) sorted indices of vertices on the boundary (read-only)."""
+        def compute():
+            on = np.zeros(self.n_verts, bool)
+            on[self.boundary_faces.ravel()] = True
+            return np.flatnonzero(on)
+        return self._cached("bv", compute)
 
     # ---- geometry ----------------------------------------------------------------
+    # The arrays returned below are fresh copies: the cached ones stay unchanged.
     def volumes(self) -> np.ndarray:
         """(K,) positive tet volumes (mm^3)."""
-        return tet_signed_volumes(self.verts, self.tets)
+        return self._cache["vol"].copy()
+
+    def tet_centroids(self) -> np.ndarray:
+        """(K, 3) centroids of the tets (the mean of their four corners)."""
+        return self._cached("centroids", lambda: np.ascontiguousarray(
+            tet_corners(self.verts, self.tets).mean(axis=1).T)).copy()
+
+    def _boundary_triangles(self):
+        """(F,) areas and (F, 3) unit normals of the boundary faces (read-only)."""
+        return self._cached("bfan", lambda: triangle_areas_normals(self.verts,
+                                                                   self.boundary_faces))
 
     def boundary_vertex_areas(self) -> np.ndarray:
         """(N,) one third of the incident boundary-triangle areas (0 inside)."""
-        areas, _ = triangle_areas_normals(self.verts, self.boundary_faces)
-        out = np.zeros(self.n_verts)
-        np.add.at(out, self.boundary_faces.ravel(), np.repeat(areas / 3.0, 3))
-        return out
+        def compute():
+            areas, _ = self._boundary_triangles()
+            # bincount adds in input order, as np.add.at would.
+            return np.bincount(self.boundary_faces.ravel(), np.repeat(areas / 3.0, 3),
+                               minlength=self.n_verts)
+        return self._cached("bva", compute).copy()
 
     def boundary_vertex_normals(self) -> np.ndarray:
         """(N, 3) area-weighted outward unit normals (0 for interior vertices)."""
-        areas, normals = triangle_areas_normals(self.verts, self.boundary_faces)
-        out = np.zeros((self.n_verts, 3))
-        for c in range(3):
-            np.add.at(out, self.boundary_faces[:, c], normals * areas[:, None])
-        norm = np.linalg.norm(out, axis=1, keepdims=True)
-        return np.where(norm > 0, out / np.maximum(norm, 1e-300), 0.0)
+        def compute():
+            areas, normals = self._boundary_triangles()
+            w = normals * areas[:, None]
+            # Corner 0 of every face, then corner 1, then 2: np.add.at's order per corner.
+            idx = self.boundary_faces.T.ravel()
+            out = np.stack([np.bincount(idx, np.tile(w[:, d], 3), minlength=self.n_verts)
+                            for d in range(3)], axis=1)
+            norm = np.linalg.norm(out, axis=1, keepdims=True)
+            return np.where(norm > 0, out / np.maximum(norm, 1e-300), 0.0)
+        return self._cached("bvn", compute).copy()
 
     def rest_inverse(self) -> torch.Tensor:
         """(K, 3, 3) inverse of the rest edge matrix ``Z_k B`` (columns z_i - z_0)."""
         e = (self.verts[self.tets[:, 1:]] - self.verts[self.tets[:, :1]]).transpose(0, 2, 1)
-        return torch.from_numpy(np.linalg.inv(e)).to(self.dtype)
+        return torch.from_numpy(inv3(e)).to(self.dtype)
 
     def normalized_volumes(self) -> np.ndarray:
         """(K,) tet volumes divided by the total volume (sum 1)."""
-        v = self.volumes()
+        v = self._cache["vol"]
         return v / v.sum()
 
     def normalized_boundary_areas(self) -> np.ndarray:

@@ -3,11 +3,42 @@ from __future__ import annotations
 
 import numpy as np
 
+from .mat3 import det3_parts, inv3_parts, matmul3_parts
+from .mesh import tet_corners
 from .template import FETAL, MATERNAL
 
 __all__ = ["weighted_stats", "tet_jacobians", "map_metrics", "count_flipped"]
 
 _EDGES = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]])
+
+
+def _weighted_percentile(values, w, q):
+    """``values[order][i]`` for ``order = argsort(values)`` and ``i`` the first index where
+    the cumulative weight ``cumsum(w[order])`` reaches ``q``: the weighted ``q`` quantile.
+
+    Only the tail on the side of ``q`` is sorted: the values beyond an ``np.partition``
+    threshold, taken large enough to hold more than the tail's weight (grown until it
+    does).  The same element as a full sort up to the rounding of the cumulative sums.
+    """
+    n = len(values)
+    lower = q <= 0.5
+    tail = q if lower else 1.0 - q
+    k = min(n - 1, max(1024, int(4 * tail * n)))
+    while np.isfinite(values).all() and 4 * k < n:
+        if lower:
+            idx = np.flatnonzero(values <= np.partition(values, k)[k])
+        else:
+            idx = np.flatnonzero(values >= np.partition(values, n - 1 - k)[n - 1 - k])
+        w_tail = w[idx].sum()
+        if w_tail > tail * (1.0 + 1e-9):
+            idx = idx[np.argsort(values[idx], kind="stable")]
+            base = 0.0 if lower else w.sum() - w_tail     # the weight below the tail
+            cdf = base + np.cumsum(w[idx])
+            return float(values[idx][min(np.searchsorted(cdf, q), len(idx) - 1)])
+        k *= 4
+    order = np.argsort(values)
+    cdf = np.cumsum(w[order])
+    return float(values[order][min(np.searchsorted(cdf, q), n - 1)])
 
 
 def weighted_stats(values: np.ndarray, weights: np.ndarray) -> dict:
@@ -17,27 +48,34 @@ def weighted_stats(values: np.ndarray, weights: np.ndarray) -> dict:
     w = weights / weights.sum()
     mean = float((w * values).sum())
     std = float(np.sqrt(max((w * (values - mean) ** 2).sum(), 0.0)))
-    order = np.argsort(values)
-    cdf = np.cumsum(w[order])
-
-    def pct(q):
-        return float(values[order][min(np.searchsorted(cdf, q), len(values) - 1)])
-
-    return {"mean": mean, "std": std, "p1": pct(0.01), "p99": pct(0.99),
+    return {"mean": mean, "std": std, "p1": _weighted_percentile(values, w, 0.01),
+            "p99": _weighted_percentile(values, w, 0.99),
             "min": float(values.min()), "max": float(values.max())}
 
 
-def tet_jacobians(rest: np.ndarray, flat: np.ndarray, tets: np.ndarray) -> np.ndarray:
-    """(K, 3, 3) Jacobians of the piecewise-linear map rest -> flat."""
-    er = (rest[tets[:, 1:]] - rest[tets[:, :1]]).transpose(0, 2, 1)
-    ef = (flat[tets[:, 1:]] - flat[tets[:, :1]]).transpose(0, 2, 1)
-    return ef @ np.linalg.inv(er)
+def _jacobian_parts(corners_rest: np.ndarray, corners_flat: np.ndarray):
+    """(3, 3, K) Jacobians and (K,) rest edge-matrix determinants (6 x the signed rest
+    volumes) from (3, 4, K) corners (:func:`~torch_flatten.mesh.tet_corners`)."""
+    rinv, rdet = inv3_parts(corners_rest[:, 1:] - corners_rest[:, :1])
+    return matmul3_parts(corners_flat[:, 1:] - corners_flat[:, :1], rinv), rdet
+
+
+def tet_jacobians(rest: np.ndarray, flat: np.ndarray, tets: np.ndarray,
+                  return_rest_det: bool = False):
+    """(K, 3, 3) Jacobians of the piecewise-linear map rest -> flat.
+
+    With ``return_rest_det`` also the (K,) determinants of the rest edge matrices
+    (6 x the signed rest volumes), computed on the way.
+    """
+    j, rdet = _jacobian_parts(tet_corners(rest, tets), tet_corners(flat, tets))
+    j = np.ascontiguousarray(j.reshape(9, -1).T).reshape(-1, 3, 3)
+    return (j, rdet) if return_rest_det else j
 
 
 def count_flipped(flat: np.ndarray, tets: np.ndarray) -> int:
     """Number of tets with non-positive signed volume."""
-    e = flat[tets[:, 1:]] - flat[tets[:, :1]]
-    return int((np.linalg.det(e) <= 0).sum())
+    c = tet_corners(np.asarray(flat, np.float64), tets)
+    return int((det3_parts(c[:, 1:] - c[:, :1]) <= 0).sum())
 
 
 def map_metrics(rest, flat, tets, labels, h, voxel_size):
@@ -52,18 +90,30 @@ def map_metrics(rest, flat, tets, labels, h, voxel_size):
     """
     rest = np.asarray(rest, np.float64)
     flat = np.asarray(flat, np.float64)
-    j = tet_jacobians(rest, flat, tets)
-    det = np.linalg.det(j)
-    flipped = int((det <= 0).sum())
+    cr, cf = tet_corners(rest, tets), tet_corners(flat, tets)     # (3, 4, K)
+    j, rdet = _jacobian_parts(cr, cf)
     with np.errstate(divide="ignore", invalid="ignore"):
-        jinv = np.linalg.inv(j)
-        dist = np.where(det > 0, (j ** 2).sum((1, 2)) + (jinv ** 2).sum((1, 2)), np.inf)
+        jinv, det = inv3_parts(j)
+        flipped = int((det <= 0).sum())
+        dist = np.where(det > 0, (j * j).sum((0, 1)) + (jinv * jinv).sum((0, 1)), np.inf)
         log2det = np.log2(det)
-    e_r = np.linalg.norm(rest[tets[:, _EDGES[:, 1]]] - rest[tets[:, _EDGES[:, 0]]], axis=2)
-    e_f = np.linalg.norm(flat[tets[:, _EDGES[:, 1]]] - flat[tets[:, _EDGES[:, 0]]], axis=2)
-    log2edge = np.log2(e_f / e_r)
-    er = rest[tets[:, 1:]] - rest[tets[:, :1]]
-    vol = np.abs(np.linalg.det(er)) / 6.0
+    del j, jinv
+
+    def squared_edges(c):                              # (6, K)
+        out = np.empty((6, c.shape[2]))
+        for e, (i, j) in enumerate(_EDGES):
+            d = c[0, j] - c[0, i]
+            np.multiply(d, d, out=out[e])
+            for x in (1, 2):
+                d = c[x, j] - c[x, i]
+                out[e] += d * d
+        return out
+
+    # log2 of the length ratio: half the log2 of the squared ratio.
+    log2edge = np.log2(squared_edges(cf) / squared_edges(cr))
+    log2edge *= 0.5
+    log2edge = np.ascontiguousarray(log2edge.T)
+    vol = np.abs(rdet) / 6.0
     v = vol / vol.sum()
     side = (labels == FETAL) | (labels == MATERNAL)
     target = np.where(labels == FETAL, h, -h)
