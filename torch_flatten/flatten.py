@@ -504,9 +504,11 @@ def flatten_batch(meshes, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
         # The energy is blind to in-plane rigid motions: fix the pose (docs/frame.md).
         frame = in_plane_frame(mesh.verts, flat, mesh.tets, mesh.boundary_faces,
                                part.landmark, location=part.landmark_location,
-                               name=part.landmark_name)
+                               name=part.landmark_name,
+                               rest_edge_inverse=mesh.edge_inverse_parts())
         flat = frame.apply(flat)
-        metrics, per_tet = map_metrics(mesh.verts, flat, mesh.tets, part.labels, h_b, vs)
+        metrics, per_tet = map_metrics(mesh.verts, flat, mesh.tets, part.labels, h_b, vs,
+                                       rest_edge_inverse=mesh.edge_inverse_parts())
         if metrics["flipped_tets"] != 0:      # the line search makes this impossible
             raise RuntimeError(f"solver returned {metrics['flipped_tets']} inverted tets")
         metrics.update(iterations=int(opt.iterations[b]), converged=bool(opt.converged[b]),

@@ -169,8 +169,8 @@ def flat_centroid(flat, tets):
     return vol @ cent / vol.sum()
 
 
-def _mean_jacobian(corners_rest, corners_flat):
-    j, rdet = _jacobian_parts(corners_rest, corners_flat)
+def _mean_jacobian(corners_rest, corners_flat, rest_edge_inverse=None):
+    j, rdet = _jacobian_parts(corners_rest, corners_flat, rest_edge_inverse)
     vol = np.abs(rdet) / 6.0
     return (j.reshape(9, -1) @ vol).reshape(3, 3) / vol.sum()
 
@@ -275,7 +275,7 @@ class InPlaneFrame:
 
 
 def in_plane_frame(rest, flat, tets, faces, landmark=None, *, location=None,
-                   name="landmark"):
+                   name="landmark", rest_edge_inverse=None):
     """The in-plane frame of the map ``rest -> flat`` (the rules of the module docstring).
 
     Parameters
@@ -285,6 +285,8 @@ def in_plane_frame(rest, flat, tets, faces, landmark=None, *, location=None,
     landmark : (3,) world mm, or None.
     location : :func:`locate_landmark` of ``landmark`` on ``rest`` when already known.
     name : the landmark's argument name in errors.
+    rest_edge_inverse : the rest mesh's :meth:`TetMesh.edge_inverse_parts
+        <torch_flatten.mesh.TetMesh.edge_inverse_parts>` when at hand (not recomputed).
 
     Returns
     -------
@@ -303,7 +305,9 @@ def in_plane_frame(rest, flat, tets, faces, landmark=None, *, location=None,
     flat_vol, flat_cent = _volumes_centroids(corners)
     centre = flat_vol @ flat_cent / flat_vol.sum()
     shift = np.array([centre[0], centre[1], 0.0])
-    proj = axis_projections(_mean_jacobian(tet_corners(rest, tets), corners))
+    proj = axis_projections(_mean_jacobian(
+        None if rest_edge_inverse is not None else tet_corners(rest, tets), corners,
+        rest_edge_inverse))
     del corners
     shares = {k: v[0] for k, v in proj.items()}
     extra, note = {}, None

@@ -14,7 +14,7 @@ import scipy.sparse.csgraph as csgraph
 import torch
 
 from .errors import MeshError
-from .mat3 import det3_parts, inv3
+from .mat3 import det3_parts, inv3, inv3_parts
 
 __all__ = ["MeshError", "TetMesh", "tet_signed_volumes", "tet_corners", "boundary_faces",
            "triangle_areas_normals"]
@@ -410,6 +410,20 @@ class TetMesh:
             norm = np.linalg.norm(out, axis=1, keepdims=True)
             return np.where(norm > 0, out / np.maximum(norm, 1e-300), 0.0)
         return self._cached("bvn", compute).copy()
+
+    def edge_inverse_parts(self):
+        """Inverses of the rest edge matrices (columns ``z_i - z_0``), coordinate-major.
+
+        Returns
+        -------
+        inv : (3, 3, K) read-only, ``inv[i, j]`` the entries (i, j) of the inverses
+            (:func:`~torch_flatten.mat3.inv3_parts`), computed once.
+        det : (K,) read-only determinants (6 x the volumes).
+        """
+        def compute():
+            c = tet_corners(self.verts, self.tets)
+            return inv3_parts(c[:, 1:] - c[:, :1])
+        return self._cached("edge_inv", compute)
 
     def rest_inverse(self) -> torch.Tensor:
         """(K, 3, 3) inverse of the rest edge matrix ``Z_k B`` (columns z_i - z_0)."""

@@ -53,10 +53,14 @@ def weighted_stats(values: np.ndarray, weights: np.ndarray) -> dict:
             "min": float(values.min()), "max": float(values.max())}
 
 
-def _jacobian_parts(corners_rest: np.ndarray, corners_flat: np.ndarray):
+def _jacobian_parts(corners_rest, corners_flat: np.ndarray, rest_edge_inverse=None):
     """(3, 3, K) Jacobians and (K,) rest edge-matrix determinants (6 x the signed rest
-    volumes) from (3, 4, K) corners (:func:`~torch_flatten.mesh.tet_corners`)."""
-    rinv, rdet = inv3_parts(corners_rest[:, 1:] - corners_rest[:, :1])
+    volumes) from (3, 4, K) corners (:func:`~torch_flatten.mesh.tet_corners`); the rest
+    corners may be None when ``rest_edge_inverse`` (inverse parts and determinants, as
+    :meth:`TetMesh.edge_inverse_parts`) is given."""
+    if rest_edge_inverse is None:
+        rest_edge_inverse = inv3_parts(corners_rest[:, 1:] - corners_rest[:, :1])
+    rinv, rdet = rest_edge_inverse
     return matmul3_parts(corners_flat[:, 1:] - corners_flat[:, :1], rinv), rdet
 
 
@@ -78,8 +82,11 @@ def count_flipped(flat: np.ndarray, tets: np.ndarray) -> int:
     return int((det3_parts(c[:, 1:] - c[:, :1]) <= 0).sum())
 
 
-def map_metrics(rest, flat, tets, labels, h, voxel_size):
+def map_metrics(rest, flat, tets, labels, h, voxel_size, *, rest_edge_inverse=None):
     """The metrics of docs/outputs.md for one map (rest and flat in mm).
+
+    ``rest_edge_inverse``: the rest mesh's :meth:`TetMesh.edge_inverse_parts
+    <torch_flatten.mesh.TetMesh.edge_inverse_parts>` when at hand (not recomputed).
 
     Returns
     -------
@@ -91,7 +98,7 @@ def map_metrics(rest, flat, tets, labels, h, voxel_size):
     rest = np.asarray(rest, np.float64)
     flat = np.asarray(flat, np.float64)
     cr, cf = tet_corners(rest, tets), tet_corners(flat, tets)     # (3, 4, K)
-    j, rdet = _jacobian_parts(cr, cf)
+    j, rdet = _jacobian_parts(cr, cf, rest_edge_inverse)
     with np.errstate(divide="ignore", invalid="ignore"):
         jinv, det = inv3_parts(j)
         flipped = int((det <= 0).sum())
