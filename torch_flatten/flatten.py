@@ -342,8 +342,9 @@ def _prepare(item, *, labels, h, lam, voxel_size, dtype, rim_voxels, h_init=None
     t_labels = time.perf_counter() - t0
     fit = h is None and (fit_h is None or fit_h)
     if h is None:
-        h = h_init if h_init is not None else half_height_from_mesh(mesh.verts, mesh.tets,
-                                                                    mesh.boundary_faces)
+        h = h_init if h_init is not None else half_height_from_mesh(
+            mesh.verts, mesh.tets, mesh.boundary_faces, volumes=mesh.volumes(),
+            centroids=mesh.tet_centroids())
     h = float(h)
     if not (np.isfinite(h) and h > 0):        # only the estimate from the mesh gets here
         raise MeshError(f"half height h estimated from the mesh is not positive and finite "
@@ -503,9 +504,11 @@ def flatten_batch(meshes, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
         # The energy is blind to in-plane rigid motions: fix the pose (docs/frame.md).
         frame = in_plane_frame(mesh.verts, flat, mesh.tets, mesh.boundary_faces,
                                part.landmark, location=part.landmark_location,
-                               name=part.landmark_name)
+                               name=part.landmark_name,
+                               rest_edge_inverse=mesh.edge_inverse_parts())
         flat = frame.apply(flat)
-        metrics, per_tet = map_metrics(mesh.verts, flat, mesh.tets, part.labels, h_b, vs)
+        metrics, per_tet = map_metrics(mesh.verts, flat, mesh.tets, part.labels, h_b, vs,
+                                       rest_edge_inverse=mesh.edge_inverse_parts())
         if metrics["flipped_tets"] != 0:      # the line search makes this impossible
             raise RuntimeError(f"solver returned {metrics['flipped_tets']} inverted tets")
         metrics.update(iterations=int(opt.iterations[b]), converged=bool(opt.converged[b]),
