@@ -72,7 +72,7 @@ def test_torch_energy_is_the_solvers_energy(slab, fit_h):
     part = {"rest": mesh.verts / VS, "tets": mesh.tets,
             "tet_weight": lam * mesh.normalized_volumes(), "target": target, "vert_weight": weight, "fit_h": fit_h, "h0": h, "side_sign": sign}
     fe = FlattenEnergy.concatenate([part])
-    top = _Topology(torch.as_tensor(mesh.tets), torch.as_tensor(mesh.boundary_faces), labels,
+    top = _Topology(torch.tensor(mesh.tets), torch.tensor(mesh.boundary_faces), labels,
                     torch.as_tensor(sign), mesh.n_verts, None if fit_h else 7.0, None, VS)
     rng = np.random.default_rng(0)
     x = fe.rest + 0.02 * torch.as_tensor(rng.standard_normal(tuple(fe.rest.shape)))
@@ -98,9 +98,9 @@ def test_frame_is_align_template_frame(slab):
     mesh = TetMesh(v, t)
     center, rot = template_frame(mesh, labels)
     sign = np.where(labels == FETAL, 1.0, np.where(labels == MATERNAL, -1.0, 0.0))
-    top = _Topology(torch.as_tensor(mesh.tets), torch.as_tensor(mesh.boundary_faces), labels,
+    top = _Topology(torch.tensor(mesh.tets), torch.tensor(mesh.boundary_faces), labels,
                     torch.as_tensor(sign), mesh.n_verts, 7.0, None, 1.0)
-    c, r = template_frame_torch(torch.as_tensor(mesh.verts), top)
+    c, r = template_frame_torch(torch.tensor(mesh.verts), top)
     assert np.allclose(c.numpy(), center, atol=1e-10)
     assert np.allclose(r.numpy(), rot, atol=1e-10)
 

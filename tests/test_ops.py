@@ -53,7 +53,7 @@ def test_identity_is_six_and_rotation_invariant(dtype):
 
 def test_hand_computed_single_tet():
     m = TetMesh(UNIT, np.array([[0, 1, 2, 3]]))
-    tets, rinv = torch.from_numpy(m.tets), m.rest_inverse()
+    tets, rinv = torch.tensor(m.tets), m.rest_inverse()
     stretch = torch.tensor(UNIT * np.array([2.0, 1.0, 1.0]))
     # sigma = (2, 1, 1): 4 + 1 + 1 + 1/4 + 1 + 1
     assert ops.sd_density(stretch, tets, rinv).item() == pytest.approx(8.25, rel=1e-14)
@@ -72,7 +72,7 @@ def test_hand_computed_single_tet():
 def test_inverted_tet_is_infinite():
     m = TetMesh(UNIT, np.array([[0, 1, 2, 3]]))
     flipped = torch.tensor(UNIT * np.array([1.0, 1.0, -1.0]))
-    assert math.isinf(ops.sd_density(flipped, torch.from_numpy(m.tets), m.rest_inverse()).item())
+    assert math.isinf(ops.sd_density(flipped, torch.tensor(m.tets), m.rest_inverse()).item())
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
@@ -332,7 +332,7 @@ def test_bound_matches_brute_force_with_degenerate_cubics():
 
 def test_bound_infinite_without_positive_root():
     m = TetMesh(UNIT, np.array([[0, 1, 2, 3]]))
-    tets = torch.from_numpy(m.tets)
+    tets = torch.tensor(m.tets)
     x = torch.tensor(UNIT)
     # Growing the tet never flips it.
     assert math.isinf(ops.flip_free_step(x, x, tets).item())

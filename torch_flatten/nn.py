@@ -588,7 +588,7 @@ class Flatten(torch.nn.Module):
         else:
             labels = check_labels(lab_in, mesh, "labels" if self.single else f"labels[{i}]")
         sign = np.where(labels == FETAL, 1.0, np.where(labels == MATERNAL, -1.0, 0.0))
-        top = _Topology(torch.as_tensor(mesh.tets), torch.as_tensor(mesh.boundary_faces),
+        top = _Topology(torch.tensor(mesh.tets), torch.tensor(mesh.boundary_faces),
                         labels, torch.as_tensor(sign), mesh.n_verts, self._h[i], self._h_init,
                         self.voxel_size)
         self._tops[i] = top
