@@ -172,6 +172,25 @@ def test_solver_builds_the_chosen_preconditioner(bowl, monkeypatch):
     assert _solver(v, t, "auto", "lbfgs").direction.preconditioner.name == "amg"
 
 
+def test_auto_rule_for_a_batch_goes_by_its_largest_mesh(bowl, monkeypatch):
+    """A batch's P is block diagonal: "auto" decides by its largest mesh, so a subject
+    gets the same preconditioner alone and in a batch."""
+    v, t, _ = bowl
+    n = len(v)
+    monkeypatch.setattr(pc, "NEWTON_AMG_MIN_VERTS", n + 1)
+    part = {"rest": v, "tets": t, "tet_weight": np.full(len(t), 1.0 / len(t)),
+            "target": np.zeros(n), "vert_weight": np.zeros(n)}
+    e = FlattenEnergy.concatenate([part, part, part])       # 3n rows, each mesh n
+    x = e.rest.clone().requires_grad_(True)
+    opt = tf.FlipFreeGD([x], e.tets, "newton", energy=e, vert_mesh=e.vert_mesh,
+                        n_meshes=3, preconditioner="auto")
+    assert opt.direction.preconditioner.name == "lu"
+    monkeypatch.setattr(pc, "NEWTON_AMG_MIN_VERTS", n)
+    opt = tf.FlipFreeGD([x], e.tets, "newton", energy=e, vert_mesh=e.vert_mesh,
+                        n_meshes=3, preconditioner="auto")
+    assert opt.direction.preconditioner.name == "amg"
+
+
 def test_bad_preconditioner_names_the_argument(bowl):
     v, t, _ = bowl
     for call in (lambda: tf.flatten_mesh(v, t, preconditioner="ilu"),

@@ -160,7 +160,10 @@ class LaplacianDirection:
         m = (lap + tpl + sp.diags(np.full(n, eps))).tocsr()
         if ctx.fixed is not None:
             m = _identity_rows(m, ctx.fixed)
-        self.preconditioner = make_preconditioner(ctx.preconditioner, m, self._amg_min_verts())
+        largest = (n if ctx.n_meshes == 1 else
+                   int(torch.bincount(ctx.vert_mesh.cpu(), minlength=ctx.n_meshes).max()))
+        self.preconditioner = make_preconditioner(ctx.preconditioner, m, self._amg_min_verts(),
+                                                  size=largest)
         self._tick("factorisation", t0)
 
     def _amg_min_verts(self):

@@ -266,9 +266,14 @@ def choose_preconditioner(kind: str, n_rows: int, amg_min_verts: int | None = No
     return kind
 
 
-def make_preconditioner(kind: str, m: sp.spmatrix,
-                        amg_min_verts: int | None = None) -> Preconditioner:
-    """The preconditioner ``kind`` (``"auto"``, ``"lu"``, ``"amg"``) set up from ``m``
-    (``amg_min_verts``: as :func:`choose_preconditioner`)."""
+def make_preconditioner(kind: str, m: sp.spmatrix, amg_min_verts: int | None = None,
+                        size: int | None = None) -> Preconditioner:
+    """The preconditioner ``kind`` (``"auto"``, ``"lu"``, ``"amg"``) set up from ``m``.
+
+    ``amg_min_verts``: as :func:`choose_preconditioner`; ``size``: the rows ``"auto"``
+    decides by (default all of ``m``; for a batch, its largest mesh: the matrix is block
+    diagonal, and the LU's fill and the V-cycle's quality are those of its blocks).
+    """
+    n = m.shape[0] if size is None else int(size)
     return {"lu": LUPreconditioner, "amg": AMGPreconditioner}[
-        choose_preconditioner(kind, m.shape[0], amg_min_verts)](m)
+        choose_preconditioner(kind, n, amg_min_verts)](m)
