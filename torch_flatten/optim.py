@@ -20,10 +20,9 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
-from . import ops
+from . import ops, precondition
 from .energy import per_mesh_sum
 from .errors import ArgumentError
-from . import precondition
 from .precondition import check_preconditioner, make_preconditioner
 
 __all__ = ["FlipFreeGD", "Direction", "DirectionContext", "GradientDirection", "LaplacianDirection", "LBFGSDirection",
@@ -314,7 +313,7 @@ class NewtonDirection(LaplacianDirection):
     cg_max : CG iterations per Newton step.
     forcing : CG stops at relative residual ``min(0.5, forcing * sqrt(|g| / |g_0|))``...
         Default (None): :data:`FORCING` of the preconditioner, 0.5 for an exact one and
-        0.02 for an approximate one.  With the exact Laplacian inverse one CG iteration
+        0.05 for an approximate one.  With the exact Laplacian inverse one CG iteration
         is already a good step from the rest pose; one V-cycle leaves the smooth modes
         that the Laplacian solve would have removed, which the 2-norm residual does not
         see (``docs/solver.md``, "Stopping CG").
