@@ -34,7 +34,7 @@ __all__ = ["Preconditioner", "LUPreconditioner", "AMGPreconditioner", "PRECONDIT
 #: the first-order directions (L-BFGS, ``"preconditioned"``), which apply it once a step.
 AMG_MIN_VERTS = 50_000
 
-#: ... and for projected Newton, whose CG stopping rule is made for a V-cycle
+#: The same threshold for projected Newton, whose CG stopping rule allows for a V-cycle
 #: (:data:`torch_flatten.optim.FORCING`): from here on AMG is the cheaper whole solve.
 NEWTON_AMG_MIN_VERTS = 4_000
 
