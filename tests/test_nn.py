@@ -126,6 +126,22 @@ def test_output_is_flatten_mesh_up_to_in_plane_motion(slab):
     assert tet_volumes(out.verts, torch.as_tensor(t)).min() > 0
 
 
+def test_implicit_gradient_solves_keep_the_exact_factor(slab, monkeypatch):
+    """Its PCG solves go to cg_tol (1e-11): the layer keeps the LU factor up to the
+    first-order threshold, below which Newton's inexact CG would already use AMG."""
+    from torch_flatten import precondition as pc
+    v, t, labels = slab
+    layer = Flatten(t, labels=labels, voxel_size=VS)
+    out = layer(torch.as_tensor(v))
+    top = layer._tops[0]
+    x = torch.cat([out.verts.double() / VS, torch.tensor([[0.0, 0.0, float(out.h) / VS]])])
+    args = (x, torch.as_tensor(v) / VS, torch.tensor(1.0, dtype=torch.float64), top, "exact")
+    monkeypatch.setattr(pc, "NEWTON_AMG_MIN_VERTS", 10)
+    assert _System(*args).direction.preconditioner.name == "lu"
+    monkeypatch.setattr(pc, "AMG_MIN_VERTS", 10)
+    assert _System(*args).direction.preconditioner.name == "amg"
+
+
 def test_exact_hessian_is_autograd_hessian_and_kills_the_gauge(slab):
     v, t, labels = slab
     layer = Flatten(t, labels=labels, voxel_size=VS)

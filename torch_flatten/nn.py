@@ -38,6 +38,7 @@ from .errors import ArgumentError
 from .flatten import check_labels, check_positive, flatten_batch
 from .mesh import MeshError, TetMesh
 from .optim import DirectionContext, NewtonDirection
+from .precondition import choose_preconditioner
 from .sides import label_sides
 from .symmetric_dirichlet import (adjugate3, det3, edge_matrices,
                                   sd_density_backward_reference, sd_density_reference)
@@ -262,10 +263,13 @@ class _System:
                 "fit_h": top.fit_h, "h0": h0, "side_sign": sign}
         self.energy = FlattenEnergy.concatenate([part], device=x.device, dtype=torch.float64)
         self.direction = NewtonDirection()
+        # These solves go to cg_tol (1e-11), where the exact factor pays for itself: the
+        # first-order directions' LU/AMG threshold, not Newton's inexact-CG one.
+        kind = choose_preconditioner("auto", self.energy.n_verts)
         self.direction.setup(DirectionContext(
             vert_mesh=self.energy.vert_mesh, n_meshes=1, energy=self.energy, fixed=None,
             laplacian=self.energy.laplacian(), vert_weight=part["vert_weight"],
-            template_hessian=self.energy.template_hessian()))
+            template_hessian=self.energy.template_hessian(), preconditioner=kind))
         self.move_to(x)
 
     def move_to(self, x: Tensor) -> "_System":
