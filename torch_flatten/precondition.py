@@ -28,7 +28,7 @@ from .errors import ArgumentError
 
 __all__ = ["Preconditioner", "LUPreconditioner", "AMGPreconditioner", "PRECONDITIONERS",
            "AMG_MIN_VERTS", "NEWTON_AMG_MIN_VERTS", "check_preconditioner", "choose_preconditioner",
-           "make_preconditioner"]
+           "make_preconditioner", "symmetric_vcycle"]
 
 #: ``"auto"`` uses algebraic multigrid from this many rows (vertices) of ``P`` on, for
 #: the first-order directions (L-BFGS, ``"preconditioned"``), which apply it once a step.
@@ -197,29 +197,7 @@ class AMGPreconditioner:
 
     def _vcycle(self, b: np.ndarray) -> np.ndarray:
         """One V-cycle from zero for (n, q) ``b``; returns (n, q) float64."""
-        from pyamg import amg_core
-        rhs = [np.asfortranarray(b, dtype=np.float64)]
-        xs = []
-        for a, _, r in self.levels[:-1]:
-            x = np.zeros_like(rhs[-1], order="F")
-            bb = rhs[-1]
-            n = a.shape[0]
-            for j in range(bb.shape[1]):
-                xj, bj = x[:, j], bb[:, j]
-                for _ in range(self.sweeps):
-                    amg_core.gauss_seidel(a.indptr, a.indices, a.data, xj, bj, 0, n, 1)
-            xs.append(x)
-            rhs.append(np.asfortranarray(r @ (bb - a @ x)))
-        e = self._coarse @ rhs[-1]
-        for (a, p, _), x, bb in zip(reversed(self.levels[:-1]), reversed(xs), reversed(rhs[:-1])):
-            x += p @ e
-            n = a.shape[0]
-            for j in range(bb.shape[1]):
-                xj, bj = x[:, j], bb[:, j]
-                for _ in range(self.sweeps):
-                    amg_core.gauss_seidel(a.indptr, a.indices, a.data, xj, bj, n - 1, -1, -1)
-            e = x
-        return np.ascontiguousarray(e)
+        return symmetric_vcycle(self.levels[:-1], lambda r: self._coarse @ r, b, self.sweeps)
 
     def solve(self, b: np.ndarray) -> np.ndarray:
         """(N, 3) approximation of ``P^{-1} b`` for (N, 3) float64 ``b``."""
@@ -236,6 +214,48 @@ class AMGPreconditioner:
         x = u - self._w @ y
         x[self.dense] = y
         return x
+
+
+def symmetric_vcycle(levels, coarse_solve, b: np.ndarray, sweeps: int = 1) -> np.ndarray:
+    """One V-cycle from zero for (n, q) ``b``: ``sweeps`` forward Gauss-Seidel sweeps on
+    the way down, ``coarse_solve`` on the coarsest level, as many backward sweeps on the
+    way up (the adjoint, so the cycle is a symmetric operator).
+
+    Parameters
+    ----------
+    levels : ``[(A, P, R), ...]`` from the finest level down, all but the coarsest: CSR
+        ``A`` with sorted indices, prolongation ``P`` to the level and restriction ``R``
+        from it.
+    coarse_solve : maps the (n_c, q) coarsest right-hand side to its solution.
+    b : (n, q) float64.
+
+    Returns
+    -------
+    (n, q) C-contiguous float64.
+    """
+    from pyamg import amg_core
+    rhs = [np.asfortranarray(b, dtype=np.float64)]
+    xs = []
+    for a, _, r in levels:
+        x = np.zeros_like(rhs[-1], order="F")
+        bb = rhs[-1]
+        n = a.shape[0]
+        for j in range(bb.shape[1]):
+            xj, bj = x[:, j], bb[:, j]
+            for _ in range(sweeps):
+                amg_core.gauss_seidel(a.indptr, a.indices, a.data, xj, bj, 0, n, 1)
+        xs.append(x)
+        rhs.append(np.asfortranarray(r @ (bb - a @ x)))
+    e = coarse_solve(rhs[-1])
+    for (a, p, _), x, bb in zip(reversed(levels), reversed(xs), reversed(rhs[:-1])):
+        x += p @ e
+        n = a.shape[0]
+        for j in range(bb.shape[1]):
+            xj, bj = x[:, j], bb[:, j]
+            for _ in range(sweeps):
+                amg_core.gauss_seidel(a.indptr, a.indices, a.data, xj, bj, n - 1, -1, -1)
+        e = x
+    return np.ascontiguousarray(e)
 
 
 def _coarse_inverse(a: np.ndarray) -> np.ndarray:

@@ -28,6 +28,7 @@ import scipy.sparse.linalg as spla
 from scipy.spatial import ConvexHull
 
 from .errors import SideLabelError
+from .precondition import symmetric_vcycle
 from .mesh import TetMesh
 from .template import FETAL, INTERIOR, MATERNAL, RIM
 
@@ -208,7 +209,7 @@ def _multilevel_vectors(normals, adjacency, gamma, ring, k):
     """
     import warnings
 
-    from scipy.linalg import cho_factor, eigh
+    from scipy.linalg import cho_factor, cho_solve, eigh
 
     w = _affinity(normals, adjacency, gamma, ring)
     m = w.shape[0]
@@ -258,7 +259,7 @@ def _multilevel_vectors(normals, adjacency, gamma, ring, k):
     coarse = cho_factor(al.toarray(), lower=True)
 
     def vcycle(b):
-        return _vcycle(levels, coarse, b)
+        return symmetric_vcycle(levels, lambda r: cho_solve(coarse, r), b)
 
     # LOBPCG on L = I - S (y = sqrt(d) x), where scipy's stopping test on ||L y - lambda y||
     # for unit y is the residual of SPECTRAL_TOL; the V-cycle for D - W + 1e-6 D, scaled,
@@ -318,31 +319,6 @@ def _aggregate(graph):
     col[lone] = agg.shape[1] + np.arange(len(lone))
     return sp.csr_matrix((np.ones(n), (np.arange(n), col)),
                          shape=(n, agg.shape[1] + len(lone)))
-
-
-def _vcycle(levels, coarse, b):
-    """One symmetric V-cycle from zero for (n, q) ``b``: a forward Gauss-Seidel sweep down,
-    the coarsest level exact, a backward sweep up."""
-    from pyamg import amg_core
-    from scipy.linalg import cho_solve
-    rhs, xs = [np.asfortranarray(b)], []
-    for al, _, r in levels:
-        x = np.zeros_like(rhs[-1], order="F")
-        bb = rhs[-1]
-        n = al.shape[0]
-        for j in range(bb.shape[1]):
-            amg_core.gauss_seidel(al.indptr, al.indices, al.data, x[:, j], bb[:, j], 0, n, 1)
-        xs.append(x)
-        rhs.append(np.asfortranarray(r @ (bb - al @ x)))
-    e = cho_solve(coarse, rhs[-1])
-    for (al, p, _), x, bb in zip(reversed(levels), reversed(xs), reversed(rhs[:-1])):
-        x += p @ e
-        n = al.shape[0]
-        for j in range(bb.shape[1]):
-            amg_core.gauss_seidel(al.indptr, al.indices, al.data, x[:, j], bb[:, j],
-                                  n - 1, -1, -1)
-        e = x
-    return np.ascontiguousarray(e)
 
 
 def spectral_bipartition(normals: np.ndarray, adjacency: sp.csr_matrix, gamma: float = 20.0,
