@@ -24,7 +24,7 @@ import scipy.sparse as sp
 import torch
 
 from . import ops
-from .mat3 import inv3_parts
+from .mat3 import inv3_parts, stack3
 from .mesh import tet_corners
 
 __all__ = ["FlattenEnergy", "per_mesh_sum", "rest_laplacian"]
@@ -84,7 +84,7 @@ class FlattenEnergy:
         corners = tet_corners(rest, tets)                   # (3, 4, K)
         rest_inv, _ = inv3_parts(corners[:, 1:] - corners[:, :1])
         del corners
-        rest_inv = rest_inv.reshape(9, -1).T.reshape(-1, 3, 3)
+        rest_inv = stack3(rest_inv)
         t = lambda a, dt=dtype: torch.as_tensor(np.ascontiguousarray(a), dtype=dt, device=device)  # noqa: E731
         fit = any(p.get("fit_h") for p in parts)
         h_row = (np.concatenate([np.where(p["h_row"] >= 0, p["h_row"] + o, -1)

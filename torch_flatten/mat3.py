@@ -14,7 +14,7 @@ import numpy as np
 
 from .errors import ArgumentError
 
-__all__ = ["det3", "inv3", "det3_parts", "inv3_parts", "matmul3_parts"]
+__all__ = ["det3", "inv3", "det3_parts", "inv3_parts", "matmul3_parts", "stack3"]
 
 
 def _check(a, name):
@@ -29,6 +29,13 @@ def _check(a, name):
 def _components(a):
     """The entries of (..., 3, 3) ``a`` as a (3, 3, M) array of contiguous rows."""
     return a.reshape(-1, 9).T.reshape(3, 3, -1).copy()
+
+
+def stack3(parts) -> np.ndarray:
+    """(M, 3, 3) C-contiguous matrices from their (3, 3, M) entries (the inverse of the
+    layout of :func:`det3_parts`)."""
+    parts = np.asarray(parts)
+    return np.ascontiguousarray(parts.reshape(9, -1).T).reshape(-1, 3, 3)
 
 
 def det3_parts(m):
@@ -123,5 +130,5 @@ def inv3(a, return_det: bool = False):
         out = np.zeros(shape, a.dtype)
         return (out, np.zeros(shape[:-2], a.dtype)) if return_det else out
     o, det = inv3_parts(_components(a))
-    inv = np.ascontiguousarray(o.reshape(9, -1).T).reshape(shape)
+    inv = stack3(o).reshape(shape)
     return (inv, det.reshape(shape[:-2])) if return_det else inv

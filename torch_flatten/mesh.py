@@ -14,7 +14,7 @@ import scipy.sparse.csgraph as csgraph
 import torch
 
 from .errors import MeshError
-from .mat3 import det3_parts, inv3, inv3_parts
+from .mat3 import det3_parts, inv3_parts, stack3
 
 __all__ = ["MeshError", "TetMesh", "tet_signed_volumes", "tet_corners", "boundary_faces",
            "triangle_areas_normals"]
@@ -426,9 +426,10 @@ class TetMesh:
         return self._cached("edge_inv", compute)
 
     def rest_inverse(self) -> torch.Tensor:
-        """(K, 3, 3) inverse of the rest edge matrix ``Z_k B`` (columns z_i - z_0)."""
-        e = (self.verts[self.tets[:, 1:]] - self.verts[self.tets[:, :1]]).transpose(0, 2, 1)
-        return torch.from_numpy(inv3(e)).to(self.dtype)
+        """(K, 3, 3) inverse of the rest edge matrix ``Z_k B`` (columns z_i - z_0), from
+        :meth:`edge_inverse_parts`."""
+        inv, _ = self.edge_inverse_parts()
+        return torch.from_numpy(stack3(inv)).to(self.dtype)
 
     def normalized_volumes(self) -> np.ndarray:
         """(K,) tet volumes divided by the total volume (sum 1)."""

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .mat3 import det3_parts, inv3_parts, matmul3_parts
+from .mat3 import det3_parts, inv3_parts, matmul3_parts, stack3
 from .mesh import tet_corners
 from .template import FETAL, MATERNAL
 
@@ -72,7 +72,7 @@ def tet_jacobians(rest: np.ndarray, flat: np.ndarray, tets: np.ndarray,
     (6 x the signed rest volumes), computed on the way.
     """
     j, rdet = _jacobian_parts(tet_corners(rest, tets), tet_corners(flat, tets))
-    j = np.ascontiguousarray(j.reshape(9, -1).T).reshape(-1, 3, 3)
+    j = stack3(j)
     return (j, rdet) if return_rest_det else j
 
 
