@@ -32,10 +32,10 @@ def _components(a):
 
 
 def stack3(parts) -> np.ndarray:
-    """(M, 3, 3) C-contiguous matrices from their (3, 3, M) entries (the inverse of the
-    layout of :func:`det3_parts`)."""
+    """(M, 3, 3) matrices from their (3, 3, M) entries (the inverse of the layout of
+    :func:`det3_parts`): a new C-contiguous array, never a view of ``parts``."""
     parts = np.asarray(parts)
-    return np.ascontiguousarray(parts.reshape(9, -1).T).reshape(-1, 3, 3)
+    return np.array(parts.reshape(9, -1).T, order="C").reshape(-1, 3, 3)
 
 
 def det3_parts(m):
