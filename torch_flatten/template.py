@@ -9,9 +9,9 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from .mat3 import det3
 # Vertex labels of FlattenResult.labels (docs/outputs.md), re-exported.
 from .labels import FETAL, INTERIOR, MATERNAL, RIM  # noqa: F401
+from .mesh import tet_signed_volumes
 
 __all__ = ["FETAL", "MATERNAL", "RIM", "INTERIOR", "template_targets",
            "template_density_reference", "template_density_backward_reference",
@@ -126,8 +126,7 @@ def half_height_from_mesh(verts: np.ndarray, tets: np.ndarray, faces: np.ndarray
     if centroids is None:
         centroids = verts[tets].mean(1)
     if volumes is None:
-        v = verts[tets]
-        volumes = det3(v[:, 1:] - v[:, :1]) / 6.0
+        volumes = tet_signed_volumes(verts, tets)
     vol = np.abs(volumes)
     cent = centroids
     if len(tets) > max_samples:
