@@ -27,6 +27,10 @@ TORCH_LIBRARY(torch_flatten_C, m) {
         "Tensor lam_anti) -> Tensor");
   m.def("sd_hessian_frames(Tensor verts, Tensor tets, Tensor rest_inv, Tensor weights, "
         "bool clamp) -> (Tensor, Tensor, Tensor, Tensor)");
+  m.def("amg_smooth_down(Tensor a_indptr, Tensor a_indices, Tensor a_data, Tensor r_indptr, "
+        "Tensor r_indices, Tensor r_data, Tensor b, int sweeps) -> (Tensor, Tensor)");
+  m.def("amg_smooth_up(Tensor a_indptr, Tensor a_indices, Tensor a_data, Tensor p_indptr, "
+        "Tensor p_indices, Tensor p_data, Tensor x, Tensor e, Tensor b, int sweeps) -> Tensor");
 }
 
 extern "C" {

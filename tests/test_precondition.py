@@ -262,3 +262,100 @@ def test_rough_coupling_falls_back_to_block_diagonal(bowl, monkeypatch):
     assert np.all(np.sum(b * amg.solve(b), 0) > 0)
     x, its, info = _cg_iterations(m, amg, b[:, 0])
     assert info == 0 and np.linalg.norm(m @ x - b[:, 0]) <= 1e-8 * np.linalg.norm(b[:, 0])
+
+
+# ---- the compiled V-cycle against the Python one -----------------------------------------
+from kernel_params import requires_extension  # noqa: E402
+
+
+def _python_path(monkeypatch):
+    monkeypatch.setattr(pc, "_vcycle_kernels", lambda: None)
+
+
+@requires_extension
+@pytest.mark.parametrize("q", [1, 3, 5])
+@pytest.mark.parametrize("sweeps", [1, 2])
+def test_compiled_v_cycle_equals_the_python_one(bowl, monkeypatch, q, sweeps):
+    # Same operations in the same order (pyamg's Gauss-Seidel, scipy's row products):
+    # equal to rounding, here bitwise on this machine.
+    m = _metric(*bowl[:2], fit_h=True)
+    amg = pc.AMGPreconditioner(m, sweeps=sweeps)
+    assert len(amg.levels) >= 2 and pc._vcycle_kernels() is not None
+    b = np.random.default_rng(q).standard_normal((m.shape[0], q))
+    fast = amg.solve(b)
+    with monkeypatch.context() as mp:
+        _python_path(mp)
+        slow = amg.solve(b)
+    assert fast.shape == slow.shape == b.shape and fast.flags.c_contiguous
+    np.testing.assert_allclose(fast, slow, rtol=1e-12, atol=1e-14 * np.abs(slow).max())
+
+
+@requires_extension
+@pytest.mark.parametrize("index_dtype", [np.int32, np.int64])
+def test_compiled_level_is_gauss_seidel_and_the_residual(index_dtype):
+    # One level by hand: forward sweep x_i = (b_i - sum_{j != i} a_ij x_j) / a_ii in row
+    # order, r_c = R (b - A x); up: x + P e, then the sweep in reverse row order.
+    down, up = pc._vcycle_kernels()
+    rng = np.random.default_rng(3)
+    n, nc, q = 40, 7, 3
+    a = sp.random(n, n, density=0.15, random_state=4)
+    a = (a + a.T + sp.diags(np.full(n, 5.0))).tocsr()
+    a.sort_indices()
+    r = sp.random(nc, n, density=0.3, random_state=5, format="csr")
+    p = r.T.tocsr()
+    b = rng.standard_normal((n, q))
+    e = rng.standard_normal((nc, q))
+    dense = a.toarray()
+
+    def sweep(x, order):
+        for i in order:
+            x[i] = (b[i] - dense[i] @ x + dense[i, i] * x[i]) / dense[i, i]
+        return x
+
+    def t(m):
+        return [torch.from_numpy(np.ascontiguousarray(v, dtype=d)) for v, d in
+                ((m.indptr, index_dtype), (m.indices, index_dtype), (m.data, np.float64))]
+
+    b_before = b.copy()
+    x, rc = down(*t(a), *t(r), torch.from_numpy(b), 1)
+    x_ref = sweep(np.zeros((n, q)), range(n))
+    np.testing.assert_allclose(x.numpy(), x_ref, rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(rc.numpy(), r @ (b - dense @ x_ref), rtol=1e-12, atol=1e-12)
+    x_up = up(*t(a), *t(p), x, torch.from_numpy(e), torch.from_numpy(b), 2)
+    ref = sweep(sweep(x_ref + p @ e, range(n - 1, -1, -1)), range(n - 1, -1, -1))
+    np.testing.assert_allclose(x_up.numpy(), ref, rtol=1e-12, atol=1e-12)
+    x_again = down(*t(a), *t(r), torch.from_numpy(b), 1)[0]
+    np.testing.assert_array_equal(b, b_before)            # the inputs are not modified
+    np.testing.assert_array_equal(x.numpy(), x_again.numpy())
+
+
+@requires_extension
+def test_compiled_level_refuses_bad_csr():
+    down, _ = pc._vcycle_kernels()
+    a = sp.identity(4, format="csr")
+    ip, ix, dx = (torch.from_numpy(a.indptr), torch.from_numpy(a.indices.copy()),
+                  torch.from_numpy(a.data))
+    b = torch.zeros(4, 3, dtype=torch.float64)
+    bad = ix.clone()
+    bad[2] = 9
+    with pytest.raises(RuntimeError, match="column index 9 outside"):
+        down(ip, bad, dx, ip, ix, dx, b, 1)
+    with pytest.raises(RuntimeError, match="indptr must run from 0 to nnz"):
+        down(torch.tensor([0, 1, 2, 3, 3], dtype=ip.dtype), ix, dx, ip, ix, dx, b, 1)
+    with pytest.raises(RuntimeError, match="data must be float64"):
+        down(ip, ix, dx.float(), ip, ix, dx, b, 1)
+    with pytest.raises(RuntimeError, match="b must be"):
+        down(ip, ix, dx, ip, ix, dx, b[:3], 1)
+    with pytest.raises(RuntimeError, match="indptr must not decrease"):
+        down(torch.tensor([0, 2, 1, 3, 4], dtype=ip.dtype), ix, dx, ip, ix, dx, b, 1)
+
+
+@requires_extension
+def test_compiled_path_serves_the_solver_with_the_same_result(coarse_bowl, monkeypatch):
+    v, t = coarse_bowl[:2]
+    kw = dict(voxel_size=3.0, preconditioner="amg", max_iter=6)
+    fast = tf.flatten_mesh(v, t, **kw)
+    _python_path(monkeypatch)
+    slow = tf.flatten_mesh(v, t, **kw)
+    assert fast.iterations == slow.iterations
+    np.testing.assert_allclose(fast.verts, slow.verts, rtol=0, atol=1e-9 * np.abs(slow.verts).max())

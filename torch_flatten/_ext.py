@@ -20,7 +20,8 @@ log = logging.getLogger("torch_flatten")
 
 # The schemas of csrc/ext.cpp.
 KERNELS = ("sd_density", "sd_density_backward", "sd_energy_fused", "sd_energy_and_grad",
-           "flip_free_step", "sd_hessian_vector", "sd_hessian_frames")
+           "flip_free_step", "sd_hessian_vector", "sd_hessian_frames", "amg_smooth_down",
+           "amg_smooth_up")
 
 _loaded = None
 

@@ -157,8 +157,8 @@ class AMGPreconditioner:
             ml = pyamg.smoothed_aggregation_solver(a, **sa)
         finally:
             np.random.set_state(state)
-        self.levels = [(lv.A.tocsr(), getattr(lv, "P", None), getattr(lv, "R", None))
-                       for lv in ml.levels]
+        self.levels = [(lv.A.tocsr(), _csr_or_none(getattr(lv, "P", None)),
+                        _csr_or_none(getattr(lv, "R", None))) for lv in ml.levels]
         self._coarse = _coarse_inverse(self.levels[-1][0].toarray())
         self.operator_complexity = float(ml.operator_complexity())
         if dense.size:
@@ -221,11 +221,16 @@ def symmetric_vcycle(levels, coarse_solve, b: np.ndarray, sweeps: int = 1) -> np
     the way down, ``coarse_solve`` on the coarsest level, as many backward sweeps on the
     way up (the adjoint, so the cycle is a symmetric operator).
 
+    With the compiled kernels (``csrc/amg_vcycle``) each level is two calls that treat
+    the q columns in one pass over the matrices; without them, pyamg's Gauss-Seidel per
+    column and scipy's products.  The two agree to rounding (the same operations in the
+    same order; ``tests/test_precondition.py``).
+
     Parameters
     ----------
     levels : ``[(A, P, R), ...]`` from the finest level down, all but the coarsest: CSR
         ``A`` with sorted indices, prolongation ``P`` to the level and restriction ``R``
-        from it.
+        from it (CSR for the compiled path; other sparse formats take the Python one).
     coarse_solve : maps the (n_c, q) coarsest right-hand side to its solution.
     b : (n, q) float64.
 
@@ -233,6 +238,49 @@ def symmetric_vcycle(levels, coarse_solve, b: np.ndarray, sweeps: int = 1) -> np
     -------
     (n, q) C-contiguous float64.
     """
+    kernels = _vcycle_kernels()
+    if kernels is not None and 0 < np.shape(b)[1] <= 16 and all(
+            _csr_ok(m) for level in levels for m in level):
+        return _vcycle_compiled(kernels, levels, coarse_solve, b, sweeps)
+    return _vcycle_python(levels, coarse_solve, b, sweeps)
+
+
+def _vcycle_kernels():
+    """``(amg_smooth_down, amg_smooth_up)`` of the extension, or None without it."""
+    import torch
+
+    from . import _ext
+    cpu = torch.device("cpu")
+    down, up = _ext.kernel("amg_smooth_down", cpu), _ext.kernel("amg_smooth_up", cpu)
+    return None if down is None or up is None else (down, up)
+
+
+def _csr_ok(m) -> bool:
+    return (sp.issparse(m) and m.format == "csr" and m.data.dtype == np.float64
+            and m.indptr.dtype in (np.int32, np.int64) and m.indices.dtype == m.indptr.dtype)
+
+
+def _csr_tensors(m):
+    import torch
+    return torch.from_numpy(m.indptr), torch.from_numpy(m.indices), torch.from_numpy(m.data)
+
+
+def _vcycle_compiled(kernels, levels, coarse_solve, b, sweeps):
+    import torch
+    down, up = kernels
+    rhs = [torch.from_numpy(np.ascontiguousarray(b, dtype=np.float64))]
+    xs = []
+    for a, _, r in levels:
+        x, rc = down(*_csr_tensors(a), *_csr_tensors(r), rhs[-1], int(sweeps))
+        xs.append(x)
+        rhs.append(rc)
+    e = torch.from_numpy(np.ascontiguousarray(coarse_solve(rhs[-1].numpy()), dtype=np.float64))
+    for (a, p, _), x, bb in zip(reversed(levels), reversed(xs), reversed(rhs[:-1])):
+        e = up(*_csr_tensors(a), *_csr_tensors(p), x, e, bb, int(sweeps))
+    return e.numpy()
+
+
+def _vcycle_python(levels, coarse_solve, b, sweeps):
     from pyamg import amg_core
     rhs = [np.asfortranarray(b, dtype=np.float64)]
     xs = []
@@ -256,6 +304,15 @@ def symmetric_vcycle(levels, coarse_solve, b: np.ndarray, sweeps: int = 1) -> np
                 amg_core.gauss_seidel(a.indptr, a.indices, a.data, xj, bj, n - 1, -1, -1)
         e = x
     return np.ascontiguousarray(e)
+
+
+def _csr_or_none(m):
+    """pyamg's prolongation and restriction (BSR) as CSR, the compiled V-cycle's format."""
+    if m is None:
+        return None
+    m = sp.csr_matrix(m, dtype=np.float64)
+    m.sort_indices()
+    return m
 
 
 def _coarse_inverse(a: np.ndarray) -> np.ndarray:
