@@ -408,9 +408,14 @@ def test_cpu_kernels_are_bitwise_deterministic_across_runs_and_thread_counts():
     gd = torch.rand(tets.shape[0], dtype=torch.float64)
     p = torch.randn(cur.shape, dtype=torch.float64)
     threads = torch.get_num_threads()
+    fr = C.sd_hessian_frames(cur, tets, ri, gd, True)
+    fr32 = [f.float() for f in fr]
 
     def run():
-        return (C.sd_density(cur, tets, ri), C.sd_density_backward(gd, cur, tets, ri),
+        # sd_hessian_vector: on one thread each tet adds to its vertices directly, on more
+        # the per-corner buffer and the gather: the same sums.
+        return (C.sd_hessian_vector(p, tets, *fr), C.sd_hessian_vector(p.float(), tets, *fr32),
+                C.sd_density(cur, tets, ri), C.sd_density_backward(gd, cur, tets, ri),
                 C.flip_free_step(cur, p, tets), *C.sd_energy_and_grad(cur, tets, ri, gd),
                 C.sd_energy_fused(cur, tets, ri, gd),
                 *C.sd_hessian_frames(cur, tets, ri, gd, True),
@@ -427,8 +432,8 @@ def test_cpu_kernels_are_bitwise_deterministic_across_runs_and_thread_counts():
         for a, b in zip(first, other):
             assert torch.equal(a, b)
     # The gather sums every vertex in tet order: the same as a serial index_add_.
-    e, g = first[3], first[4]
-    assert torch.equal(first[1], g) and e.item() == first[5].item()
+    e, g = first[5], first[6]
+    assert torch.equal(first[3], g) and e.item() == first[7].item()
 
 
 # ---- sd_hessian_frames -------------------------------------------------------------------

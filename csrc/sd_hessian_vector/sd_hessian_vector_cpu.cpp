@@ -1,7 +1,8 @@
 // CPU kernel of the projected symmetric Dirichlet Hessian-vector product (see
 // sd_hessian_vector.h), registered under the CPU dispatch key of torch_flatten_C (schema in
-// ext.cpp).  One pass over the tets with at::parallel_for writing per-(tet,
-// corner) values, then the deterministic per-vertex gather of common/gather.h.
+// ext.cpp).  One pass over the tets with at::parallel_for, in blocks of kLanes tets held
+// in lane arrays (the per-tet 3x3 algebra, vectorised across the lanes), writing
+// per-(tet, corner) values, then the deterministic per-vertex gather of common/gather.h.
 // Method operators only (no ATen/Functions.h): keeps the compile light.
 #define TORCH_ASSERT_ONLY_METHOD_OPERATORS
 #include "sd_hessian_vector/sd_hessian_vector.h"
@@ -10,6 +11,8 @@
 #include <torch/library.h>
 #include <ATen/Parallel.h>
 #include <ATen/ops/empty.h>
+
+#include <algorithm>
 
 #include "common/gather.h"
 #include "common/tet_math.h"
@@ -22,10 +25,42 @@ namespace {
 // saves (docs/solver.md, "relax against SLIM").
 constexpr int64_t kGrain = 32768;
 
-template <typename scalar_t>
-inline void load3x3(const scalar_t* p, scalar_t r[3][3]) {
-  for (int i = 0; i < 3; ++i)
-    for (int j = 0; j < 3; ++j) r[i][j] = p[3 * i + j];
+constexpr int kLanes = 8;         // tets per block
+
+// The lane arrays of one block: m[row][col][lane].
+template <typename T>
+struct Block {
+  T e[3][3][kLanes], u[3][3][kLanes], rv[3][3][kLanes], ls[3][3][kLanes], la[3][3][kLanes];
+  T g[3][3][kLanes];
+};
+
+// tet::sd_hvp_corners on every lane, operation for operation (the same result per tet
+// whatever the blocking); the lanes are independent, so the compiler vectorises them.
+template <typename T>
+void hvp_lanes(Block<T>& b) {
+  const T half = T(0.5);
+#pragma omp simd
+  for (int l = 0; l < kLanes; ++l) {
+    T a[3][3], r[3][3], o[3][3], bm[3][3];
+    for (int i = 0; i < 3; ++i)            // a = U^T E
+      for (int j = 0; j < 3; ++j)
+        a[i][j] = b.u[0][i][l] * b.e[0][j][l] + b.u[1][i][l] * b.e[1][j][l] +
+                  b.u[2][i][l] * b.e[2][j][l];
+    for (int i = 0; i < 3; ++i)            // r = a rv
+      for (int j = 0; j < 3; ++j)
+        r[i][j] = a[i][0] * b.rv[0][j][l] + a[i][1] * b.rv[1][j][l] + a[i][2] * b.rv[2][j][l];
+    for (int i = 0; i < 3; ++i)
+      for (int j = 0; j < 3; ++j)
+        o[i][j] = b.ls[i][j][l] * (half * (r[i][j] + r[j][i])) +
+                  b.la[i][j][l] * (half * (r[i][j] - r[j][i]));
+    for (int i = 0; i < 3; ++i)            // bm = U o
+      for (int j = 0; j < 3; ++j)
+        bm[i][j] = b.u[i][0][l] * o[0][j] + b.u[i][1][l] * o[1][j] + b.u[i][2][l] * o[2][j];
+    for (int i = 0; i < 3; ++i)            // g = bm rv^T
+      for (int j = 0; j < 3; ++j)
+        b.g[i][j][l] = bm[i][0] * b.rv[j][0][l] + bm[i][1] * b.rv[j][1][l] +
+                       bm[i][2] * b.rv[j][2][l];
+  }
 }
 
 at::Tensor sd_hessian_vector_cpu(const at::Tensor& v_, const at::Tensor& tets_,
@@ -39,31 +74,73 @@ at::Tensor sd_hessian_vector_cpu(const at::Tensor& v_, const at::Tensor& tets_,
   const int64_t n_tets = tets.size(0), n_verts = v.size(0);
   auto out = at::empty({n_verts, 3}, v.options());
   AT_DISPATCH_FLOATING_TYPES(v.scalar_type(), "sd_hessian_vector_cpu", [&] {
-    auto buf = at::empty({n_tets, 4, 3}, v.options());
-    const scalar_t* x = v.data_ptr<scalar_t>();
+    using T = scalar_t;
+    const T* x = v.data_ptr<T>();
     const int64_t* tp = tets.data_ptr<int64_t>();
-    const scalar_t* up = u.data_ptr<scalar_t>();
-    const scalar_t* rp = rv.data_ptr<scalar_t>();
-    const scalar_t* lsp = ls.data_ptr<scalar_t>();
-    const scalar_t* lap = la.data_ptr<scalar_t>();
-    scalar_t* bp = buf.data_ptr<scalar_t>();
-    at::parallel_for(0, n_tets, kGrain, [&](int64_t k0, int64_t k1) {
-      for (int64_t k = k0; k < k1; ++k) {
-        const int64_t* t = tp + 4 * k;
-        check_tet_indices(t, n_verts, k);
-        scalar_t e[3][3], uk[3][3], rk[3][3], lsk[3][3], lak[3][3], g[4][3];
-        tet::edge_matrix(x, t, e);
-        load3x3(up + 9 * k, uk);
-        load3x3(rp + 9 * k, rk);
-        load3x3(lsp + 9 * k, lsk);
-        load3x3(lap + 9 * k, lak);
-        tet::sd_hvp_corners(e, uk, rk, lsk, lak, g);
-        scalar_t* b = bp + 12 * k;
-        for (int c = 0; c < 4; ++c)
-          for (int i = 0; i < 3; ++i) b[3 * c + i] = g[c][i];
+    const T* in[4] = {u.data_ptr<T>(), rv.data_ptr<T>(), ls.data_ptr<T>(), la.data_ptr<T>()};
+    // Tets [k0, k1) in blocks; emit(k, corner values) receives each tet in order.
+    auto run = [&](int64_t k0, int64_t k1, auto&& emit) {
+      Block<T> b;
+      T (*lanes[4])[3][kLanes] = {b.u, b.rv, b.ls, b.la};
+      for (int64_t kb = k0; kb < k1; kb += kLanes) {
+        const int n = static_cast<int>(std::min<int64_t>(kLanes, k1 - kb));
+        for (int l = 0; l < kLanes; ++l) {
+          if (l < n) {
+            const int64_t k = kb + l;
+            const int64_t* t = tp + 4 * k;
+            check_tet_indices(t, n_verts, k);
+            T e[3][3];
+            tet::edge_matrix(x, t, e);
+            for (int i = 0; i < 3; ++i)
+              for (int j = 0; j < 3; ++j) b.e[i][j][l] = e[i][j];
+            for (int f = 0; f < 4; ++f) {
+              const T* src = in[f] + 9 * k;
+              for (int i = 0; i < 3; ++i)
+                for (int j = 0; j < 3; ++j) lanes[f][i][j][l] = src[3 * i + j];
+            }
+          } else {  // padding lanes: zeros, not stored
+            for (int i = 0; i < 3; ++i)
+              for (int j = 0; j < 3; ++j) {
+                b.e[i][j][l] = T(0);
+                for (int f = 0; f < 4; ++f) lanes[f][i][j][l] = T(0);
+              }
+          }
+        }
+        hvp_lanes(b);
+        for (int l = 0; l < n; ++l) {      // corner j+1: column j of g; corner 0: minus
+          T c[12];                         // their sum
+          for (int i = 0; i < 3; ++i) {
+            c[i] = -(b.g[i][0][l] + b.g[i][1][l] + b.g[i][2][l]);
+            c[3 + i] = b.g[i][0][l];
+            c[6 + i] = b.g[i][1][l];
+            c[9 + i] = b.g[i][2][l];
+          }
+          emit(kb + l, c);
+        }
       }
+    };
+    T* op = out.data_ptr<T>();
+    if (n_tets <= kGrain || at::get_num_threads() == 1) {
+      // One task: add each tet's corners to its vertices in tet order, the order of the
+      // gather below, so the same sums bitwise, without the per-corner buffer's traffic.
+      std::fill(op, op + 3 * n_verts, T(0));
+      run(0, n_tets, [&](int64_t k, const T* c) {
+        const int64_t* t = tp + 4 * k;
+        for (int corner = 0; corner < 4; ++corner) {
+          T* o = op + 3 * t[corner];
+          o[0] += c[3 * corner];
+          o[1] += c[3 * corner + 1];
+          o[2] += c[3 * corner + 2];
+        }
+      });
+      return;
+    }
+    auto buf = at::empty({n_tets, 4, 3}, v.options());
+    T* bp = buf.data_ptr<T>();
+    at::parallel_for(0, n_tets, kGrain, [&](int64_t k0, int64_t k1) {
+      run(k0, k1, [&](int64_t k, const T* c) { std::copy(c, c + 12, bp + 12 * k); });
     });
-    gather_corner_grads<scalar_t>(bp, tp, n_tets, n_verts, out.data_ptr<scalar_t>());
+    gather_corner_grads<T>(bp, tp, n_tets, n_verts, op);
   });
   return out;
 }
