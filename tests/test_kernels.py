@@ -412,8 +412,6 @@ def test_cpu_kernels_are_bitwise_deterministic_across_runs_and_thread_counts():
     fr32 = [f.float() for f in fr]
 
     def run():
-        # sd_hessian_vector: on one thread each tet adds to its vertices directly, on more
-        # the per-corner buffer and the gather: the same sums.
         return (C.sd_hessian_vector(p, tets, *fr), C.sd_hessian_vector(p.float(), tets, *fr32),
                 C.sd_density(cur, tets, ri), C.sd_density_backward(gd, cur, tets, ri),
                 C.flip_free_step(cur, p, tets), *C.sd_energy_and_grad(cur, tets, ri, gd),

@@ -19,9 +19,8 @@
 //
 //   sd_hessian_vector(v, tets, u, rv, lam_sym, lam_anti) -> (N, 3)
 //
-// Determinism: on CPU bitwise reproducible and independent of the thread count
-// (per-(tet, corner) values gathered per vertex in tet order, common/gather.h; on one
-// task each tet adds to its vertices directly, in the same order).  On CUDA
+// Determinism: on CPU bitwise reproducible (one thread; each tet adds its corners to its
+// vertices in tet order, the order of common/gather.h).  On CUDA
 // the corners are scattered with atomicAdd (last bits may vary run to run).
 #pragma once
 

@@ -1,29 +1,23 @@
 // CPU kernel of the projected symmetric Dirichlet Hessian-vector product (see
 // sd_hessian_vector.h), registered under the CPU dispatch key of torch_flatten_C (schema in
-// ext.cpp).  One pass over the tets with at::parallel_for, in blocks of kLanes tets held
-// in lane arrays (the per-tet 3x3 algebra, vectorised across the lanes), writing
-// per-(tet, corner) values, then the deterministic per-vertex gather of common/gather.h.
+// ext.cpp).  One pass over the tets on one thread, in blocks of kLanes tets held in lane
+// arrays (the per-tet 3x3 algebra, vectorised across the lanes), each tet adding its
+// corners to its vertices in tet order.
 // Method operators only (no ATen/Functions.h): keeps the compile light.
 #define TORCH_ASSERT_ONLY_METHOD_OPERATORS
 #include "sd_hessian_vector/sd_hessian_vector.h"
 
 #include <ATen/Dispatch.h>
 #include <torch/library.h>
-#include <ATen/Parallel.h>
 #include <ATen/ops/empty.h>
 
 #include <algorithm>
 
-#include "common/gather.h"
+#include "common/gather.h"  // check_tet_indices
 #include "common/tet_math.h"
 
 namespace torch_flatten {
 namespace {
-
-// Tets per parallel task: a mesh below it (a few ms of work) runs on one thread.  On a
-// busy machine a preempted worker stalls the join for longer than splitting less
-// saves (docs/solver.md, "relax against SLIM").
-constexpr int64_t kGrain = 32768;
 
 constexpr int kLanes = 8;         // tets per block
 
@@ -119,28 +113,21 @@ at::Tensor sd_hessian_vector_cpu(const at::Tensor& v_, const at::Tensor& tets_,
         }
       }
     };
+    // One pass in tet order, each tet adding its corners to its vertices: the order of
+    // a serial index_add_, so the same sums whatever the thread count.  Memory-bound:
+    // at 1.2M tets one thread this way took 90-98 ms against 137-141 ms on two threads
+    // through a per-corner buffer and the parallel gather of common/gather.h.
     T* op = out.data_ptr<T>();
-    if (n_tets <= kGrain || at::get_num_threads() == 1) {
-      // One task: add each tet's corners to its vertices in tet order, the order of the
-      // gather below, so the same sums bitwise, without the per-corner buffer's traffic.
-      std::fill(op, op + 3 * n_verts, T(0));
-      run(0, n_tets, [&](int64_t k, const T* c) {
-        const int64_t* t = tp + 4 * k;
-        for (int corner = 0; corner < 4; ++corner) {
-          T* o = op + 3 * t[corner];
-          o[0] += c[3 * corner];
-          o[1] += c[3 * corner + 1];
-          o[2] += c[3 * corner + 2];
-        }
-      });
-      return;
-    }
-    auto buf = at::empty({n_tets, 4, 3}, v.options());
-    T* bp = buf.data_ptr<T>();
-    at::parallel_for(0, n_tets, kGrain, [&](int64_t k0, int64_t k1) {
-      run(k0, k1, [&](int64_t k, const T* c) { std::copy(c, c + 12, bp + 12 * k); });
+    std::fill(op, op + 3 * n_verts, T(0));
+    run(0, n_tets, [&](int64_t k, const T* c) {
+      const int64_t* t = tp + 4 * k;
+      for (int corner = 0; corner < 4; ++corner) {
+        T* o = op + 3 * t[corner];
+        o[0] += c[3 * corner];
+        o[1] += c[3 * corner + 1];
+        o[2] += c[3 * corner + 2];
+      }
     });
-    gather_corner_grads<T>(bp, tp, n_tets, n_verts, op);
   });
   return out;
 }
