@@ -185,9 +185,14 @@ class LaplacianDirection:
         return -self.apply_inverse(g)
 
     def _dot(self, a, b):
-        """(B,) per-mesh inner products of (N, 3) fields, in float64."""
+        """(B,) per-mesh inner products of (N, 3) fields, in float64.
+
+        torch's own product and sum, not ``torch.dot``: BLAS (MKL) threads its dot from a
+        few thousand entries, and with two threads on a busy machine its workers' spinning
+        cost 0.47 s of CPU in a 0.2 s relax of 8k tets (one thread: 3 ms).
+        """
         if self.ctx.n_meshes == 1 and a.dtype == torch.float64 and b.dtype == torch.float64:
-            return torch.dot(a.reshape(-1), b.reshape(-1)).reshape(1)
+            return (a.reshape(-1) * b.reshape(-1)).sum().reshape(1)
         return _mesh_sum((a * b).double(), self.ctx.vert_mesh, self.ctx.n_meshes)
 
     def _per_vertex(self, c):
