@@ -359,7 +359,11 @@ def _raw_kernel_args(name, device):
     x, tets, rinv, _ = random_mesh(k=2)
     w = torch.rand(2, dtype=x.dtype)
     frames = (rinv, rinv, rinv, rinv)
-    args = {"sd_density": (x, tets, rinv), "sd_density_backward": (w, x, tets, rinv),
+    csr = (torch.tensor([0, 1, 2], dtype=torch.int32), torch.tensor([0, 1], dtype=torch.int32),
+           torch.ones(2, dtype=torch.float64))                 # the 2 x 2 identity
+    b = torch.ones(2, 3, dtype=torch.float64)
+    args = {"amg_smooth_down": (*csr, *csr, b, 1), "amg_smooth_up": (*csr, *csr, b, b, b, 1),
+            "sd_density": (x, tets, rinv), "sd_density_backward": (w, x, tets, rinv),
             "sd_energy_fused": (x, tets, rinv, w), "sd_energy_and_grad": (x, tets, rinv, w),
             "flip_free_step": (x, x, tets), "sd_hessian_vector": (x, tets, *frames),
             "sd_hessian_frames": (x, tets, rinv, w, True)}[name]
@@ -508,3 +512,22 @@ def test_ops_go_through_dynamo_disable_once_dynamo_is_loaded():
     for wrapper in ops.sd_density._backend_fns.values():
         hook = getattr(wrapper.__wrapped__, "__dynamo_disable")
         assert hook.__kwdefaults__["_disabled"], "the dynamo-disabled path was not taken"
+
+
+def test_index_check_sees_every_change_of_a_reused_tets_tensor():
+    # The CPU index check is not repeated for the same unmodified tensor; an in-place
+    # change (version counter), another tensor or another vertex count is checked again.
+    x, tets, rinv, _ = random_mesh(k=6)
+    ops.sd_density(x, tets, rinv)
+    ops.sd_density(x, tets, rinv)
+    tets[2, 3] = x.shape[0]
+    with pytest.raises(RuntimeError, match=r"tets\[2\] has a vertex index outside"):
+        ops.sd_density(x, tets, rinv)
+    tets[2, 3] = 0
+    ops.sd_density(x, tets, rinv)
+    with pytest.raises(RuntimeError, match=r"tets\[\d\] has a vertex index outside"):
+        ops.sd_density(x[:3], tets, rinv)
+    bad = tets.clone()
+    bad[1, 0] = -1
+    with pytest.raises(RuntimeError, match=r"sd_density: tets\[1\] has a vertex index outside"):
+        ops.sd_density(x, bad, rinv)

@@ -359,3 +359,21 @@ def test_compiled_path_serves_the_solver_with_the_same_result(coarse_bowl, monke
     slow = tf.flatten_mesh(v, t, **kw)
     assert fast.iterations == slow.iterations
     np.testing.assert_allclose(fast.verts, slow.verts, rtol=0, atol=1e-9 * np.abs(slow.verts).max())
+
+
+@pytest.mark.parametrize("fit_h", [False, True])
+def test_template_hessian_operator_is_the_assembled_hessian(bowl, fit_h):
+    # The matrix-free product the Newton CG applies against the scipy matrix of the same
+    # term, assembled separately (template_hessian).
+    v, t = bowl[:2]
+    parts = [{"rest": v, "tets": t, "tet_weight": np.full(len(t), 1.0 / len(t)),
+              "target": np.where(v[:, 2] > v[:, 2].mean(), 3.0, -3.0),
+              "vert_weight": np.random.default_rng(1).random(len(v)), "fit_h": fit_h,
+              "h0": 2.5, "side_sign": np.where(v[:, 2] > v[:, 2].mean(), 1.0, -1.0)}]
+    e = FlattenEnergy.concatenate(parts)
+    x = torch.as_tensor(np.random.default_rng(2).standard_normal((e.n_verts, 3)))
+    out = e.template_hessian_operator()(x)
+    ref = e.template_hessian() @ x[:, 2].numpy()
+    np.testing.assert_allclose(out[:, 2].numpy(), ref, rtol=1e-12, atol=1e-15)
+    assert not out[:, :2].any()
+    assert torch.equal(e.template_hessian_vector(x), out)

@@ -108,14 +108,33 @@ class FlattenEnergy:
 
     def template_hessian_vector(self, v: torch.Tensor) -> torch.Tensor:
         """(N, 3) Hessian of the template term times ``v`` (only z is non-zero)."""
-        out = torch.zeros_like(v)
-        r = v[:, 2]
-        if self.h_row is not None:
-            fitted = self.h_row >= 0
-            r = r - torch.where(fitted, self.side_sign * v[:, 2][self.h_row.clamp(min=0)], 0.0)
-            out[:, 2].index_add_(0, self.h_row[fitted], -2.0 * (self.vert_weight * self.side_sign * r)[fitted])
-        out[:, 2] += 2.0 * self.vert_weight * r
-        return out
+        return self.template_hessian_operator()(v)
+
+    def template_hessian_operator(self):
+        """``v -> template_hessian_vector(v)`` for the current fields, with the fitted
+        rows found once (a Newton CG applies it every iteration; the boolean masks cost
+        2/3 of it at 59k vertices).  The same operations on the same values, so the same
+        result bitwise."""
+        w2 = 2.0 * self.vert_weight
+        if self.h_row is None:
+            def apply(v):
+                out = torch.zeros_like(v)
+                out[:, 2] += w2 * v[:, 2]
+                return out
+            return apply
+        idx = torch.nonzero(self.h_row >= 0).reshape(-1)
+        rows, sign = self.h_row[idx], self.side_sign[idx]
+        ws = (self.vert_weight * self.side_sign)[idx]
+
+        def apply(v):
+            out = torch.zeros_like(v)
+            z = v[:, 2]
+            r = z.clone()
+            r[idx] = z[idx] - sign * z[rows]
+            out[:, 2].index_add_(0, rows, -2.0 * (ws * r[idx]))
+            out[:, 2] += w2 * r
+            return out
+        return apply
 
     def template_hessian(self) -> sp.csr_matrix:
         """(N, N) Hessian of the template term in z (scipy)."""

@@ -14,6 +14,7 @@ of the same dtype as ``verts``.
 from __future__ import annotations
 
 import sys
+import weakref
 
 import torch
 from torch import Tensor
@@ -92,13 +93,32 @@ def _check_per_tet(op, name, t, tets, verts):
     _check(t.device == verts.device, lambda: f"{op}: all tensors must be on one device")
 
 
+# The tets tensor that last passed _check_indices on the CPU with the compiled kernels
+# loaded: (weak reference, its version counter, n_verts).
+_indices_ok = None
+
+
 def _check_indices(op, tets, n_verts):
     """Every vertex index of ``tets`` in ``[0, n_verts)``: negative indices would wrap in
-    torch indexing (and read the wrong vertex) where the kernels refuse them."""
+    torch indexing (and read the wrong vertex) where the kernels refuse them.
+
+    A solver passes one ``tets`` tensor to every call (a Newton CG, one Hessian product
+    per iteration; 1.6 ms of 20 at 289k tets): on the CPU with the compiled kernels,
+    which check every index themselves, the same unmodified tensor object (a weak
+    reference, and its version counter) with the same ``n_verts`` is not read again.
+    """
+    global _indices_ok
     if tets.numel() == 0 or not _is_real(tets):
+        return
+    cached = tets.device.type == "cpu" and _ext.has_kernel(tets.device)
+    last = _indices_ok
+    if (cached and last is not None and last[0]() is tets and last[1] == tets._version
+            and last[2] == n_verts):
         return
     lo, hi = torch.aminmax(tets)
     if int(lo) >= 0 and int(hi) < n_verts:
+        if cached:
+            _indices_ok = (weakref.ref(tets), tets._version, n_verts)
         return
     bad = ((tets < 0) | (tets >= n_verts)).any(dim=1)
     k = int(torch.nonzero(bad)[0, 0])

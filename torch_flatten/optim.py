@@ -346,7 +346,7 @@ class NewtonDirection(LaplacianDirection):
                         FORCING[bool(getattr(self.preconditioner, "exact", False))])
         e = ctx.energy
         self.tets, self.rest_inv, self.tet_weight = e.tets, e.rest_inv, e.tet_weight
-        self.template_hv = e.template_hessian_vector
+        self.template_hv = e.template_hessian_operator()
         self.fixed_t = None if ctx.fixed is None else torch.as_tensor(ctx.fixed, device=e.tets.device)
         self.g0 = None
         self.cg_iterations = []
