@@ -261,8 +261,11 @@ def _csr_ok(m) -> bool:
 
 
 def _csr_tensors(m):
+    """The CSR arrays of ``m`` as tensors, sharing memory (a copy of a read-only array:
+    ``torch.from_numpy`` warns on those)."""
     import torch
-    return torch.from_numpy(m.indptr), torch.from_numpy(m.indices), torch.from_numpy(m.data)
+    return tuple(torch.from_numpy(a if a.flags.writeable else a.copy())
+                 for a in (m.indptr, m.indices, m.data))
 
 
 def _vcycle_compiled(kernels, levels, coarse_solve, b, sweeps):
