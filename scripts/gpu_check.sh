@@ -4,7 +4,8 @@
 # params included) and the CUDA benchmark of every kernel: sd_density,
 # sd_density_backward, sd_energy_fused, sd_energy_and_grad, flip_free_step,
 # sd_hessian_vector and sd_hessian_frames (the projected Newton eigensystem; its CUDA
-# tests are the cuda params of tests/test_kernels.py -k frames).  Logs and results go to $OUT (default
+# tests are the cuda params of tests/test_kernels.py -k frames).  The multigrid levels
+# (amg_smooth_down, amg_smooth_up) are CPU-only: the preconditioner runs on the CPU.  Logs and results go to $OUT (default
 # ./gpu_check_out).
 # Usage: OUT=/some/dir bash scripts/gpu_check.sh
 set -uo pipefail
@@ -16,9 +17,11 @@ mkdir -p "$OUT"
 export MAX_JOBS="${MAX_JOBS:-8}"
 FORCE_CUDA=1 pip install --no-build-isolation --no-deps -e . >"$OUT/build.log" 2>&1 \
   || { echo "build FAILED (see $OUT/build.log)"; tail -30 "$OUT/build.log"; exit 1; }
-# Every kernel must be registered under the CUDA key, or the CUDA tests would all skip.
+# Every kernel but the CPU-only ones must be registered under the CUDA key, or the CUDA
+# tests would all skip.
 python -c "import sys, torch, torch_flatten as tf; from torch_flatten import _ext; \
-regs = {n: _ext.kernel(n, torch.device('cuda')) is not None for n in _ext.KERNELS}; \
+regs = {n: _ext.kernel(n, torch.device('cuda')) is not None for n in _ext.KERNELS \
+        if n not in _ext.CPU_ONLY_KERNELS}; \
 print('CUDA kernels', regs, 'backend(cuda)', tf.backend('cuda')); sys.exit(not all(regs.values()))" \
   >"$OUT/backend.log" 2>&1 || { cat "$OUT/backend.log"; echo "CUDA kernels missing"; exit 1; }
 cat "$OUT/backend.log"

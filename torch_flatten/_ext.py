@@ -23,6 +23,10 @@ KERNELS = ("sd_density", "sd_density_backward", "sd_energy_fused", "sd_energy_an
            "flip_free_step", "sd_hessian_vector", "sd_hessian_frames", "amg_smooth_down",
            "amg_smooth_up")
 
+# Kernels with a CPU implementation only: the multigrid levels of the preconditioner, which
+# runs on the CPU whatever the solver's device (csrc/amg_vcycle).
+CPU_ONLY_KERNELS = ("amg_smooth_down", "amg_smooth_up")
+
 _loaded = None
 
 
