@@ -271,7 +271,8 @@ def _csr_tensors(m):
 def _vcycle_compiled(kernels, levels, coarse_solve, b, sweeps):
     import torch
     down, up = kernels
-    rhs = [torch.from_numpy(np.ascontiguousarray(b, dtype=np.float64))]
+    b = np.ascontiguousarray(b, dtype=np.float64)
+    rhs = [torch.from_numpy(b if b.flags.writeable else b.copy())]
     xs = []
     for a, _, r in levels:
         x, rc = down(*_csr_tensors(a), *_csr_tensors(r), rhs[-1], int(sweeps))
