@@ -104,12 +104,20 @@ def main(argv=None):
     p.add_argument("--tets", type=int, default=6500,
                    help="target tets per subject (default 6500, the pipeline's)")
     p.add_argument("--compare", nargs=2, metavar=("A", "B"), default=None,
-                   help="print the per-subject comparison of two families.json files "
-                        "(e.g. float64 and float32 runs) and exit")
+                   help="print the per-subject comparison of two families.json files, or "
+                        "of two --out folders holding one (e.g. float64 and float32 runs), "
+                        "and exit")
     a = p.parse_args(argv)
     if a.compare:
         from torch_flatten.evaluation import compare_precisions, format_comparison
-        rows = [json.load(open(f)) for f in a.compare]
+        rows = []
+        for f in a.compare:
+            path = os.path.join(f, "families.json") if os.path.isdir(f) else f
+            try:
+                with open(path) as fh:
+                    rows.append(json.load(fh))
+            except (OSError, ValueError) as exc:
+                p.error(f"--compare: cannot read {path}: {exc}")
         print(format_comparison(compare_precisions(*rows)))
         return 0
     rows = []
