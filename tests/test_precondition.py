@@ -377,3 +377,70 @@ def test_template_hessian_operator_is_the_assembled_hessian(bowl, fit_h):
     np.testing.assert_allclose(out[:, 2].numpy(), ref, rtol=1e-12, atol=1e-15)
     assert not out[:, :2].any()
     assert torch.equal(e.template_hessian_vector(x), out)
+
+
+# ---- the Hessian-weighted metric: its Laplacian and the reweighted V-cycle ---------------
+def test_weighted_laplacian_equals_rest_laplacian(bowl):
+    from torch_flatten.energy import WeightedLaplacian, rest_laplacian
+    v, t = bowl[:2]
+    e = FlattenEnergy.concatenate([{"rest": v, "tets": t, "tet_weight": np.ones(len(t)),
+                                    "target": np.zeros(len(v)), "vert_weight": np.zeros(len(v))}])
+    wl = WeightedLaplacian(e.rest_inv, e.tets, e.n_verts)
+    for seed in (0, 1):
+        w = torch.as_tensor(np.random.default_rng(seed).random(len(t)) + 0.1)
+        ref = rest_laplacian(e.rest_inv, e.tets, w, e.n_verts)
+        got = wl(w)
+        assert np.array_equal(got.indptr, ref.indptr) and np.array_equal(got.indices, ref.indices)
+        np.testing.assert_allclose(got.data, ref.data, rtol=1e-13, atol=1e-15 * abs(ref.data).max())
+
+
+def _reweighted_metric(v, t, seed):
+    """The metric of _metric(fit_h=True) with the Laplacian's tets weighted at random."""
+    from torch_flatten.energy import rest_laplacian
+    m0 = _metric(v, t, fit_h=True)
+    parts = [{"rest": v, "tets": t, "tet_weight": np.full(len(t), 1.0 / len(t)),
+              "target": np.zeros(len(v)), "vert_weight": np.zeros(len(v))}]
+    e = FlattenEnergy.concatenate(parts)
+    w = torch.as_tensor(np.random.default_rng(seed).uniform(0.2, 5.0, len(t)) / len(t))
+    lap = rest_laplacian(e.rest_inv, e.tets, 8.0 * w, e.n_verts)
+    n = m0.shape[0]
+    lap = sp.block_diag([lap, sp.csr_matrix((n - lap.shape[0], n - lap.shape[0]))])
+    return m0, (m0 - 8.0 * _lap_only(v, t, n) + lap).tocsr()
+
+
+def _lap_only(v, t, n):
+    from torch_flatten.energy import rest_laplacian
+    e = FlattenEnergy.concatenate([{"rest": v, "tets": t, "tet_weight": np.full(len(t), 1.0 / len(t)),
+                                    "target": np.zeros(len(v)), "vert_weight": np.zeros(len(v))}])
+    lap = rest_laplacian(e.rest_inv, e.tets, e.tet_weight, e.n_verts)
+    return sp.block_diag([lap, sp.csr_matrix((n - lap.shape[0], n - lap.shape[0]))]).tocsr()
+
+
+def test_reweighted_v_cycle_is_the_galerkin_hierarchy_of_the_new_matrix(bowl):
+    m0, m1 = _reweighted_metric(*bowl[:2], seed=3)
+    amg = pc.AMGPreconditioner(m0)
+    new = amg.reweighted(m1)
+    assert amg.dense.size == 1 and np.array_equal(new.dense, amg.dense)
+    # Same transfers; each coarse matrix is R A P of the one above, the finest is m1
+    # with the dense (fitted-h) row split off.
+    a = new.levels[0][0]
+    keep = np.ones(m1.shape[0])
+    keep[amg.dense] = 0.0
+    split = sp.diags(keep) @ m1 @ sp.diags(keep) + sp.diags(m1.diagonal() * (1 - keep))
+    assert abs(a - split).max() <= 1e-14 * abs(split).max()
+    for (fine, p, r), (coarse, _, _), (_, p0, r0) in zip(new.levels, new.levels[1:], amg.levels):
+        assert p is p0 and r is r0
+        np.testing.assert_allclose((r @ fine @ p).toarray(), coarse.toarray(), rtol=0,
+                                   atol=1e-13 * abs(coarse).max())
+    # A preconditioner for m1: symmetric, positive, and CG on m1 converges with it.
+    b, c = _rhs(m1.shape[0], 8), _rhs(m1.shape[0], 9)
+    mb, mc = new.solve(b), new.solve(c)
+    assert np.allclose(np.sum(c * mb, 0), np.sum(b * mc, 0), rtol=1e-10)
+    assert (np.sum(b * mb, 0) > 0).all()
+    x, its, info = _cg_iterations(m1, new, b[:, 0])
+    assert info == 0 and np.linalg.norm(m1 @ x - b[:, 0]) <= 1e-7 * np.linalg.norm(b[:, 0])
+    # Reweighting with the matrix it was built from changes nothing but rounding.
+    same = amg.reweighted(m0)
+    np.testing.assert_allclose(same.solve(b), amg.solve(b), rtol=1e-10, atol=1e-12)
+    with pytest.raises(tf.ArgumentError, match="m"):
+        amg.reweighted(m0[:-1, :-1])

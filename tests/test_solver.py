@@ -448,3 +448,52 @@ def test_newton_forcing_follows_the_preconditioner(bowl):
     assert d.preconditioner.exact is False and d.forcing == FORCING[False] < FORCING[True]
     _, x, g, make = _newton_cg_steps(v, t, "amg", forcing=0.3)
     assert make(0.0).forcing == 0.3
+
+
+# ---- the Hessian-weighted preconditioner (NewtonDirection(reweight_after=...)) ------------
+@pytest.fixture(scope="module")
+def small_tube():
+    # A slab wrapped ~290 degrees (benchmark.py's "tube" at a coarse spacing): its Hessian
+    # is far from the rest Laplacian, so CG works hard with the rest metric.
+    return curved_slab_mesh(semi_axes=(95.0, 45.0), half_thickness=8.0, spacing=7.0,
+                            layers=2, shape="wrap", radius=37.0)[:2]
+
+
+@pytest.mark.parametrize("preconditioner", ["lu", "amg"])
+def test_newton_reweighting_reaches_the_same_minimum_with_fewer_cg(small_tube, preconditioner):
+    from torch_flatten.optim import NewtonDirection
+    v, t = small_tube
+    runs = {}
+    for ra in (None, 0):
+        d = NewtonDirection(reweight_after=ra)
+        r = tf.flatten_mesh(v, t, voxel_size=3.0, method=d, preconditioner=preconditioner)
+        assert r.converged and r.metrics["flipped_tets"] == 0
+        assert d.reweighting == (ra is not None)
+        runs[ra] = (r, sum(d.cg_iterations))
+    (plain, cg_plain), (weighted, cg_weighted) = runs[None], runs[0]
+    assert weighted.metrics["energy"] == pytest.approx(plain.metrics["energy"], rel=1e-6)
+    assert cg_weighted < 0.8 * cg_plain
+
+
+def test_newton_reweighting_starts_after_a_step_reaches_its_threshold(small_tube):
+    from torch_flatten.optim import NewtonDirection
+    v, t = small_tube
+    seen = []
+
+    class Spy(NewtonDirection):
+        def _reweight(self, eig):
+            seen.append(len(self.cg_iterations))      # the steps done before this one
+            super()._reweight(eig)
+
+    d = Spy(reweight_after=20)
+    r = tf.flatten_mesh(v, t, voxel_size=3.0, method=d, preconditioner="amg")
+    assert r.converged
+    first = next(i for i, c in enumerate(d.cg_iterations) if c >= 20)
+    assert seen == list(range(first + 1, len(d.cg_iterations)))
+
+
+@pytest.mark.parametrize("bad", [-1, 2.5, True, "30"])
+def test_newton_reweight_after_refuses_bad_values(bad):
+    from torch_flatten.optim import NewtonDirection
+    with pytest.raises(tf.ArgumentError, match="reweight_after"):
+        NewtonDirection(reweight_after=bad)

@@ -27,7 +27,7 @@ from . import ops
 from .mat3 import inv3_parts, stack3
 from .mesh import tet_corners
 
-__all__ = ["FlattenEnergy", "per_mesh_sum", "rest_laplacian"]
+__all__ = ["FlattenEnergy", "per_mesh_sum", "rest_laplacian", "WeightedLaplacian"]
 
 # B maps the 4 corner positions of a tet to its 3 edge vectors: E = X_k B.
 _B = np.array([[-1.0, -1.0, -1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
@@ -269,3 +269,45 @@ def rest_laplacian(rest_inv, tets, weights, n_verts) -> sp.csr_matrix:
     out = (upper + upper.T.tocsr() + d).tocsr()
     out.sort_indices()
     return out
+
+
+class WeightedLaplacian:
+    """:func:`rest_laplacian` for weights that change (the projected Newton's
+    Hessian-weighted metric, rebuilt every step): the sparsity pattern and the per-tet
+    entries ``g_a . g_b`` are found once, then each call is one ``bincount``.
+
+    Parameters
+    ----------
+    rest_inv : (K, 3, 3) tensor ``(Z_k B)^{-1}``; tets : (K, 4) int64 tensor; n_verts : N.
+
+    Calling it with (K,) weights gives the (N, N) CSR matrix of :func:`rest_laplacian` with
+    those weights: the same pattern, the same values to rounding (the sums run in another
+    order).
+    """
+
+    def __init__(self, rest_inv, tets, n_verts: int):
+        r = rest_inv.detach().cpu().double().numpy()
+        t = tets.detach().cpu().numpy()
+        k = len(t)
+        pattern = rest_laplacian(rest_inv, tets, torch.ones(k, dtype=torch.float64), n_verts)
+        self.indptr, self.indices, self.n = pattern.indptr, pattern.indices, int(n_verts)
+        c = r.reshape(-1, 9).T.copy()
+        g = [None, c[0:3], c[3:6], c[6:9]]
+        g[0] = -(g[1] + g[2] + g[3])
+        rows = np.repeat(np.arange(self.n, dtype=np.int64), np.diff(self.indptr))
+        keys = rows * self.n + self.indices               # increasing: CSR, sorted indices
+        self._entries = np.empty((k, 16))
+        pos = np.empty((k, 16), np.int64)
+        for a in range(4):
+            for b in range(4):
+                self._entries[:, 4 * a + b] = g[a][0] * g[b][0] + g[a][1] * g[b][1] + g[a][2] * g[b][2]
+                pos[:, 4 * a + b] = np.searchsorted(keys, t[:, a] * self.n + t[:, b])
+        self._pos = pos.ravel()
+        self._entries = self._entries.ravel()
+
+    def __call__(self, weights) -> sp.csr_matrix:
+        w = torch.as_tensor(weights).detach().cpu().double().numpy()
+        data = np.bincount(self._pos, self._entries * np.repeat(w, 16),
+                           minlength=len(self.indices))
+        return sp.csr_matrix((data, self.indices.copy(), self.indptr.copy()),
+                             shape=(self.n, self.n))

@@ -21,9 +21,10 @@ import scipy.sparse as sp
 import torch
 
 from . import ops, precondition
-from .energy import per_mesh_sum
+from .energy import WeightedLaplacian, per_mesh_sum
 from .errors import ArgumentError
-from .precondition import check_preconditioner, make_preconditioner
+from .precondition import (AMGPreconditioner, LUPreconditioner, check_preconditioner,
+                           make_preconditioner)
 
 __all__ = ["FlipFreeGD", "Direction", "DirectionContext", "GradientDirection", "LaplacianDirection", "LBFGSDirection",
            "NewtonDirection",
@@ -156,14 +157,21 @@ class LaplacianDirection:
         tpl = ctx.template_hessian
         if tpl is None:
             tpl = sp.diags(2.0 * (np.zeros(n) if ctx.vert_weight is None else ctx.vert_weight))
-        m = (lap + tpl + sp.diags(np.full(n, eps))).tocsr()
-        if ctx.fixed is not None:
-            m = _identity_rows(m, ctx.fixed)
+        self._tpl, self._eps = tpl, eps
+        m = self._metric(lap)
         largest = (n if ctx.n_meshes == 1 else
                    int(torch.bincount(ctx.vert_mesh.cpu(), minlength=ctx.n_meshes).max()))
         self.preconditioner = make_preconditioner(ctx.preconditioner, m, self._amg_min_verts(),
                                                   size=largest)
         self._tick("factorisation", t0)
+
+    def _metric(self, lap):
+        """``P = lap + T + eps I`` (identity rows at fixed vertices), CSR."""
+        n = lap.shape[0]
+        m = (lap + self._tpl + sp.diags(np.full(n, self._eps))).tocsr()
+        if self.ctx.fixed is not None:
+            m = _identity_rows(m, self.ctx.fixed)
+        return m
 
     def _amg_min_verts(self):
         """Where ``"auto"`` switches from LU to AMG for this direction."""
@@ -325,6 +333,15 @@ class NewtonDirection(LaplacianDirection):
     tol_share : ... or once the residual is below ``tol_share * tol`` (``ctx.tol``, the
         solver's gradient tolerance): the next gradient is about the residual, and a
         residual far under the tolerance buys nothing.
+    reweight_after : None (default) or an integer: once a step's CG takes this many
+        iterations (0: from the first step), every later step preconditions with the
+        Hessian-weighted Laplacian instead of the rest one: the stiffness of each tet
+        weighted by the mean of its six symmetric-mode eigenvalues (scaling and flips,
+        ``lam_sym``), rebuilt from the step's eigensystem (LU refactorised; AMG through
+        :meth:`~torch_flatten.precondition.AMGPreconditioner.reweighted`, the rest
+        hierarchy's transfers kept).  On strongly bent shapes with AMG it saves CG
+        iterations and time (``docs/solver.md``, the end of "Stopping CG"); it is not the
+        default yet.
     """
 
     name = "newton"
@@ -332,10 +349,15 @@ class NewtonDirection(LaplacianDirection):
     expand_step = True
 
     def __init__(self, cg_max: int = 60, forcing: Optional[float] = None, scale: float = 8.0,
-                 tol_share: float = 0.3):
+                 tol_share: float = 0.3, reweight_after: Optional[int] = None):
         super().__init__(scale)
         self.cg_max, self.forcing_arg, self.tol_share = cg_max, forcing, tol_share
         self.forcing = forcing
+        if reweight_after is not None and (isinstance(reweight_after, bool) or not isinstance(
+                reweight_after, (int, np.integer)) or reweight_after < 0):
+            raise ArgumentError("reweight_after", f"must be None or an integer >= 0, got "
+                                                  f"{reweight_after!r}")
+        self.reweight_after = reweight_after
 
     def _amg_min_verts(self):
         return precondition.NEWTON_AMG_MIN_VERTS
@@ -350,6 +372,24 @@ class NewtonDirection(LaplacianDirection):
         self.fixed_t = None if ctx.fixed is None else torch.as_tensor(ctx.fixed, device=e.tets.device)
         self.g0 = None
         self.cg_iterations = []
+        self.reweighting = False
+        self._rest_preconditioner, self._weighted = self.preconditioner, None
+
+    def _reweight(self, eig):
+        """Precondition with the Hessian-weighted Laplacian of ``eig`` (see
+        ``reweight_after``)."""
+        t0 = time.perf_counter()
+        ls = eig[2]
+        i = torch.arange(3, device=ls.device)
+        kappa = (ls[:, i, i].sum(1) + ls[:, [0, 0, 1], [1, 2, 2]].sum(1)) / 6.0
+        if self._weighted is None:
+            e = self.ctx.energy
+            self._weighted = WeightedLaplacian(e.rest_inv, e.tets, e.n_verts)
+        m = self._metric(self._weighted(kappa))
+        rest = self._rest_preconditioner
+        self.preconditioner = (rest.reweighted(m) if isinstance(rest, AMGPreconditioner)
+                               else LUPreconditioner(m))
+        self._tick("factorisation", t0)
 
     def _eigensystem(self, x):
         return ops.sd_hessian_frames(x, self.tets, self.rest_inv, self.tet_weight)
@@ -368,6 +408,8 @@ class NewtonDirection(LaplacianDirection):
         t0 = time.perf_counter()
         eig = self._eigensystem(x.detach())
         self._tick("eigensystem", t0)
+        if self.reweighting:
+            self._reweight(eig)
         gn = torch.sqrt(self._dot(g, g))
         if self.g0 is None:
             self.g0 = torch.clamp(gn, min=1e-300)
@@ -402,6 +444,8 @@ class NewtonDirection(LaplacianDirection):
                 d = torch.where(active[vm, None], z + beta.to(z.dtype)[vm, None] * d, d)
             rz = torch.where(active, rz_new, rz)
         self.cg_iterations.append(its)
+        if self.reweight_after is not None and its >= self.reweight_after:
+            self.reweighting = True
         # A mesh whose CG made no progress falls back to the preconditioned gradient.
         none = self._dot(p, p) == 0
         if bool(none.any()):

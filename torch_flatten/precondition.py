@@ -133,15 +133,7 @@ class AMGPreconditioner:
         row_nnz = np.diff(m.indptr)
         dense = np.flatnonzero(row_nnz > max(64, 16 * int(np.median(row_nnz)) if n else 64))
         self.dense = dense
-        if dense.size:
-            keep = np.ones(n)
-            keep[dense] = 0.0
-            kd = sp.diags(keep)
-            a = (kd @ m @ kd + sp.diags(m.diagonal() * (1.0 - keep))).tocsr()
-            self._c = (kd @ m[:, dense]).tocsr()          # (N, k), zero on the dense rows
-            self._d = m[dense][:, dense].toarray()        # (k, k)
-        else:
-            a = m
+        a = self._split(m)
         # Gershgorin ("local") weights for the prolongation smoother: the default global
         # weight comes from a spectral-radius estimate started from a random vector.
         sa = dict(symmetry="hermitian", max_coarse=int(max_coarse), coarse_solver="pinv",
@@ -161,16 +153,67 @@ class AMGPreconditioner:
                         _csr_or_none(getattr(lv, "R", None))) for lv in ml.levels]
         self._coarse = _coarse_inverse(self.levels[-1][0].toarray())
         self.operator_complexity = float(ml.operator_complexity())
-        if dense.size:
-            self._w = self._low_rank_columns(a)
-            s = self._d - self._c.T @ self._w
-            try:
-                self._s_chol = np.linalg.cholesky(0.5 * (s + s.T))
-            except np.linalg.LinAlgError:
-                # A V-cycle too rough for the coupling: drop it (block-diagonal, still SPD).
-                self._c = sp.csr_matrix(self._c.shape)
-                self._w = np.zeros_like(self._w)
-                self._s_chol = np.linalg.cholesky(self._d)
+        self._schur(a)
+
+    def _split(self, m):
+        """``A``, ``m`` with the rows and columns of :attr:`dense` replaced by its
+        diagonal there; keeps the coupling ``C`` and the dense block ``D``."""
+        dense = self.dense
+        if not dense.size:
+            return m
+        keep = np.ones(self.n)
+        keep[dense] = 0.0
+        kd = sp.diags(keep)
+        a = (kd @ m @ kd + sp.diags(m.diagonal() * (1.0 - keep))).tocsr()
+        self._c = (kd @ m[:, dense]).tocsr()          # (N, k), zero on the dense rows
+        self._d = m[dense][:, dense].toarray()        # (k, k)
+        return a
+
+    def _schur(self, a):
+        """The Schur complement ``D - C^T M C`` of the dense rows, factorised."""
+        if not self.dense.size:
+            return
+        self._w = self._low_rank_columns(a)
+        s = self._d - self._c.T @ self._w
+        try:
+            self._s_chol = np.linalg.cholesky(0.5 * (s + s.T))
+        except np.linalg.LinAlgError:
+            # A V-cycle too rough for the coupling: drop it (block-diagonal, still SPD).
+            self._c = sp.csr_matrix(self._c.shape)
+            self._w = np.zeros_like(self._w)
+            self._s_chol = np.linalg.cholesky(self._d)
+
+    def reweighted(self, m: sp.spmatrix) -> "AMGPreconditioner":
+        """The same V-cycle for a new matrix ``m`` of the same size and sparsity: this
+        hierarchy's aggregates, prolongations and restrictions kept, only the levels'
+        Galerkin products ``R A P``, the coarsest inverse and the dense-row split redone
+        (a fraction of a new set-up; the Newton direction's Hessian-weighted metric).
+
+        Parameters
+        ----------
+        m : (N, N) symmetric positive definite sparse matrix.
+        """
+        new = AMGPreconditioner.__new__(AMGPreconditioner)
+        new.n, new.sweeps, new.dense = self.n, self.sweeps, self.dense
+        new.operator_complexity = self.operator_complexity
+        m = sp.csr_matrix(m, dtype=np.float64)
+        if m.shape != (self.n, self.n):
+            raise ArgumentError("m", f"must be ({self.n}, {self.n}), got {m.shape}")
+        m.sum_duplicates()
+        m.sort_indices()
+        a = new._split(m)
+        fine = a
+        levels = []
+        for _, p, r in self.levels[:-1]:
+            a.sort_indices()
+            levels.append((a, p, r))
+            a = (r @ a @ p).tocsr()
+        a.sort_indices()
+        levels.append((a, None, None))
+        new.levels = levels
+        new._coarse = _coarse_inverse(a.toarray())
+        new._schur(fine)
+        return new
 
     def _low_rank_columns(self, a):
         """(N, k) ``M C``.  ``M`` acts on the connected components of ``A`` separately,
