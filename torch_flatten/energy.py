@@ -224,6 +224,16 @@ def _with_h_row(part):
             "h_row": np.append(np.where(sign != 0, n, -1), -1)}
 
 
+def _gradient_rows(rest_inv):
+    """Rows of ``G_k``: ``g_i`` = row i-1 of ``(Z_k B)^{-1}`` for i = 1..3 and
+    ``g_0 = -(g_1 + g_2 + g_3)``, each a (3, K) float64 array of contiguous components."""
+    r = rest_inv.detach().cpu().double().numpy()
+    c = r.reshape(-1, 9).T.copy()
+    g = [None, c[0:3], c[3:6], c[6:9]]
+    g[0] = -(g[1] + g[2] + g[3])
+    return g
+
+
 def rest_laplacian(rest_inv, tets, weights, n_verts) -> sp.csr_matrix:
     """Stiffness matrix ``sum_k w_k G_k G_k^T`` with ``G_k = B (Z_k B)^{-1}`` (4 x 3).
 
@@ -241,14 +251,9 @@ def rest_laplacian(rest_inv, tets, weights, n_verts) -> sp.csr_matrix:
     (N, N) CSR matrix, exactly symmetric, with sorted indices; an entry for every tet edge
     (exact zeros included) and a diagonal entry for every vertex of a tet.
     """
-    r = rest_inv.detach().cpu().double().numpy()
     w = weights.detach().cpu().double().numpy()
     t = tets.detach().cpu().numpy()
-    # Rows of G_k: g_i = row i-1 of (Z_k B)^{-1} for i = 1..3, g_0 = -(g_1 + g_2 + g_3);
-    # each as a (3, K) array of contiguous components.
-    c = r.reshape(-1, 9).T.copy()
-    g = [None, c[0:3], c[3:6], c[6:9]]
-    g[0] = -(g[1] + g[2] + g[3])
+    g = _gradient_rows(rest_inv)
 
     def entry(a, b):                                        # (K,) w_k g_a . g_b
         return (g[a][0] * g[b][0] + g[a][1] * g[b][1] + g[a][2] * g[b][2]) * w
@@ -286,14 +291,11 @@ class WeightedLaplacian:
     """
 
     def __init__(self, rest_inv, tets, n_verts: int):
-        r = rest_inv.detach().cpu().double().numpy()
         t = tets.detach().cpu().numpy()
         k = len(t)
         pattern = rest_laplacian(rest_inv, tets, torch.ones(k, dtype=torch.float64), n_verts)
         self.indptr, self.indices, self.n = pattern.indptr, pattern.indices, int(n_verts)
-        c = r.reshape(-1, 9).T.copy()
-        g = [None, c[0:3], c[3:6], c[6:9]]
-        g[0] = -(g[1] + g[2] + g[3])
+        g = _gradient_rows(rest_inv)
         rows = np.repeat(np.arange(self.n, dtype=np.int64), np.diff(self.indptr))
         keys = rows * self.n + self.indices               # increasing: CSR, sorted indices
         self._entries = np.empty((k, 16))

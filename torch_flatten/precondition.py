@@ -125,9 +125,7 @@ class AMGPreconditioner:
         for key, v in (("sweeps", sweeps), ("max_coarse", max_coarse)):
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise ArgumentError(key, f"must be an integer >= 1, got {v!r}")
-        m = sp.csr_matrix(m, dtype=np.float64)
-        m.sum_duplicates()
-        m.sort_indices()
+        m = _sorted_csr(m)
         self.n = n = m.shape[0]
         self.sweeps = int(sweeps)
         row_nnz = np.diff(m.indptr)
@@ -196,11 +194,9 @@ class AMGPreconditioner:
         new = AMGPreconditioner.__new__(AMGPreconditioner)
         new.n, new.sweeps, new.dense = self.n, self.sweeps, self.dense
         new.operator_complexity = self.operator_complexity
-        m = sp.csr_matrix(m, dtype=np.float64)
+        m = _sorted_csr(m)
         if m.shape != (self.n, self.n):
             raise ArgumentError("m", f"must be ({self.n}, {self.n}), got {m.shape}")
-        m.sum_duplicates()
-        m.sort_indices()
         a = new._split(m)
         fine = a
         levels = []
@@ -353,13 +349,18 @@ def _vcycle_python(levels, coarse_solve, b, sweeps):
     return np.ascontiguousarray(e)
 
 
-def _csr_or_none(m):
-    """pyamg's prolongation and restriction (BSR) as CSR, the compiled V-cycle's format."""
-    if m is None:
-        return None
+def _sorted_csr(m) -> sp.csr_matrix:
+    """``m`` as float64 CSR with summed duplicates and sorted indices (the compiled
+    V-cycle's format and pyamg's Gauss-Seidel order)."""
     m = sp.csr_matrix(m, dtype=np.float64)
+    m.sum_duplicates()
     m.sort_indices()
     return m
+
+
+def _csr_or_none(m):
+    """pyamg's prolongation and restriction (BSR) as CSR, or None at the coarsest level."""
+    return None if m is None else _sorted_csr(m)
 
 
 def _coarse_inverse(a: np.ndarray) -> np.ndarray:
