@@ -125,9 +125,9 @@ Csr csr_inputs(const at::Tensor& indptr, const at::Tensor& indices, const at::Te
 template <typename F>
 void with_index(const Csr& m, F&& f) {
   if (m.indptr.scalar_type() == at::kInt)
-    f(m.indptr.data_ptr<int32_t>(), m.indices.data_ptr<int32_t>(), int32_t(0));
+    f(m.indptr.data_ptr<int32_t>(), m.indices.data_ptr<int32_t>());
   else
-    f(m.indptr.data_ptr<int64_t>(), m.indices.data_ptr<int64_t>(), int64_t(0));
+    f(m.indptr.data_ptr<int64_t>(), m.indices.data_ptr<int64_t>());
 }
 
 std::tuple<at::Tensor, at::Tensor> amg_smooth_down_cpu(
@@ -145,13 +145,13 @@ std::tuple<at::Tensor, at::Tensor> amg_smooth_down_cpu(
   auto x = at::zeros({n, q}, b.options());
   auto res = at::empty({n, q}, b.options());
   auto rc = at::empty({nc, q}, b.options());
-  with_index(a, [&](auto* ap, auto* aj, auto) {
+  with_index(a, [&](auto* ap, auto* aj) {
     smooth(ap, aj, a.data.data_ptr<double>(), x.data_ptr<double>(), b.data_ptr<double>(),
            n, q, true, sweeps);
     csr_product(ap, aj, a.data.data_ptr<double>(), x.data_ptr<double>(), n,
                 b.data_ptr<double>(), res.data_ptr<double>(), n, q, Combine::kBaseMinus, "A");
   });
-  with_index(r, [&](auto* rp, auto* rj, auto) {
+  with_index(r, [&](auto* rp, auto* rj) {
     csr_product(rp, rj, r.data.data_ptr<double>(), res.data_ptr<double>(), n, nullptr,
                 rc.data_ptr<double>(), nc, q, Combine::kSet, "R");
   });
@@ -177,11 +177,11 @@ at::Tensor amg_smooth_up_cpu(const at::Tensor& a_indptr, const at::Tensor& a_ind
   const Csr p = csr_inputs(p_indptr, p_indices, p_data, n, "P");
   auto x0 = x_.contiguous(), e = e_.contiguous(), b = b_.contiguous();
   auto x = at::empty({n, q}, b.options());
-  with_index(p, [&](auto* pp, auto* pj, auto) {
+  with_index(p, [&](auto* pp, auto* pj) {
     csr_product(pp, pj, p.data.data_ptr<double>(), e.data_ptr<double>(), nc,
                 x0.data_ptr<double>(), x.data_ptr<double>(), n, q, Combine::kBasePlus, "P");
   });
-  with_index(a, [&](auto* ap, auto* aj, auto) {
+  with_index(a, [&](auto* ap, auto* aj) {
     smooth(ap, aj, a.data.data_ptr<double>(), x.data_ptr<double>(), b.data_ptr<double>(),
            n, q, false, sweeps);
   });

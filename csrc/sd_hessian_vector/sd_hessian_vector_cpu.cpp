@@ -72,62 +72,50 @@ at::Tensor sd_hessian_vector_cpu(const at::Tensor& v_, const at::Tensor& tets_,
     const T* x = v.data_ptr<T>();
     const int64_t* tp = tets.data_ptr<int64_t>();
     const T* in[4] = {u.data_ptr<T>(), rv.data_ptr<T>(), ls.data_ptr<T>(), la.data_ptr<T>()};
-    // Tets [k0, k1) in blocks; emit(k, corner values) receives each tet in order.
-    auto run = [&](int64_t k0, int64_t k1, auto&& emit) {
-      Block<T> b;
-      T (*lanes[4])[3][kLanes] = {b.u, b.rv, b.ls, b.la};
-      for (int64_t kb = k0; kb < k1; kb += kLanes) {
-        const int n = static_cast<int>(std::min<int64_t>(kLanes, k1 - kb));
-        for (int l = 0; l < kLanes; ++l) {
-          if (l < n) {
-            const int64_t k = kb + l;
-            const int64_t* t = tp + 4 * k;
-            check_tet_indices(t, n_verts, k);
-            T e[3][3];
-            tet::edge_matrix(x, t, e);
-            for (int i = 0; i < 3; ++i)
-              for (int j = 0; j < 3; ++j) b.e[i][j][l] = e[i][j];
-            for (int f = 0; f < 4; ++f) {
-              const T* src = in[f] + 9 * k;
-              for (int i = 0; i < 3; ++i)
-                for (int j = 0; j < 3; ++j) lanes[f][i][j][l] = src[3 * i + j];
-            }
-          } else {  // padding lanes: zeros, not stored
-            for (int i = 0; i < 3; ++i)
-              for (int j = 0; j < 3; ++j) {
-                b.e[i][j][l] = T(0);
-                for (int f = 0; f < 4; ++f) lanes[f][i][j][l] = T(0);
-              }
-          }
-        }
-        hvp_lanes(b);
-        for (int l = 0; l < n; ++l) {      // corner j+1: column j of g; corner 0: minus
-          T c[12];                         // their sum
-          for (int i = 0; i < 3; ++i) {
-            c[i] = -(b.g[i][0][l] + b.g[i][1][l] + b.g[i][2][l]);
-            c[3 + i] = b.g[i][0][l];
-            c[6 + i] = b.g[i][1][l];
-            c[9 + i] = b.g[i][2][l];
-          }
-          emit(kb + l, c);
-        }
-      }
-    };
     // One pass in tet order, each tet adding its corners to its vertices: the order of
     // a serial index_add_, so the same sums whatever the thread count.  Memory-bound:
     // at 1.2M tets one thread this way took 90-98 ms against 137-141 ms on two threads
     // through a per-corner buffer and the parallel gather of common/gather.h.
     T* op = out.data_ptr<T>();
     std::fill(op, op + 3 * n_verts, T(0));
-    run(0, n_tets, [&](int64_t k, const T* c) {
-      const int64_t* t = tp + 4 * k;
-      for (int corner = 0; corner < 4; ++corner) {
-        T* o = op + 3 * t[corner];
-        o[0] += c[3 * corner];
-        o[1] += c[3 * corner + 1];
-        o[2] += c[3 * corner + 2];
+    Block<T> b;
+    T (*lanes[4])[3][kLanes] = {b.u, b.rv, b.ls, b.la};
+    for (int64_t kb = 0; kb < n_tets; kb += kLanes) {
+      const int n = static_cast<int>(std::min<int64_t>(kLanes, n_tets - kb));
+      for (int l = 0; l < kLanes; ++l) {
+        if (l < n) {
+          const int64_t k = kb + l;
+          const int64_t* t = tp + 4 * k;
+          check_tet_indices(t, n_verts, k);
+          T e[3][3];
+          tet::edge_matrix(x, t, e);
+          for (int i = 0; i < 3; ++i)
+            for (int j = 0; j < 3; ++j) b.e[i][j][l] = e[i][j];
+          for (int f = 0; f < 4; ++f) {
+            const T* src = in[f] + 9 * k;
+            for (int i = 0; i < 3; ++i)
+              for (int j = 0; j < 3; ++j) lanes[f][i][j][l] = src[3 * i + j];
+          }
+        } else {  // padding lanes: zeros, not stored
+          for (int i = 0; i < 3; ++i)
+            for (int j = 0; j < 3; ++j) {
+              b.e[i][j][l] = T(0);
+              for (int f = 0; f < 4; ++f) lanes[f][i][j][l] = T(0);
+            }
+        }
       }
-    });
+      hvp_lanes(b);
+      for (int l = 0; l < n; ++l) {  // corner j+1 gets column j of g, corner 0 minus their sum
+        const int64_t* t = tp + 4 * (kb + l);
+        for (int i = 0; i < 3; ++i) {
+          const T g0 = b.g[i][0][l], g1 = b.g[i][1][l], g2 = b.g[i][2][l];
+          op[3 * t[0] + i] += -(g0 + g1 + g2);
+          op[3 * t[1] + i] += g0;
+          op[3 * t[2] + i] += g1;
+          op[3 * t[3] + i] += g2;
+        }
+      }
+    }
   });
   return out;
 }
