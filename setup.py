@@ -59,7 +59,7 @@ setup(
     # The default (lattice) mesher needs nothing heavy: fTetWild and the VTK stack that
     # pytetwild imports are an extra (``pip install ".[ftetwild]"``).
     install_requires=["torch>=2.4", "numpy", "scipy", "trimesh", "nibabel", "scikit-image",
-                      "matplotlib", "meshio", "pyamg"],
+                      "matplotlib", "meshio", "pyamg", "threadpoolctl>=3.1"],
     # The pipeline adapters (torch_flatten.integrations.monai / .torchio) import their
     # library only when used.
     extras_require={"ftetwild": ["pytetwild", "pyvista"],

@@ -23,6 +23,7 @@ from .optim import DIRECTIONS, FlipFreeGD, make_direction
 from .precondition import check_preconditioner
 from .sides import label_sides, swap_sides as _swap_sides
 from .template import FETAL, INTERIOR, MATERNAL, RIM, half_height_from_mesh, template_targets
+from .threads import with_one_blas_thread
 
 __all__ = ["FlattenResult", "PreparedMesh", "flatten_mesh", "flatten_batch", "relax",
            "RelaxResult", "check_positive", "check_nonnegative", "check_max_iter", "check_method",
@@ -427,6 +428,7 @@ def _split_history(history, b):
             for r in history]
 
 
+@with_one_blas_thread
 def flatten_batch(meshes, *, labels=None, h=None, lam=1.0, voxel_size=1.0,
                   method="newton", tol=1e-4, rtol=0.0, max_iter=None, device=None,
                   dtype=torch.float64, rim_voxels=5.0, h_init=None, fit_h=None,
@@ -654,6 +656,7 @@ class RelaxResult:
     seconds: float
 
 
+@with_one_blas_thread
 def relax(init_verts, tets, rest_verts, *, fixed=None, tol=1e-8, max_iter=1000,
           target_energy=None, method="lbfgs", device=None, dtype=torch.float64, callback=None,
           preconditioner="auto"):

@@ -25,6 +25,7 @@ from .energy import WeightedLaplacian, per_mesh_sum
 from .errors import ArgumentError
 from .precondition import (AMGPreconditioner, LUPreconditioner, check_preconditioner,
                            make_preconditioner)
+from .threads import one_blas_thread
 
 __all__ = ["FlipFreeGD", "Direction", "DirectionContext", "GradientDirection", "LaplacianDirection", "LBFGSDirection",
            "NewtonDirection",
@@ -614,7 +615,8 @@ class FlipFreeGD(torch.optim.Optimizer):
             template_hessian=tpl, energy=energy,
             fixed=None if fixed is None else np.asarray(fixed), preconditioner=preconditioner,
             tol=float(tol))
-        self.direction.setup(ctx)
+        with one_blas_thread():               # the preconditioner's set-up
+            self.direction.setup(ctx)
         b = self.n_meshes
         self.converged = torch.zeros(b, dtype=torch.bool, device=dev)
         self.stalled = torch.zeros(b, dtype=torch.bool, device=dev)
@@ -656,7 +658,8 @@ class FlipFreeGD(torch.optim.Optimizer):
     def step(self, closure):
         t_step = t0 = time.perf_counter()
         try:
-            return self._step(closure, t0)
+            with one_blas_thread():
+                return self._step(closure, t0)
         finally:
             self._tick("step", t_step)
 

@@ -1,0 +1,143 @@
+"""One BLAS thread while the library works (torch_flatten.threads).
+
+Read back through threadpoolctl's own view of the loaded BLAS libraries: capped inside
+flatten_mesh (its side labels and its solve), relax and FlipFreeGD.step; the limits found
+before come back after, also when two threads' calls overlap.
+"""
+import threading
+
+import numpy as np
+import pytest
+import scipy.sparse.linalg  # noqa: F401  (loads SciPy's BLAS, as the library does)
+import torch
+from threadpoolctl import threadpool_info, threadpool_limits
+
+import torch_flatten as tf
+from torch_flatten import flatten as flatten_module
+from torch_flatten.energy import FlattenEnergy
+from torch_flatten.phantoms import curved_slab_mesh
+from torch_flatten.threads import one_blas_thread
+
+
+def blas_threads():
+    """Threads of each BLAS library loaded, as threadpoolctl reads them."""
+    return [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]
+
+
+@pytest.fixture
+def two_blas_threads():
+    """Start from two BLAS threads, whatever the environment set."""
+    if not blas_threads():
+        pytest.skip("no BLAS library visible to threadpoolctl")
+    with threadpool_limits(limits=2, user_api="blas"):
+        assert set(blas_threads()) == {2}
+        yield
+
+
+@pytest.fixture(scope="module")
+def slab():
+    v, t, _ = curved_slab_mesh(semi_axes=(20.0, 12.0), half_thickness=5.0, spacing=5.0,
+                               layers=2)
+    return v, t
+
+
+def test_the_cap_holds_inside_and_lifts_after(two_blas_threads):
+    with one_blas_thread():
+        assert set(blas_threads()) == {1}
+        with one_blas_thread():
+            assert set(blas_threads()) == {1}
+        assert set(blas_threads()) == {1}          # the inner exit does not lift it
+    assert set(blas_threads()) == {2}
+
+
+def test_overlapping_threads_restore_the_limits_found_before(two_blas_threads):
+    # A enters, B enters, A leaves while B still runs, then B leaves: B must still be
+    # capped after A left, and the two threads found before must come back at the end.
+    a_in, b_in, a_out, b_check = (threading.Event() for _ in range(4))
+    seen = {}
+
+    def a():
+        with one_blas_thread():
+            a_in.set()
+            b_in.wait(10)
+        a_out.set()
+
+    def b():
+        a_in.wait(10)
+        with one_blas_thread():
+            b_in.set()
+            a_out.wait(10)
+            seen["b_after_a_left"] = set(blas_threads())
+        b_check.set()
+
+    ta, tb = threading.Thread(target=a), threading.Thread(target=b)
+    ta.start(), tb.start()
+    ta.join(10), tb.join(10)
+    assert b_check.is_set()
+    assert seen["b_after_a_left"] == {1}
+    assert set(blas_threads()) == {2}
+
+
+def test_an_exception_lifts_the_cap(two_blas_threads):
+    with pytest.raises(RuntimeError):
+        with one_blas_thread():
+            raise RuntimeError("boom")
+    assert set(blas_threads()) == {2}
+
+
+def test_flatten_mesh_labels_and_solves_on_one_blas_thread(two_blas_threads, slab,
+                                                           monkeypatch):
+    seen = {"labels": [], "solve": []}
+    label_sides = flatten_module.label_sides
+
+    def spy(*args, **kwargs):
+        seen["labels"].append(set(blas_threads()))
+        return label_sides(*args, **kwargs)
+
+    monkeypatch.setattr(flatten_module, "label_sides", spy)
+    r = tf.flatten_mesh(*slab, voxel_size=2.0,
+                        callback=lambda it, x, opt: seen["solve"].append(set(blas_threads())))
+    assert r.converged and r.metrics["flipped_tets"] == 0
+    assert seen["labels"] == [{1}]
+    assert seen["solve"] and all(s == {1} for s in seen["solve"])
+    assert set(blas_threads()) == {2}
+
+
+def test_relax_and_a_bare_optimizer_step_run_on_one_blas_thread(two_blas_threads, slab,
+                                                               monkeypatch):
+    v, t = slab
+    seen = []
+    run = flatten_module._run
+
+    def spy(*args, **kwargs):
+        seen.append(set(blas_threads()))
+        return run(*args, **kwargs)
+
+    monkeypatch.setattr(flatten_module, "_run", spy)
+    r = tf.relax(v * np.array([1.2, 0.9, 1.0]), t, v, tol=1e-6, max_iter=50)
+    assert seen == [{1}] and r.energy < 6.5
+    assert set(blas_threads()) == {2}
+
+    # FlipFreeGD used directly, with the Newton direction (its preconditioner's set-up
+    # in the constructor, its solves in step): the closure runs inside step().
+    e = FlattenEnergy.concatenate([{"rest": v, "tets": t,
+                                    "tet_weight": np.full(len(t), 1.0 / len(t)),
+                                    "target": np.where(v[:, 2] > 0, 1.0, -1.0),
+                                    "vert_weight": np.full(len(v), 1.0 / len(v))}])
+    x = e.rest.clone().requires_grad_(True)
+    opt = tf.FlipFreeGD([x], e.tets, "newton", energy=e)
+    assert set(blas_threads()) == {2}
+    inside = []
+
+    def closure():
+        inside.append(set(blas_threads()))
+        if torch.is_grad_enabled():
+            val, x.grad = e.energy_and_grad(x.detach())
+            return val
+        return e(x)
+
+    before = float(e(x.detach()))
+    opt.step(closure)
+    assert inside and all(s == {1} for s in inside)
+    assert float(e(x.detach())) < before
+    assert set(blas_threads()) == {2}

@@ -1,0 +1,63 @@
+"""One BLAS thread for NumPy and SciPy while the library works.
+
+The library's NumPy / SciPy linear algebra is sparse or small: the side labels'
+eigensolvers, the preconditioner's set-up and solves, the step bound, the metrics.
+OpenBLAS splits such calls over its threads for no gain, and each thread then spins
+(busy-waits) for a while after the call: a second core's worth of CPU burnt after the
+side labels, which on a busy machine or beside other jobs is time taken from them
+(``docs/solver.md``, "BLAS threads").  :func:`one_blas_thread` caps the BLAS libraries
+(``threadpoolctl``, ``user_api="blas"``) for the length of a call and restores them after.
+torch's own threads (``torch.set_num_threads``) are not touched: the kernels use them.
+"""
+from __future__ import annotations
+
+import contextlib
+import functools
+import threading
+
+_lock = threading.Lock()
+_controller = None
+_depth = 0          # bodies running under the cap, all threads together
+_limiter = None
+
+
+def _blas_controller():
+    """The process's BLAS libraries (:class:`threadpoolctl.ThreadpoolController`), found
+    on first use, after NumPy and SciPy have loaded them (about 5 ms)."""
+    global _controller
+    if _controller is None:
+        from threadpoolctl import ThreadpoolController
+        _controller = ThreadpoolController().select(user_api="blas")
+    return _controller
+
+
+@contextlib.contextmanager
+def one_blas_thread():
+    """Run the body with every BLAS library of NumPy / SciPy on one thread.
+
+    Counted across threads and nested calls: the first body in sets the cap, the last
+    one out restores the limits found before it (two threads' own save-and-restore
+    would interleave and could leave the cap on).
+    """
+    global _depth, _limiter
+    with _lock:
+        if _depth == 0:
+            _limiter = _blas_controller().limit(limits=1)
+        _depth += 1
+    try:
+        yield
+    finally:
+        with _lock:
+            _depth -= 1
+            if _depth == 0:
+                _limiter.restore_original_limits()
+                _limiter = None
+
+
+def with_one_blas_thread(func):
+    """Decorator form of :func:`one_blas_thread`."""
+    @functools.wraps(func)
+    def wrapper(*args, **kwargs):
+        with one_blas_thread():
+            return func(*args, **kwargs)
+    return wrapper
