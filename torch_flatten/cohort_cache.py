@@ -77,7 +77,7 @@ OUTPUT_MODULES = frozenset({
     "mesh.py", "mesh_io.py", "meshing.py", "metrics.py", "nifti.py", "ops.py", "optim.py",
     "outputs.py", "pipeline.py", "precondition.py", "preview.py", "qc.py", "resample.py",
     "sides.py",
-    "step_bound.py", "surface.py", "symmetric_dirichlet.py", "template.py"})
+    "step_bound.py", "surface.py", "symmetric_dirichlet.py", "template.py", "threads.py"})
 
 
 @functools.lru_cache(maxsize=None)
