@@ -141,3 +141,23 @@ def test_relax_and_a_bare_optimizer_step_run_on_one_blas_thread(two_blas_threads
     assert inside and all(s == {1} for s in inside)
     assert float(e(x.detach())) < before
     assert set(blas_threads()) == {2}
+
+
+def test_without_threadpoolctl_the_solve_runs_uncapped(slab, monkeypatch):
+    import builtins
+    import torch_flatten.threads as threads
+    real_import = builtins.__import__
+
+    def no_threadpoolctl(name, *args, **kwargs):
+        if name == "threadpoolctl":
+            raise ImportError("No module named 'threadpoolctl'")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(threads, "_controller", None)
+    monkeypatch.setattr(builtins, "__import__", no_threadpoolctl)
+    before = blas_threads()
+    r = tf.flatten_mesh(*slab, voxel_size=2.0)
+    assert r.converged and r.metrics["flipped_tets"] == 0
+    assert threads._controller is False and threads._depth == 0
+    monkeypatch.setattr(builtins, "__import__", real_import)
+    assert blas_threads() == before

@@ -13,7 +13,10 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import logging
 import threading
+
+log = logging.getLogger(__name__)
 
 _lock = threading.Lock()
 _controller = None
@@ -23,11 +26,18 @@ _limiter = None
 
 def _blas_controller():
     """The process's BLAS libraries (:class:`threadpoolctl.ThreadpoolController`), found
-    on first use, after NumPy and SciPy have loaded them (about 5 ms)."""
+    on first use, after NumPy and SciPy have loaded them (about 5 ms); ``False`` where
+    threadpoolctl is missing (installed without dependencies): then nothing is capped,
+    the results are the same and only the spin stays."""
     global _controller
     if _controller is None:
-        from threadpoolctl import ThreadpoolController
-        _controller = ThreadpoolController().select(user_api="blas")
+        try:
+            from threadpoolctl import ThreadpoolController
+        except ImportError:
+            log.debug("threadpoolctl is not installed: BLAS threads are left as they are")
+            _controller = False
+        else:
+            _controller = ThreadpoolController().select(user_api="blas")
     return _controller
 
 
@@ -42,14 +52,15 @@ def one_blas_thread():
     global _depth, _limiter
     with _lock:
         if _depth == 0:
-            _limiter = _blas_controller().limit(limits=1)
+            ctl = _blas_controller()
+            _limiter = ctl.limit(limits=1) if ctl else None
         _depth += 1
     try:
         yield
     finally:
         with _lock:
             _depth -= 1
-            if _depth == 0:
+            if _depth == 0 and _limiter is not None:
                 _limiter.restore_original_limits()
                 _limiter = None
 
