@@ -161,3 +161,19 @@ def test_without_threadpoolctl_the_solve_runs_uncapped(slab, monkeypatch):
     assert threads._controller is False and threads._depth == 0
     monkeypatch.setattr(builtins, "__import__", real_import)
     assert blas_threads() == before
+
+
+@pytest.mark.slow
+def test_flatten_mesh_does_not_depend_on_the_blas_thread_count(two_blas_threads):
+    # Above about 200k rows OpenBLAS splits a matrix-vector product (the volume-weighted
+    # centroid of template_frame) over its threads, which changes its rounding: before
+    # the cap this map differed in the last bits between one and two BLAS threads.
+    v, t, truth = curved_slab_mesh(semi_axes=(60.0, 40.0), half_thickness=9.0, spacing=1.1,
+                                   layers=5)
+    assert len(t) > 180_000
+    runs = []
+    for n in (1, 2):
+        with threadpool_limits(limits=n, user_api="blas"):
+            r = tf.flatten_mesh(v, t, labels=truth["labels"], voxel_size=3.0, max_iter=1)
+        runs.append(np.asarray(r.verts))
+    assert np.array_equal(runs[0], runs[1])

@@ -7,7 +7,10 @@ OpenBLAS splits such calls over its threads for no gain, and each thread then sp
 side labels, which on a busy machine or beside other jobs is time taken from them
 (``docs/solver.md``, "BLAS threads").  :func:`one_blas_thread` caps the BLAS libraries
 (``threadpoolctl``, ``user_api="blas"``) for the length of a call and restores them after.
-torch's own threads (``torch.set_num_threads``) are not touched: the kernels use them.
+It also keeps the result independent of the number of cores: above about 200k rows
+OpenBLAS splits a matrix-vector product over its threads, which changes its rounding.
+torch's own threads (``torch.set_num_threads``) are not touched: the kernels use them,
+and their results do not depend on the thread count.
 """
 from __future__ import annotations
 
@@ -28,7 +31,8 @@ def _blas_controller():
     """The process's BLAS libraries (:class:`threadpoolctl.ThreadpoolController`), found
     on first use, after NumPy and SciPy have loaded them (about 5 ms); ``False`` where
     threadpoolctl is missing (installed without dependencies): then nothing is capped,
-    the results are the same and only the spin stays."""
+    as before the cap (the spin, and maps of 200k tets and more that depend in their
+    last bits on the number of cores)."""
     global _controller
     if _controller is None:
         try:
