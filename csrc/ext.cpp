@@ -31,6 +31,9 @@ TORCH_LIBRARY(torch_flatten_C, m) {
         "Tensor r_indices, Tensor r_data, Tensor b, int sweeps) -> (Tensor, Tensor)");
   m.def("amg_smooth_up(Tensor a_indptr, Tensor a_indices, Tensor a_data, Tensor p_indptr, "
         "Tensor p_indices, Tensor p_data, Tensor x, Tensor e, Tensor b, int sweeps) -> Tensor");
+  m.def("lu_solve(Tensor l_indptr, Tensor l_indices, Tensor l_data, Tensor u_indptr, "
+        "Tensor u_indices, Tensor u_data, Tensor u_diag, Tensor perm_r, Tensor perm_c, "
+        "Tensor b) -> Tensor");
 }
 
 extern "C" {

@@ -4,8 +4,8 @@
 # params included) and the CUDA benchmark of every kernel: sd_density,
 # sd_density_backward, sd_energy_fused, sd_energy_and_grad, flip_free_step,
 # sd_hessian_vector and sd_hessian_frames (the projected Newton eigensystem; its CUDA
-# tests are the cuda params of tests/test_kernels.py -k frames).  The multigrid levels
-# (amg_smooth_down, amg_smooth_up) are CPU-only: the preconditioner runs on the CPU.  Logs and results go to $OUT (default
+# tests are the cuda params of tests/test_kernels.py -k frames).  The preconditioner's
+# kernels (amg_smooth_down, amg_smooth_up, lu_solve) are CPU-only: it runs on the CPU.  Logs and results go to $OUT (default
 # ./gpu_check_out).
 # Usage: OUT=/some/dir bash scripts/gpu_check.sh
 set -uo pipefail

@@ -362,7 +362,11 @@ def _raw_kernel_args(name, device):
     csr = (torch.tensor([0, 1, 2], dtype=torch.int32), torch.tensor([0, 1], dtype=torch.int32),
            torch.ones(2, dtype=torch.float64))                 # the 2 x 2 identity
     b = torch.ones(2, 3, dtype=torch.float64)
+    empty = (torch.tensor([0, 0, 0], dtype=torch.int32), torch.zeros(0, dtype=torch.int32),
+             torch.zeros(0, dtype=torch.float64))              # strictly triangular: none
+    perm = torch.arange(2)
     args = {"amg_smooth_down": (*csr, *csr, b, 1), "amg_smooth_up": (*csr, *csr, b, b, b, 1),
+            "lu_solve": (*empty, *empty, torch.ones(2, dtype=torch.float64), perm, perm, b),
             "sd_density": (x, tets, rinv), "sd_density_backward": (w, x, tets, rinv),
             "sd_energy_fused": (x, tets, rinv, w), "sd_energy_and_grad": (x, tets, rinv, w),
             "flip_free_step": (x, x, tets), "sd_hessian_vector": (x, tets, *frames),

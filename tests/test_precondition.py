@@ -361,6 +361,105 @@ def test_compiled_path_serves_the_solver_with_the_same_result(coarse_bowl, monke
     np.testing.assert_allclose(fast.verts, slow.verts, rtol=0, atol=1e-9 * np.abs(slow.verts).max())
 
 
+def _superlu(m):
+    return spla.splu(sp.csc_matrix(m), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                     options=dict(SymmetricMode=True))
+
+
+@requires_extension
+@pytest.mark.parametrize("q", [1, 3, 5])
+@pytest.mark.parametrize("fit_h", [False, True])
+def test_compiled_lu_solve_is_superlus_solve(bowl, q, fit_h):
+    # The same factor, substituted row by row with the columns together: equal to
+    # SuperLU's own solve and to a dense solve up to rounding.
+    m = _metric(*bowl[:2], fit_h=fit_h)
+    lu = pc.LUPreconditioner(m)
+    assert lu._kernel is not None
+    b = np.random.default_rng(q).standard_normal((m.shape[0], q))
+    x = lu.solve(b)
+    ref = _superlu(m).solve(b)
+    assert x.shape == b.shape and x.flags.c_contiguous
+    np.testing.assert_allclose(x, ref, rtol=1e-10, atol=1e-12 * np.abs(ref).max())
+    np.testing.assert_allclose(x, np.linalg.solve(m.toarray(), b), rtol=1e-8,
+                               atol=1e-10 * np.abs(ref).max())
+    np.testing.assert_array_equal(x, lu.solve(b))                     # deterministic
+    np.testing.assert_array_equal(x, lu.solve(np.asfortranarray(b)))  # any layout
+    assert lu.nnz == _superlu(m).L.nnz + _superlu(m).U.nnz
+
+
+@requires_extension
+def test_compiled_lu_solve_by_hand_and_in_scipy():
+    # A 5 x 5 nonsymmetric system with known permutations, against the substitution
+    # written out, and against the scipy path kept for shapes the kernel does not take.
+    rng = np.random.default_rng(7)
+    n = 5
+    low = np.tril(rng.standard_normal((n, n)), -1)
+    up = np.triu(rng.standard_normal((n, n)), 1)
+    d = rng.uniform(1.0, 2.0, n)
+    pr, pcol = rng.permutation(n), rng.permutation(n)
+    b = rng.standard_normal((n, 3))
+    w = np.empty_like(b)
+    w[pr] = b
+    for i in range(n):                                   # L y = Pr b, unit diagonal
+        w[i] -= low[i] @ w
+    for i in reversed(range(n)):                         # U z = y
+        w[i] = (w[i] - up[i] @ w) / d[i]
+    want = w[pcol]
+    lcsr, ucsr = sp.csr_matrix(low), sp.csr_matrix(up)
+    factor = tuple(torch.from_numpy(np.ascontiguousarray(a)) for a in (
+        lcsr.indptr, lcsr.indices, lcsr.data, ucsr.indptr, ucsr.indices, ucsr.data, d,
+        pr.astype(np.int64), pcol.astype(np.int64)))
+    got = pc._lu_solve_kernel()(*factor, torch.from_numpy(b)).numpy()
+    np.testing.assert_allclose(got, want, rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(pc._lu_reference_solve(factor, b), want, rtol=1e-12,
+                               atol=1e-12)
+    # P_r^T L U P_c^T is the matrix it inverts
+    lfull, ufull = np.eye(n) + low, up + np.diag(d)
+    prm, pcm = np.eye(n)[:, pr], np.eye(n)[pcol]      # (Pr b)[pr[i]] = b[i]; x[i] = z[pc[i]]
+    a = prm.T @ lfull @ ufull @ pcm.T
+    np.testing.assert_allclose(a @ got, b, rtol=1e-10, atol=1e-10)
+
+
+@requires_extension
+def test_compiled_lu_solve_refuses_bad_factors():
+    k = pc._lu_solve_kernel()
+    n = 4
+    low = sp.csr_matrix(np.tril(np.ones((n, n)), -1))
+    up = sp.csr_matrix(np.triu(np.ones((n, n)), 1))
+
+    def args(low=low, up=up, d=np.ones(n), pr=np.arange(n), pcol=np.arange(n)):
+        return [torch.from_numpy(np.ascontiguousarray(a)) for a in (
+            low.indptr, low.indices, low.data, up.indptr, up.indices, up.data, d,
+            np.asarray(pr, np.int64), np.asarray(pcol, np.int64))]
+
+    b = torch.ones(n, 3, dtype=torch.float64)
+    k(*args(), b)
+    wrong = sp.csr_matrix(np.tril(np.ones((n, n)), 0))             # diagonal stored in L
+    with pytest.raises(RuntimeError, match="L row 0 has the column index 0"):
+        k(*args(low=wrong), b)
+    with pytest.raises(RuntimeError, match=r"U row 3 has the column index 2, not strictly above the diagonal \(4 rows\)"):
+        k(*args(up=sp.csr_matrix(np.triu(np.ones((n, n)), 1) + np.eye(n, k=-1))), b)
+    with pytest.raises(RuntimeError, match="perm_r is not a permutation"):
+        k(*args(pr=[0, 1, 1, 3]), b)
+    with pytest.raises(RuntimeError, match="perm_c must be a contiguous int64"):
+        k(*args()[:8], torch.arange(3), b)
+    with pytest.raises(RuntimeError, match="zero on its diagonal at row 2"):
+        k(*args(d=np.array([1.0, 1.0, 0.0, 1.0])), b)
+    with pytest.raises(RuntimeError, match="b must be"):
+        k(*args(), b[:3])
+
+
+@requires_extension
+def test_compiled_lu_serves_the_solver_as_superlu(coarse_bowl, monkeypatch):
+    v, t = coarse_bowl[:2]
+    kw = dict(voxel_size=3.0, preconditioner="lu", max_iter=6)
+    fast = tf.flatten_mesh(v, t, **kw)
+    monkeypatch.setattr(pc, "_lu_solve_kernel", lambda: None)
+    slow = tf.flatten_mesh(v, t, **kw)
+    assert fast.iterations == slow.iterations and fast.metrics["flipped_tets"] == 0
+    np.testing.assert_allclose(fast.verts, slow.verts, rtol=0, atol=1e-9 * np.abs(slow.verts).max())
+
+
 @pytest.mark.parametrize("fit_h", [False, True])
 def test_template_hessian_operator_is_the_assembled_hessian(bowl, fit_h):
     # The matrix-free product the Newton CG applies against the scipy matrix of the same

@@ -21,11 +21,12 @@ log = logging.getLogger("torch_flatten")
 # The schemas of csrc/ext.cpp.
 KERNELS = ("sd_density", "sd_density_backward", "sd_energy_fused", "sd_energy_and_grad",
            "flip_free_step", "sd_hessian_vector", "sd_hessian_frames", "amg_smooth_down",
-           "amg_smooth_up")
+           "amg_smooth_up", "lu_solve")
 
-# Kernels with a CPU implementation only: the multigrid levels of the preconditioner, which
-# runs on the CPU whatever the solver's device (csrc/amg_vcycle).
-CPU_ONLY_KERNELS = ("amg_smooth_down", "amg_smooth_up")
+# Kernels with a CPU implementation only: the preconditioner's multigrid levels and LU
+# substitution; it runs on the CPU whatever the solver's device (csrc/amg_vcycle,
+# csrc/lu_solve).
+CPU_ONLY_KERNELS = ("amg_smooth_down", "amg_smooth_up", "lu_solve")
 
 _loaded = None
 

@@ -96,51 +96,19 @@ void csr_product(const index_t* mp, const index_t* mj, const double* mx, const d
   });
 }
 
-template <typename index_t>
-void check_indptr(const at::Tensor& indptr, int64_t nnz, const char* what) {
-  const index_t* p = indptr.data_ptr<index_t>();
-  const int64_t rows = indptr.size(0) - 1;
-  TORCH_CHECK(p[0] == 0 && p[rows] == nnz, "amg_vcycle: ", what,
-              " indptr must run from 0 to nnz = ", nnz);
-  for (int64_t i = 0; i < rows; ++i)
-    TORCH_CHECK(p[i] <= p[i + 1], "amg_vcycle: ", what, " indptr must not decrease");
-}
-
-struct Csr {
-  at::Tensor indptr, indices, data;
-};
-
-Csr csr_inputs(const at::Tensor& indptr, const at::Tensor& indices, const at::Tensor& data,
-               int64_t rows, const char* what) {
-  check_csr(indptr, indices, data, rows, what);
-  Csr m{indptr.contiguous(), indices.contiguous(), data.contiguous()};
-  if (m.indptr.scalar_type() == at::kInt) {
-    check_indptr<int32_t>(m.indptr, m.indices.size(0), what);
-  } else {
-    check_indptr<int64_t>(m.indptr, m.indices.size(0), what);
-  }
-  return m;
-}
-
-template <typename F>
-void with_index(const Csr& m, F&& f) {
-  if (m.indptr.scalar_type() == at::kInt)
-    f(m.indptr.data_ptr<int32_t>(), m.indices.data_ptr<int32_t>());
-  else
-    f(m.indptr.data_ptr<int64_t>(), m.indices.data_ptr<int64_t>());
-}
+constexpr const char* kOp = "amg_vcycle";
 
 std::tuple<at::Tensor, at::Tensor> amg_smooth_down_cpu(
     const at::Tensor& a_indptr, const at::Tensor& a_indices, const at::Tensor& a_data,
     const at::Tensor& r_indptr, const at::Tensor& r_indices, const at::Tensor& r_data,
     const at::Tensor& b_, int64_t sweeps) {
   const int64_t n = a_indptr.size(0) - 1;
-  check_field(b_, n, "b");
+  check_field(b_, n, kOp, "b");
   TORCH_CHECK(b_.size(1) <= 16, "amg_vcycle: at most 16 columns, got ", b_.size(1));
   TORCH_CHECK(sweeps >= 0, "amg_vcycle: sweeps must be >= 0");
   const int64_t nc = r_indptr.size(0) - 1, q = b_.size(1);
-  const Csr a = csr_inputs(a_indptr, a_indices, a_data, n, "A");
-  const Csr r = csr_inputs(r_indptr, r_indices, r_data, nc, "R");
+  const Csr a = csr_inputs(a_indptr, a_indices, a_data, n, kOp, "A");
+  const Csr r = csr_inputs(r_indptr, r_indices, r_data, nc, kOp, "R");
   auto b = b_.contiguous();
   auto x = at::zeros({n, q}, b.options());
   auto res = at::empty({n, q}, b.options());
@@ -164,17 +132,17 @@ at::Tensor amg_smooth_up_cpu(const at::Tensor& a_indptr, const at::Tensor& a_ind
                              const at::Tensor& x_, const at::Tensor& e_, const at::Tensor& b_,
                              int64_t sweeps) {
   const int64_t n = a_indptr.size(0) - 1;
-  check_field(x_, n, "x");
-  check_field(b_, n, "b");
+  check_field(x_, n, kOp, "x");
+  check_field(b_, n, kOp, "b");
   const int64_t q = x_.size(1);
   TORCH_CHECK(b_.size(1) == q && e_.dim() == 2 && e_.size(1) == q, "amg_vcycle: x, e and b "
               "must have the same number of columns");
   TORCH_CHECK(q <= 16, "amg_vcycle: at most 16 columns, got ", q);
   TORCH_CHECK(sweeps >= 0, "amg_vcycle: sweeps must be >= 0");
   const int64_t nc = e_.size(0);
-  check_field(e_, nc, "e");
-  const Csr a = csr_inputs(a_indptr, a_indices, a_data, n, "A");
-  const Csr p = csr_inputs(p_indptr, p_indices, p_data, n, "P");
+  check_field(e_, nc, kOp, "e");
+  const Csr a = csr_inputs(a_indptr, a_indices, a_data, n, kOp, "A");
+  const Csr p = csr_inputs(p_indptr, p_indices, p_data, n, kOp, "P");
   auto x0 = x_.contiguous(), e = e_.contiguous(), b = b_.contiguous();
   auto x = at::empty({n, q}, b.options());
   with_index(p, [&](auto* pp, auto* pj) {
