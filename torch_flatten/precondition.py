@@ -309,20 +309,36 @@ def _lu_factor_tensors(lu):
     part of L and the strictly upper part of U in CSR (int32 indices where they fit:
     half the index traffic), U's diagonal, and ``perm_r``, ``perm_c`` (int64)."""
     import torch
-    lower = sp.tril(lu.L, k=-1, format="csr")
-    upper = sp.csr_matrix(lu.U)
-    diag = np.ascontiguousarray(upper.diagonal(), dtype=np.float64)
-    upper = sp.triu(upper, k=1, format="csr")
-    index = np.int32 if max(lower.nnz, upper.nnz) < 2 ** 31 - 1 else np.int64
-    out = []
-    for m in (lower, upper):
-        m.sort_indices()
-        out += [torch.from_numpy(np.ascontiguousarray(m.indptr, dtype=index)),
-                torch.from_numpy(np.ascontiguousarray(m.indices, dtype=index)),
-                torch.from_numpy(np.ascontiguousarray(m.data, dtype=np.float64))]
+    n = lu.shape[0]
+    index = np.int32 if lu.L.nnz + lu.U.nnz < 2 ** 31 - 1 else np.int64
+    out, diag = [], None
+    for m in (lu.L, lu.U):
+        indptr, indices, data, d = _strict_csr(m, n)
+        out += [torch.from_numpy(indptr.astype(index)), torch.from_numpy(indices.astype(index)),
+                torch.from_numpy(data)]
+        diag = d
     out += [torch.from_numpy(diag)] + [torch.from_numpy(np.ascontiguousarray(p, dtype=np.int64))
                                        for p in (lu.perm_r, lu.perm_c)]
     return tuple(out)
+
+
+def _strict_csr(m, n):
+    """``(indptr, indices, data, diagonal)``: the CSR arrays of ``m`` (n x n) without its
+    diagonal, column indices sorted, and the diagonal (one transpose and masks, about
+    half the time of ``sp.tril`` / ``sp.triu``)."""
+    m = sp.csr_matrix(m)
+    if not m.has_sorted_indices:
+        m.sort_indices()
+    counts = np.diff(m.indptr)
+    rows = np.repeat(np.arange(n, dtype=m.indices.dtype), counts)
+    on = m.indices == rows
+    diag = np.zeros(n)
+    diag[m.indices[on]] = m.data[on]
+    indptr = np.zeros(n + 1, dtype=np.int64)
+    np.cumsum(counts - np.bincount(rows[on], minlength=n), out=indptr[1:])
+    off = ~on
+    return (indptr, np.ascontiguousarray(m.indices[off]),
+            np.ascontiguousarray(m.data[off], dtype=np.float64), diag)
 
 
 def _lu_reference_solve(factor, b):
