@@ -69,6 +69,10 @@ class LUPreconditioner:
     Parameters
     ----------
     m : (N, N) symmetric positive definite sparse matrix.
+
+    Attributes
+    ----------
+    nnz : non-zeros of the factor (L and U, diagonals included).
     """
 
     name = "lu"
