@@ -5,6 +5,7 @@ import dataclasses
 import importlib.util
 import json
 import os
+import re
 
 import numpy as np
 import pytest
@@ -132,6 +133,20 @@ def test_each_check_fails_alone_past_its_threshold(bowl, change, name):
     failed = qc.judge({**base, **change})
     assert [n for n, _ in failed] == [name]
     assert all(isinstance(r, str) and r for _, r in failed)
+
+
+@pytest.mark.parametrize("key", ["rim_vertex_share", "rim_area_share", "rim_outside_share"])
+def test_a_share_just_past_its_limit_reads_apart_from_it(bowl, key):
+    # 0.7805 against 0.78 printed to whole percents would read "78% (> 78%)".
+    base = qc.measure(bowl[2], voxel_size=VOXEL)
+    limit = qc.DEFAULT_THRESHOLDS[key + "_max"]
+    (_, reason), = qc.judge({**base, key: limit + 0.0005})
+    shown = re.findall(r"(\d+(?:\.\d+)?)%", reason)
+    assert len(shown) == 2 and float(shown[0]) > float(shown[1])
+    assert float(shown[1]) == pytest.approx(100 * limit)
+    (_, reason), = qc.judge({**base, key: limit + 0.05})
+    assert re.findall(r"(\d+(?:\.\d+)?)%", reason) == [f"{100 * (limit + 0.05):.0f}",
+                                                         f"{100 * limit:.0f}"]
 
 
 def test_iteration_cap_depends_on_the_method(bowl):

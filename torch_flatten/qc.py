@@ -260,6 +260,16 @@ def measure(result, *, voxel_size, h_edt_mm=None) -> dict:
     return checks
 
 
+def _shares(value: float, limit: float) -> tuple[str, str]:
+    """``value`` and ``limit`` as percentages with the fewest decimals (up to two) that
+    tell them apart, so a reason never reads "78% (> 78%)"."""
+    for digits in range(3):
+        a, b = f"{value:.{digits}%}", f"{limit:.{digits}%}"
+        if a != b:
+            return a, b
+    return a, b
+
+
 def judge(checks: dict, thresholds: dict = DEFAULT_THRESHOLDS):
     """The checks that failed, with a sentence each.
 
@@ -295,16 +305,17 @@ def judge(checks: dict, thresholds: dict = DEFAULT_THRESHOLDS):
             out.append((key, f"template distance over all boundary vertices: {stat} "
                              f"{td[stat]:.2f} voxels > {t[key]:g}"))
     if not c["rim_outside_share"] <= t["rim_outside_share_max"]:
+        got, lim = _shares(c["rim_outside_share"], t["rim_outside_share_max"])
         out.append(("rim_outside_share_max",
-                    f"{c['rim_outside_share']:.0%} of the rim lies more than a voxel outside "
-                    f"the planes (> {t['rim_outside_share_max']:.0%})"))
+                    f"{got} of the rim lies more than a voxel outside the planes (> {lim})"))
     if not c["rim_area_share"] <= t["rim_area_share_max"]:
-        out.append(("rim_area_share_max", f"the rim holds {c['rim_area_share']:.0%} of the "
-                                          f"boundary area (> {t['rim_area_share_max']:.0%})"))
+        got, lim = _shares(c["rim_area_share"], t["rim_area_share_max"])
+        out.append(("rim_area_share_max", f"the rim holds {got} of the boundary area "
+                                          f"(> {lim})"))
     if not c["rim_vertex_share"] <= t["rim_vertex_share_max"]:
+        got, lim = _shares(c["rim_vertex_share"], t["rim_vertex_share_max"])
         out.append(("rim_vertex_share_max",
-                    f"the rim holds {c['rim_vertex_share']:.0%} of the boundary vertices "
-                    f"(> {t['rim_vertex_share_max']:.0%})"))
+                    f"the rim holds {got} of the boundary vertices (> {lim})"))
     width = c.get("rim_width_vox")
     if width is not None and not width <= t["rim_width_vox_max"]:
         out.append(("rim_width_vox_max", f"the labelling widened the rim to {width:.1f} "
