@@ -92,14 +92,11 @@ class LUPreconditioner:
     def solve(self, b: np.ndarray) -> np.ndarray:
         """(N, 3) ``P^{-1} b`` of (N, 3) float64 ``b``."""
         b = np.asarray(b, dtype=np.float64)
-        if self._kernel is None or b.ndim != 2 or b.shape[1] > 16:
-            if self._kernel is not None:      # rare shapes: SuperLU from the kept factor
-                return _lu_reference_solve(self._factor, b)
+        if self._kernel is None:
             return self._lu.solve(b)
-        import torch
-        b = np.ascontiguousarray(b)
-        return self._kernel(*self._factor, torch.from_numpy(b if b.flags.writeable
-                                                            else b.copy())).numpy()
+        if b.ndim != 2 or b.shape[1] > 16:    # shapes the kernel does not take
+            return _lu_reference_solve(self._factor, b)
+        return self._kernel(*self._factor, _tensor(np.ascontiguousarray(b))).numpy()
 
 
 class AMGPreconditioner:
@@ -315,15 +312,11 @@ def _lu_factor_tensors(lu):
     import torch
     n = lu.shape[0]
     index = np.int32 if lu.L.nnz + lu.U.nnz < 2 ** 31 - 1 else np.int64
-    out, diag = [], None
-    for m in (lu.L, lu.U):
-        indptr, indices, data, d = _strict_csr(m, n)
-        out += [torch.from_numpy(indptr.astype(index)), torch.from_numpy(indices.astype(index)),
-                torch.from_numpy(data)]
-        diag = d
-    out += [torch.from_numpy(diag)] + [torch.from_numpy(np.ascontiguousarray(p, dtype=np.int64))
-                                       for p in (lu.perm_r, lu.perm_c)]
-    return tuple(out)
+    lp, li, lx, _ = _strict_csr(lu.L, n)          # L's unit diagonal is implied
+    up, ui, ux, diag = _strict_csr(lu.U, n)
+    arrays = (lp.astype(index), li.astype(index), lx, up.astype(index), ui.astype(index), ux,
+              diag, np.asarray(lu.perm_r, dtype=np.int64), np.asarray(lu.perm_c, dtype=np.int64))
+    return tuple(torch.from_numpy(np.ascontiguousarray(a)) for a in arrays)
 
 
 def _strict_csr(m, n):
@@ -373,19 +366,22 @@ def _csr_ok(m) -> bool:
             and m.indptr.dtype in (np.int32, np.int64) and m.indices.dtype == m.indptr.dtype)
 
 
-def _csr_tensors(m):
-    """The CSR arrays of ``m`` as tensors, sharing memory (a copy of a read-only array:
-    ``torch.from_numpy`` warns on those)."""
+def _tensor(a: np.ndarray):
+    """``a`` as a tensor sharing its memory, or a copy of it when it is read-only
+    (``torch.from_numpy`` warns on those)."""
     import torch
-    return tuple(torch.from_numpy(a if a.flags.writeable else a.copy())
-                 for a in (m.indptr, m.indices, m.data))
+    return torch.from_numpy(a if a.flags.writeable else a.copy())
+
+
+def _csr_tensors(m):
+    """The CSR arrays of ``m`` as tensors (:func:`_tensor`)."""
+    return tuple(_tensor(a) for a in (m.indptr, m.indices, m.data))
 
 
 def _vcycle_compiled(kernels, levels, coarse_solve, b, sweeps):
     import torch
     down, up = kernels
-    b = np.ascontiguousarray(b, dtype=np.float64)
-    rhs = [torch.from_numpy(b if b.flags.writeable else b.copy())]
+    rhs = [_tensor(np.ascontiguousarray(b, dtype=np.float64))]
     xs = []
     for a, _, r in levels:
         x, rc = down(*_csr_tensors(a), *_csr_tensors(r), rhs[-1], int(sweeps))
