@@ -492,6 +492,9 @@ def cmd_families(args):
     if unknown:
         raise SystemExit(f"benchmark.py families: unknown families {unknown}; "
                          f"choose from {list(P.FAMILIES)}")
+    if args.seeds < 1 or args.repeat < 1:
+        raise SystemExit(f"benchmark.py families: --seeds and --repeat must be >= 1, got "
+                         f"{args.seeds} and {args.repeat}")
     rows = []
     captured, restore = _captured_solves()
     try:
