@@ -229,22 +229,24 @@ def test_hessian_vector_without_the_op_equals_the_op():
         d.hessian_vector(v.float(), eig)
 
 
-def test_one_mesh_cg_is_the_batched_cg_bitwise():
+@pytest.mark.parametrize("rule", [{"forcing": 1e-3, "model_stop": 0.0},    # residual test
+                                  {"model_stop": 0.001}])                  # model test
+def test_one_mesh_cg_is_the_batched_cg_bitwise(rule):
     """The one-mesh CG (Python-number tests) takes the same step as the per-mesh masked
-    CG, bitwise, on a bent start where CG runs many iterations."""
+    CG, bitwise, on a bent start where CG runs many iterations, whichever test stops it."""
     e = _energy(True)
     x = e.rest.clone()
     x[:, 2] += 0.05 * x[:, 0] ** 2                     # bend it
     xx = x.clone().requires_grad_(True)
-    opt = FlipFreeGD([xx], e.tets, NewtonDirection(forcing=1e-3), energy=e, tol=1e-4)
+    opt = FlipFreeGD([xx], e.tets, NewtonDirection(**rule), energy=e, tol=1e-4)
     d = opt.direction
     g = e.energy_and_grad(x)[1]
     eig = d._eigensystem(x)
     gn = torch.sqrt(d._dot(g, g))
-    eta = torch.full_like(gn, 1e-3)
+    eta = torch.full_like(gn, rule.get("forcing", 0.0))
     p1, its1 = d._cg_one(g, eig, eta, gn)
     p2, its2 = d._cg_batched(g, eig, eta, gn)
-    assert its1 == its2 and its1 > 5
+    assert its1 == its2 and 5 < its1 < d.cg_max
     assert torch.equal(p1, p2)
 
 

@@ -419,7 +419,8 @@ def test_newton_cg_stops_at_a_share_of_the_gradient_tolerance(bowl):
     iteration, with no tolerance it runs on to its relative rule."""
     from torch_flatten.optim import NewtonDirection
     v, t, _ = bowl
-    energy, x, g, make = _newton_cg_steps(v, t, "lu", forcing=1e-6, tol_share=0.3)
+    energy, x, g, make = _newton_cg_steps(v, t, "lu", forcing=1e-6, tol_share=0.3,
+                                          model_stop=0.0)
     gn = float(torch.linalg.norm(g))
     loose, exact = make(3.0 * gn / 0.3), make(0.0)
     p_loose, p_exact = loose(x, g), exact(x, g)
@@ -431,23 +432,77 @@ def test_newton_cg_stops_at_a_share_of_the_gradient_tolerance(bowl):
     res = torch.linalg.norm(exact.hessian_vector(p_exact, eig) + g)
     assert float(res) <= 1e-6 * gn * 1.0001 or exact.cg_iterations[0] == exact.cg_max
     # and the rule is off when asked: tol_share=0 ignores the tolerance
-    off = _setup(NewtonDirection(forcing=1e-6, tol_share=0.0), energy, v, 3.0 * gn / 0.3, "lu")
+    off = _setup(NewtonDirection(forcing=1e-6, tol_share=0.0, model_stop=0.0), energy, v,
+                 3.0 * gn / 0.3, "lu")
     off(x, g)
     assert off.cg_iterations == exact.cg_iterations
 
 
-def test_newton_forcing_follows_the_preconditioner(bowl):
-    """One CG iteration with an exact Laplacian solve is a good step; with one V-cycle it
-    is not, so an approximate preconditioner gets the tighter default forcing."""
-    from torch_flatten.optim import FORCING
+def test_newton_cg_rule_follows_the_preconditioner(bowl):
+    """The model test's constant depends on whether the preconditioner is exact; the
+    residual test is off by default; arguments override both."""
+    from torch_flatten.optim import FORCING, MODEL_STOP
     v, t, _ = bowl
     _, x, g, make = _newton_cg_steps(v, t, "lu")
-    assert make(0.0).forcing == FORCING[True] == 0.5
+    d = make(0.0)
+    assert d.preconditioner.exact and d.model_stop == MODEL_STOP[True] == 0.05
+    assert d.forcing == FORCING[True] == 0.0
     _, x, g, make = _newton_cg_steps(v, t, "amg")
     d = make(0.0)
-    assert d.preconditioner.exact is False and d.forcing == FORCING[False] < FORCING[True]
-    _, x, g, make = _newton_cg_steps(v, t, "amg", forcing=0.3)
-    assert make(0.0).forcing == 0.3
+    assert d.preconditioner.exact is False and d.model_stop == MODEL_STOP[False] == 0.02
+    assert d.forcing == FORCING[False] == 0.0
+    _, x, g, make = _newton_cg_steps(v, t, "amg", forcing=0.3, model_stop=0.1)
+    d = make(0.0)
+    assert d.forcing == 0.3 and d.model_stop == 0.1
+
+
+def _quadratic_model(d, x, g, eig, energy, v, preconditioner, its):
+    """Q(p_i) = g.p_i + p_i.H p_i / 2 at CG's i-th iterate, i = 0..its, each iterate from a
+    fresh CG capped at i iterations with every other stopping test off."""
+    from torch_flatten.optim import NewtonDirection
+    qs = [0.0]
+    for i in range(1, its + 1):
+        di = _setup(NewtonDirection(cg_max=i, forcing=0.0, tol_share=0.0, model_stop=0.0),
+                    energy, v, 0.0, preconditioner)
+        pi = di(x, g)
+        assert di.cg_iterations == [i]
+        qs.append(float((g * pi).sum() + 0.5 * (pi * di.hessian_vector(pi, eig)).sum()))
+    return qs, pi
+
+
+@pytest.mark.parametrize("preconditioner", ["lu", "amg"])
+def test_newton_cg_stops_when_the_quadratic_model_stalls(bowl, preconditioner):
+    """CG stops at the first iteration i where i (Q_i - Q_{i-1}) / Q_i <= model_stop, Q
+    the quadratic model evaluated from its definition at every iterate (not from CG's
+    recurrence), and returns that iterate."""
+    from torch_flatten.optim import NewtonDirection
+    v, t, _ = bowl
+    c = 0.05
+    energy, x, g, make = _newton_cg_steps(v, t, preconditioner, forcing=0.0, tol_share=0.0,
+                                          model_stop=c)
+    d = make(0.0)
+    p = d(x, g)
+    its = d.cg_iterations[0]
+    assert 2 <= its < d.cg_max
+    qs, p_its = _quadratic_model(d, x, g, d._eigensystem(x), energy, v, preconditioner, its)
+    test = [i * (qs[i] - qs[i - 1]) / qs[i] for i in range(1, its + 1)]
+    assert all(q < 0 for q in qs[1:]) and all(a > b for a, b in zip(qs, qs[1:]))
+    assert all(s > c for s in test[:-1]), test
+    assert test[-1] <= c, test
+    assert torch.equal(p, p_its)
+    # off: CG runs on past that iteration (to the cap here: no other test is on)
+    off = _setup(NewtonDirection(forcing=0.0, tol_share=0.0, model_stop=0.0), energy, v, 0.0,
+                 preconditioner)
+    off(x, g)
+    assert off.cg_iterations[0] > its
+
+
+@pytest.mark.parametrize("bad", [-0.1, float("nan"), "0.1", True])
+def test_newton_cg_constants_refuse_bad_values(bad):
+    from torch_flatten.optim import NewtonDirection
+    for key in ("forcing", "model_stop"):
+        with pytest.raises(tf.ArgumentError, match=key):
+            NewtonDirection(**{key: bad})
 
 
 # ---- the Hessian-weighted preconditioner (NewtonDirection(reweight_after=...)) ------------

@@ -30,7 +30,7 @@ from .threads import one_blas_thread
 
 __all__ = ["FlipFreeGD", "Direction", "DirectionContext", "GradientDirection", "LaplacianDirection", "LBFGSDirection",
            "NewtonDirection",
-           "make_direction", "DIRECTIONS", "FORCING"]
+           "make_direction", "DIRECTIONS", "FORCING", "MODEL_STOP"]
 
 
 # ---- the direction contract --------------------------------------------------------------
@@ -309,8 +309,14 @@ class LBFGSDirection(LaplacianDirection):
 
 
 #: The default CG forcing constant of :class:`NewtonDirection`, by whether the
-#: preconditioner is exact (LU) or not (one AMG V-cycle).
-FORCING = {True: 0.5, False: 0.05}
+#: preconditioner is exact (LU) or not (one AMG V-cycle): 0, the residual test off.
+#: CG stops by :data:`MODEL_STOP` instead, which sees the smooth modes that a V-cycle
+#: leaves and the 2-norm residual does not (``docs/solver.md``, "Stopping CG").
+FORCING = {True: 0.0, False: 0.0}
+
+#: The default model-decrease constant of :class:`NewtonDirection` (Nash and Sofer's
+#: truncation test), by whether the preconditioner is exact (LU) or not (AMG).
+MODEL_STOP = {True: 0.05, False: 0.02}
 
 
 class NewtonDirection(LaplacianDirection):
@@ -326,12 +332,17 @@ class NewtonDirection(LaplacianDirection):
     Parameters
     ----------
     cg_max : CG iterations per Newton step.
-    forcing : CG stops at relative residual ``min(0.5, forcing * sqrt(|g| / |g_0|))``...
-        Default (None): :data:`FORCING` of the preconditioner, 0.5 for an exact one and
-        0.05 for an approximate one.  With the exact Laplacian inverse one CG iteration
-        is already a good step from the rest pose; one V-cycle leaves the smooth modes
-        that the Laplacian solve would have removed, which the 2-norm residual does not
-        see (``docs/solver.md``, "Stopping CG").
+    model_stop : CG stops at iteration ``i`` once ``i (Q_i - Q_{i-1}) / Q_i <=
+        model_stop``, where ``Q_i = g.p_i + p_i.H p_i / 2`` is the quadratic model at the
+        i-th iterate (Nash and Sofer's truncation test: the last iteration gained less
+        than ``model_stop`` times the average one).  ``Q`` comes from CG's own
+        recurrence (``Q_i - Q_{i-1} = -alpha_i r.z / 2``), so the test costs nothing.
+        It measures the step in the Hessian's own norm, so it sees the smooth,
+        large-scale modes that one V-cycle leaves and the 2-norm residual does not.
+        Default (None): :data:`MODEL_STOP` of the preconditioner, 0.05 for an exact one
+        and 0.02 for an approximate one; 0 turns the test off.
+    forcing : ... or at relative residual ``min(0.5, forcing * sqrt(|g| / |g_0|))``.
+        Default (None): :data:`FORCING`, 0 (off) for both preconditioners.
     tol_share : ... or once the residual is below ``tol_share * tol`` (``ctx.tol``, the
         solver's gradient tolerance): the next gradient is about the residual, and a
         residual far under the tolerance buys nothing.
@@ -351,10 +362,16 @@ class NewtonDirection(LaplacianDirection):
     expand_step = True
 
     def __init__(self, cg_max: int = 60, forcing: Optional[float] = None, scale: float = 8.0,
-                 tol_share: float = 0.3, reweight_after: Optional[int] = None):
+                 tol_share: float = 0.3, reweight_after: Optional[int] = None,
+                 model_stop: Optional[float] = None):
         super().__init__(scale)
         self.cg_max, self.forcing_arg, self.tol_share = cg_max, forcing, tol_share
         self.forcing = forcing
+        for key, v in (("forcing", forcing), ("model_stop", model_stop)):
+            if v is not None and (isinstance(v, bool) or not isinstance(
+                    v, (int, float, np.integer, np.floating)) or not v >= 0):
+                raise ArgumentError(key, f"must be None or a number >= 0, got {v!r}")
+        self.model_stop_arg = self.model_stop = model_stop
         if reweight_after is not None and (isinstance(reweight_after, bool) or not isinstance(
                 reweight_after, (int, np.integer)) or reweight_after < 0):
             raise ArgumentError("reweight_after", f"must be None or an integer >= 0, got "
@@ -366,8 +383,10 @@ class NewtonDirection(LaplacianDirection):
 
     def setup(self, ctx: DirectionContext):
         super().setup(ctx)
-        self.forcing = (self.forcing_arg if self.forcing_arg is not None else
-                        FORCING[bool(getattr(self.preconditioner, "exact", False))])
+        exact = bool(getattr(self.preconditioner, "exact", False))
+        self.forcing = self.forcing_arg if self.forcing_arg is not None else FORCING[exact]
+        self.model_stop = (self.model_stop_arg if self.model_stop_arg is not None
+                           else MODEL_STOP[exact])
         e = ctx.energy
         self.tets, self.rest_inv, self.tet_weight = e.tets, e.rest_inv, e.tet_weight
         self.template_hv = e.template_hessian_operator()
@@ -447,6 +466,7 @@ class NewtonDirection(LaplacianDirection):
         z = self.apply_inverse(r)
         d = z.clone()
         rz = self._dot(r, z)
+        q = torch.zeros_like(rz)
         active = gn > 0
         its = 0
         for its in range(1, self.cg_max + 1):
@@ -458,6 +478,10 @@ class NewtonDirection(LaplacianDirection):
             p.addcmul_(d, a)
             r.addcmul_(hd, a, value=-1.0)
             active = ok & (torch.sqrt(self._dot(r, r)) > eta * gn)
+            if self.model_stop > 0:
+                dq = -0.5 * alpha * rz
+                q = q + dq
+                active = active & ~self._model_stalled(its, dq, q)
             if not bool(active.any()):
                 break
             z = self.apply_inverse(r)
@@ -469,6 +493,12 @@ class NewtonDirection(LaplacianDirection):
                 d = torch.where(active[vm, None], z + beta.to(z.dtype)[vm, None] * d, d)
             rz = torch.where(active, rz_new, rz)
         return p, its
+
+    def _model_stalled(self, its, dq, q):
+        """Nash and Sofer's test, per mesh: ``its dq / q <= model_stop`` for the model
+        ``q < 0`` after ``its`` iterations and its last change ``dq`` (multiplied out by
+        ``q < 0``, so no division)."""
+        return (q < 0) & (its * dq >= self.model_stop * q)
 
     def _cg_one(self, g, eig, eta, gn):
         """:meth:`_cg_batched` for one mesh on the CPU: the same arithmetic on the same
@@ -482,6 +512,7 @@ class NewtonDirection(LaplacianDirection):
         z = self.apply_inverse(r)
         d = z.clone()
         rz = self._dot(r, z)
+        q = torch.zeros_like(rz)
         stop = float(eta * gn)
         its = 0
         for its in range(1, self.cg_max + 1):
@@ -489,11 +520,17 @@ class NewtonDirection(LaplacianDirection):
             dhd = self._dot(d, hd)
             if not float(dhd) > 0:
                 break
-            a = (rz / dhd).to(p.dtype)
+            alpha = rz / dhd
+            a = alpha.to(p.dtype)
             p.addcmul_(d, a)
             r.addcmul_(hd, a, value=-1.0)
             if not float(torch.sqrt(self._dot(r, r))) > stop:
                 break
+            if self.model_stop > 0:
+                dq = -0.5 * alpha * rz
+                q = q + dq
+                if bool(self._model_stalled(its, dq, q)):
+                    break
             z = self.apply_inverse(r)
             rz_new = self._dot(r, z)
             beta = rz_new / rz if float(rz) != 0 else rz_new

@@ -35,7 +35,7 @@ __all__ = ["Preconditioner", "LUPreconditioner", "AMGPreconditioner", "PRECONDIT
 AMG_MIN_VERTS = 50_000
 
 #: The same threshold for projected Newton, whose CG stopping rule allows for a V-cycle
-#: (:data:`torch_flatten.optim.FORCING`): from here on AMG is the cheaper whole solve.
+#: (:data:`torch_flatten.optim.MODEL_STOP`): from here on AMG is the cheaper whole solve.
 NEWTON_AMG_MIN_VERTS = 4_000
 
 PRECONDITIONERS = ("auto", "lu", "amg")
