@@ -162,11 +162,11 @@ def _counting(fn, calls):
     return wrapped
 
 
-@pytest.mark.slow          # three whole Newton solves
+@pytest.mark.slow          # five whole Newton solves
 def test_newton_same_iterates_with_and_without_kernel(monkeypatch):
     """The Newton solve (fixed h) with the compiled kernels against the same solve with
     only the HVP kernel off (same iterates to 1e-9: on this mesh they are bitwise equal)
-    and with every kernel off (``_ext.has_kernel`` -> False)."""
+    and with every kernel off (``_ext.has_kernel`` -> False): the same minimum."""
     h = 9.2    # fixed: the fitted h amplifies the energy kernels' rounding (see below)
     calls = []
     monkeypatch.setattr(ops, "_kernel", _counting(ops._kernel, calls))
@@ -182,11 +182,20 @@ def test_newton_same_iterates_with_and_without_kernel(monkeypatch):
     assert no_hvp.iterations == with_k.iterations
     np.testing.assert_allclose(with_k.verts, no_hvp.verts, rtol=0, atol=1e-9)
 
+    tight = dict(h=h, tol=1e-8, max_iter=100)
     with monkeypatch.context() as m:
         m.setattr(_ext, "has_kernel", lambda device: False)
         without = _flatten(h=h)
-    assert without.iterations == with_k.iterations
-    # Every kernel off also swaps the fused energy / gradient (1e-12-level rounding),
-    # which the inexact CG amplifies to ~1e-8 mm over the solve (1.3e-8 measured); with
-    # the h fit on, to ~2e-4 mm (the fitted h moves by ~1e-7).
-    np.testing.assert_allclose(with_k.verts, without.verts, rtol=0, atol=1e-6)
+        without_tight = _flatten(**tight)
+    with_tight = _flatten(**tight)
+    # Every kernel off also swaps the fused energy and gradient, the frames, the bound and
+    # the LU solve (1e-15-level rounding). Within a Newton step of 20-odd CG iterations
+    # that grows to ~1e-3 of the step, so at the default tol the two solves stop at
+    # different points inside the tolerance (0.03 mm apart on this mesh, energies 5e-8
+    # relative apart). Driven to tol 1e-8, both reach the same minimum (2e-6 mm).
+    assert with_k.converged and without.converged
+    assert abs(without.metrics["energy"] - with_k.metrics["energy"]) \
+        < 1e-6 * with_k.metrics["energy"]
+    assert with_tight.converged and without_tight.converged
+    assert with_tight.metrics["energy"] <= with_k.metrics["energy"]
+    np.testing.assert_allclose(with_tight.verts, without_tight.verts, rtol=0, atol=1e-5)
