@@ -456,7 +456,7 @@ def test_newton_cg_rule_follows_the_preconditioner(bowl):
     assert d.forcing == 0.3 and d.model_stop == 0.1
 
 
-def _quadratic_model(d, x, g, eig, energy, v, preconditioner, its):
+def _quadratic_model(x, g, eig, energy, v, preconditioner, its):
     """Q(p_i) = g.p_i + p_i.H p_i / 2 at CG's i-th iterate, i = 0..its, each iterate from a
     fresh CG capped at i iterations with every other stopping test off."""
     from torch_flatten.optim import NewtonDirection
@@ -484,7 +484,7 @@ def test_newton_cg_stops_when_the_quadratic_model_stalls(bowl, preconditioner):
     p = d(x, g)
     its = d.cg_iterations[0]
     assert 2 <= its < d.cg_max
-    qs, p_its = _quadratic_model(d, x, g, d._eigensystem(x), energy, v, preconditioner, its)
+    qs, p_its = _quadratic_model(x, g, d._eigensystem(x), energy, v, preconditioner, its)
     test = [i * (qs[i] - qs[i - 1]) / qs[i] for i in range(1, its + 1)]
     assert all(q < 0 for q in qs[1:]) and all(a > b for a, b in zip(qs, qs[1:]))
     assert all(s > c for s in test[:-1]), test
@@ -497,7 +497,7 @@ def test_newton_cg_stops_when_the_quadratic_model_stalls(bowl, preconditioner):
     assert off.cg_iterations[0] > its
 
 
-@pytest.mark.parametrize("bad", [-0.1, float("nan"), "0.1", True])
+@pytest.mark.parametrize("bad", [-0.1, float("nan"), float("inf"), "0.1", True])
 def test_newton_cg_constants_refuse_bad_values(bad):
     from torch_flatten.optim import NewtonDirection
     for key in ("forcing", "model_stop"):

@@ -368,9 +368,8 @@ class NewtonDirection(LaplacianDirection):
         self.cg_max, self.forcing_arg, self.tol_share = cg_max, forcing, tol_share
         self.forcing = forcing
         for key, v in (("forcing", forcing), ("model_stop", model_stop)):
-            if v is not None and (isinstance(v, bool) or not isinstance(
-                    v, (int, float, np.integer, np.floating)) or not v >= 0):
-                raise ArgumentError(key, f"must be None or a number >= 0, got {v!r}")
+            if v is not None:
+                _nonnegative(key, v)
         self.model_stop_arg = self.model_stop = model_stop
         if reweight_after is not None and (isinstance(reweight_after, bool) or not isinstance(
                 reweight_after, (int, np.integer)) or reweight_after < 0):
@@ -496,8 +495,8 @@ class NewtonDirection(LaplacianDirection):
 
     def _model_stalled(self, its, dq, q):
         """Nash and Sofer's test, per mesh: ``its dq / q <= model_stop`` for the model
-        ``q < 0`` after ``its`` iterations and its last change ``dq`` (multiplied out by
-        ``q < 0``, so no division)."""
+        ``q < 0`` after ``its`` iterations and its last change ``dq``, multiplied by
+        ``q`` (which flips it) so that no division is needed."""
         return (q < 0) & (its * dq >= self.model_stop * q)
 
     def _cg_one(self, g, eig, eta, gn):
@@ -575,30 +574,38 @@ def _identity_rows(m: sp.csr_matrix, fixed: np.ndarray) -> sp.csr_matrix:
 
 # ---- the optimizer -----------------------------------------------------------------------
 
+def _real(name, v) -> float:
+    """``v`` as a float, or :class:`ArgumentError` naming ``name``."""
+    if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+        raise ArgumentError(name, f"must be a real number, got {v!r}")
+    return float(v)
+
+
+def _nonnegative(name, v) -> float:
+    """``v`` as a finite float >= 0, or :class:`ArgumentError` naming ``name``."""
+    x = _real(name, v)
+    if not (math.isfinite(x) and x >= 0):
+        raise ArgumentError(name, f"must be a finite number >= 0, got {v!r}")
+    return x
+
+
 def _check_options(*, fraction, armijo, backtrack, max_backtracks, tol, rtol, n_meshes):
     """:class:`ArgumentError` naming the first :class:`FlipFreeGD` option out of range."""
-    def real(name, v):
-        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
-            raise ArgumentError(name, f"must be a real number, got {v!r}")
-        return float(v)
-
     def integer(name, v, lo):
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
             raise ArgumentError(name, f"must be an integer >= {lo}, got {v!r}")
 
-    f = real("fraction", fraction)
+    f = _real("fraction", fraction)
     if not 0 < f <= 1:
         raise ArgumentError("fraction", f"must lie in (0, 1] (share of the flip-free bound), "
                                         f"got {fraction!r}")
     for name, v in (("armijo", armijo), ("backtrack", backtrack)):
-        if not 0 < real(name, v) < 1:
+        if not 0 < _real(name, v) < 1:
             raise ArgumentError(name, f"must lie in (0, 1), got {v!r}")
     integer("max_backtracks", max_backtracks, 1)
     integer("n_meshes", n_meshes, 1)
     for name, v in (("tol", tol), ("rtol", rtol)):
-        x = real(name, v)
-        if not (math.isfinite(x) and x >= 0):
-            raise ArgumentError(name, f"must be a finite number >= 0, got {v!r}")
+        _nonnegative(name, v)
 
 
 
