@@ -310,3 +310,31 @@ def test_meshes_that_qualify_together_share_one_local_solve(spur_input):
         assert tet_signed_volumes(r.verts, r.tets).min() > 0
     for r in rs[1:]:
         assert abs(r.metrics["energy"] - single.metrics["energy"]) < 2e-5
+
+
+def test_small_local_problems_factorise_their_newton_systems(spur_input, monkeypatch):
+    """By default a local problem of at most ``LocalSolver.direct_dofs`` unknowns solves
+    each Newton system by factorisation (no CG iteration); forced back to CG, the solve
+    reaches the same minimum."""
+    from torch_flatten import local_solve as L
+    seen = []
+    setup = NewtonDirection.setup
+
+    def spy(self, ctx):
+        setup(self, ctx)
+        seen.append(self)
+    monkeypatch.setattr(NewtonDirection, "setup", spy)
+    direct = tf.flatten_mesh(**spur_input, tol=1e-7)
+    local = [d for d in seen[1:]]
+    assert local and all(d.direct_dofs == L.LocalSolver.direct_dofs for d in local)
+    assert all(d.direct_steps and set(d.cg_iterations) == {0} for d in local)
+    assert {k for d in local for step in d.direct_steps for k in step} <= {"exact", "projected"}
+    solve = L._solve
+    monkeypatch.setattr(L, "_solve", lambda *a, **k: solve(*a, **{**k, "direct_dofs": 0}))
+    seen.clear()
+    cg = tf.flatten_mesh(**spur_input, tol=1e-7)
+    assert all(d.direct_steps == [] for d in seen)
+    for r in (direct, cg):
+        assert r.converged and r.metrics["local_iterations"] > 0
+        assert r.metrics["flipped_tets"] == 0
+    assert abs(direct.metrics["energy"] - cg.metrics["energy"]) < 1e-9

@@ -91,7 +91,10 @@ class LocalSolver:
     vertices); the local problem is :meth:`~torch_flatten.energy.FlattenEnergy.restrict`
     to the tets touching it, with ``h`` held at its current value.  It runs projected
     Newton (the default options, the same preconditioner choice) to gradient norm
-    ``tol_share * tol`` or ``max_iter`` iterations.  All meshes that qualify at one
+    ``tol_share * tol`` or ``max_iter`` iterations.  A problem of at most ``direct_dofs``
+    free coordinates (on the CPU) solves each Newton system by factorisation instead of
+    CG, with the exact Hessian where it is positive definite
+    (:class:`~torch_flatten.optim.NewtonDirection`'s ``direct_dofs``).  All meshes that qualify at one
     iteration share one local solve (each a mesh of it, converging on its own).
 
     Attributes
@@ -114,6 +117,7 @@ class LocalSolver:
     crawl: float = 0.02
     tol_share: float = 0.3
     max_iter: int = 50
+    direct_dofs: int = 600
 
     def __post_init__(self):
         e = self.energy
@@ -181,7 +185,7 @@ class LocalSolver:
         local_free = free[verts]
         xs, its = _solve(sub, x.detach()[verts], torch.nonzero(~local_free).reshape(-1),
                          tol=self.tol_share * self.tol, max_iter=self.max_iter,
-                         preconditioner=self.preconditioner)
+                         preconditioner=self.preconditioner, direct_dofs=self.direct_dofs)
         with torch.no_grad():
             x[verts[local_free]] = xs[local_free].to(x.dtype)
         # The sub-problem's meshes are the chosen ones, in order (restrict keeps it).
@@ -193,13 +197,14 @@ class LocalSolver:
         return True
 
 
-def _solve(sub, x0, fixed, *, tol, max_iter, preconditioner):
+def _solve(sub, x0, fixed, *, tol, max_iter, preconditioner, direct_dofs=0):
     """Projected Newton on ``sub`` from ``x0`` with ``fixed`` (local) vertices held:
     the end positions and the (B,) iterations per mesh."""
-    from .optim import FlipFreeGD
+    from .optim import FlipFreeGD, NewtonDirection
 
     x = x0.clone().requires_grad_(True)
-    opt = FlipFreeGD([x], sub.tets, "newton", vert_mesh=sub.vert_mesh, tet_mesh=sub.tet_mesh,
+    opt = FlipFreeGD([x], sub.tets, NewtonDirection(direct_dofs=direct_dofs),
+                     vert_mesh=sub.vert_mesh, tet_mesh=sub.tet_mesh,
                      n_meshes=sub.n_meshes, energy=sub, tol=tol,
                      fixed=fixed if fixed.numel() else None, preconditioner=preconditioner,
                      local_solve=False)

@@ -24,6 +24,8 @@ from . import ops, precondition
 from .energy import WeightedLaplacian, per_mesh_sum
 from .errors import ArgumentError
 from .local_solve import LocalSolver
+from .newton_system import NewtonSystem, factor_if_positive_definite
+from .symmetric_dirichlet import sd_hessian_blocks
 from .precondition import (AMGPreconditioner, LUPreconditioner, check_preconditioner,
                            make_preconditioner)
 from .threads import one_blas_thread
@@ -160,12 +162,35 @@ class LaplacianDirection:
         if tpl is None:
             tpl = sp.diags(2.0 * (np.zeros(n) if ctx.vert_weight is None else ctx.vert_weight))
         self._tpl, self._eps = tpl, eps
-        m = self._metric(lap)
-        largest = (n if ctx.n_meshes == 1 else
-                   int(torch.bincount(ctx.vert_mesh.cpu(), minlength=ctx.n_meshes).max()))
-        self.preconditioner = make_preconditioner(ctx.preconditioner, m, self._amg_min_verts(),
-                                                  size=largest)
+        self._largest = (n if ctx.n_meshes == 1 else
+                         int(torch.bincount(ctx.vert_mesh.cpu(), minlength=ctx.n_meshes).max()))
+        self._precond, self._precond_lap = None, lap
+        if not self._defer_factorisation(ctx):
+            self._factorise()
+            self._precond_lap = None
         self._tick("factorisation", t0)
+
+    def _defer_factorisation(self, ctx) -> bool:
+        """Whether ``setup`` leaves the factorisation to the first ``P^{-1}``."""
+        return False
+
+    def _factorise(self):
+        self._precond = make_preconditioner(self.ctx.preconditioner,
+                                            self._metric(self._precond_lap),
+                                            self._amg_min_verts(), size=self._largest)
+
+    @property
+    def preconditioner(self):
+        """``P`` (:mod:`torch_flatten.precondition`), factorised on first use."""
+        if self._precond is None:
+            t0 = time.perf_counter()
+            self._factorise()
+            self._tick("factorisation", t0)
+        return self._precond
+
+    @preconditioner.setter
+    def preconditioner(self, value):
+        self._precond = value
 
     def _metric(self, lap):
         """``P = lap + T + eps I`` (identity rows at fixed vertices), CSR."""
@@ -355,6 +380,15 @@ class NewtonDirection(LaplacianDirection):
         hierarchy's transfers kept).  On strongly bent shapes with AMG it saves CG
         iterations and time (``docs/solver.md``, the end of "Stopping CG"); it is not the
         default yet.
+    direct_dofs : 0 (default) or a number of unknowns: on the CPU, where every mesh has
+        at most this many free coordinates, each Newton system is assembled and
+        factorised (:mod:`torch_flatten.newton_system`) instead of solved by CG: with the
+        exact Hessian (twists not clamped) where its sum over the tets is positive
+        definite, else the projected one.  ``direct_steps`` then lists, per step, which
+        system each mesh used (``"exact"``, ``"projected"``, ``"none"`` without free
+        vertices); ``cg_iterations`` reads 0 for those steps.  Local solves use it
+        (:class:`~torch_flatten.local_solve.LocalSolver`): on a few hundred vertices a
+        CG iteration costs its dispatch, and a factorisation about two of them.
     """
 
     name = "newton"
@@ -363,7 +397,7 @@ class NewtonDirection(LaplacianDirection):
 
     def __init__(self, cg_max: int = 60, forcing: Optional[float] = None, scale: float = 8.0,
                  tol_share: float = 0.3, reweight_after: Optional[int] = None,
-                 model_stop: Optional[float] = None):
+                 model_stop: Optional[float] = None, direct_dofs: int = 0):
         super().__init__(scale)
         self.cg_max, self.forcing_arg, self.tol_share = cg_max, forcing, tol_share
         self.forcing = forcing
@@ -376,13 +410,45 @@ class NewtonDirection(LaplacianDirection):
             raise ArgumentError("reweight_after", f"must be None or an integer >= 0, got "
                                                   f"{reweight_after!r}")
         self.reweight_after = reweight_after
+        if isinstance(direct_dofs, bool) or not isinstance(direct_dofs, (int, np.integer)) \
+                or direct_dofs < 0:
+            raise ArgumentError("direct_dofs", f"must be an integer >= 0, got {direct_dofs!r}")
+        self.direct_dofs = int(direct_dofs)
+        self._systems = None
 
     def _amg_min_verts(self):
         return precondition.NEWTON_AMG_MIN_VERTS
 
+    def _defer_factorisation(self, ctx) -> bool:
+        # The direct solve needs no preconditioner; CG builds it if the solve ever falls back.
+        self._systems = self._newton_systems(ctx)
+        return self._systems is not None
+
+    def _newton_systems(self, ctx):
+        """One :class:`~torch_flatten.newton_system.NewtonSystem` per mesh when every
+        mesh has at most ``direct_dofs`` free coordinates on the CPU, else None."""
+        e = ctx.energy
+        if self.direct_dofs <= 0 or e.tets.device.type != "cpu":
+            return None
+        free = np.ones(e.n_verts, dtype=bool)
+        if ctx.fixed is not None:
+            free[np.asarray(ctx.fixed)] = False
+        vm = ctx.vert_mesh.cpu().numpy()
+        if 3 * np.bincount(vm[free], minlength=ctx.n_meshes).max(initial=0) > self.direct_dofs:
+            return None
+        tm = e.tet_mesh.cpu()
+        tpl = ctx.template_hessian
+        systems = []
+        for b in range(ctx.n_meshes):
+            tets_b = torch.nonzero(tm == b).reshape(-1)
+            systems.append((tets_b, NewtonSystem(e.tets[tets_b], e.n_verts, free & (vm == b),
+                                                 tpl)))
+        return systems
+
     def setup(self, ctx: DirectionContext):
         super().setup(ctx)
-        exact = bool(getattr(self.preconditioner, "exact", False))
+        exact = (precondition.choose_preconditioner(ctx.preconditioner, self._largest,
+                                                    self._amg_min_verts()) == "lu")
         self.forcing = self.forcing_arg if self.forcing_arg is not None else FORCING[exact]
         self.model_stop = (self.model_stop_arg if self.model_stop_arg is not None
                            else MODEL_STOP[exact])
@@ -394,7 +460,8 @@ class NewtonDirection(LaplacianDirection):
         self.g0 = None
         self.cg_iterations = []
         self.reweighting = False
-        self._rest_preconditioner, self._weighted = self.preconditioner, None
+        self.direct_steps = []
+        self._rest_preconditioner, self._weighted = None, None
 
     def _reweight(self, eig):
         """Precondition with the Hessian-weighted Laplacian of ``eig`` (see
@@ -407,6 +474,8 @@ class NewtonDirection(LaplacianDirection):
             e = self.ctx.energy
             self._weighted = WeightedLaplacian(e.rest_inv, e.tets, e.n_verts)
         m = self._metric(self._weighted(kappa))
+        if self._rest_preconditioner is None:
+            self._rest_preconditioner = self.preconditioner
         rest = self._rest_preconditioner
         self.preconditioner = (rest.reweighted(m) if isinstance(rest, AMGPreconditioner)
                                else LUPreconditioner(m))
@@ -429,11 +498,53 @@ class NewtonDirection(LaplacianDirection):
         self._tick("hessian_vector", t0)
         return hv
 
+    def _direct(self, x, g):
+        """The Newton step by factorisation (``direct_dofs``), per mesh: with the exact
+        Hessian where it is positive definite, else the projected one.  Returns ``(p,
+        eig)``: ``p`` None if some mesh had neither (then CG runs on ``eig``, the
+        projected frames)."""
+        t0 = time.perf_counter()
+        u, rv, ls, la = ops.sd_hessian_frames(x, self.tets, self.rest_inv, self.tet_weight,
+                                              clamp=False)
+        la_clamped = torch.clamp(la, min=0.0)          # the projection, as clamp=True
+        eig = (u, rv, ls, la_clamped)
+        self._tick("eigensystem", t0)
+        t0 = time.perf_counter()
+        blocks = sd_hessian_blocks(u, rv, ls, la)
+        p = torch.zeros(x.shape[0] * 3, dtype=torch.float64)
+        gf = g.detach().cpu().double().reshape(-1).numpy()
+        kinds = []
+        for tets_b, system in self._systems:
+            if system.size == 0:
+                kinds.append("none")
+                continue
+            blocks_b = blocks[tets_b]
+            lu, kind = factor_if_positive_definite(system.matrix(blocks_b)), "exact"
+            if lu is None:                    # only tets with a negative twist change
+                neg = torch.nonzero((la[tets_b] < 0).flatten(1).any(1)).reshape(-1)
+                k = tets_b[neg]
+                blocks_b[neg] = sd_hessian_blocks(u[k], rv[k], ls[k], la_clamped[k])
+                lu, kind = factor_if_positive_definite(system.matrix(blocks_b)), "projected"
+            if lu is None:
+                self._tick("direct", t0)
+                return None, eig
+            p[system.free_dofs] = torch.from_numpy(lu.solve(-gf[system.free_dofs]))
+            kinds.append(kind)
+        self.direct_steps.append(kinds)
+        self._tick("direct", t0)
+        return p.reshape(-1, 3).to(device=g.device, dtype=g.dtype), eig
+
     def __call__(self, x, g):
         vm = self.ctx.vert_mesh
-        t0 = time.perf_counter()
-        eig = self._eigensystem(x.detach())
-        self._tick("eigensystem", t0)
+        if self._systems is not None:
+            p, eig = self._direct(x.detach(), g)
+            if p is not None:
+                self.cg_iterations.append(0)
+                return p
+        else:
+            t0 = time.perf_counter()
+            eig = self._eigensystem(x.detach())
+            self._tick("eigensystem", t0)
         if self.reweighting:
             self._reweight(eig)
         gn = torch.sqrt(self._dot(g, g))

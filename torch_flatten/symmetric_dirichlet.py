@@ -15,7 +15,7 @@ import torch
 
 __all__ = ["edge_matrices", "jacobians", "det3", "adjugate3", "sd_density_reference",
            "sd_density_backward_reference", "scatter_edge_gradients",
-           "sd_projected_hessian_frames", "sd_hessian_vector_reference",
+           "sd_projected_hessian_frames", "sd_hessian_vector_reference", "sd_hessian_blocks",
            "sd_energy_fused_reference", "rotation_svd3"]
 
 
@@ -265,6 +265,39 @@ def sd_hessian_vector_reference(v, tets, u, rv, lam_sym, lam_anti):
     rt = r.transpose(1, 2)
     out = lam_sym * (0.5 * (r + rt)) + lam_anti * (0.5 * (r - rt))
     return scatter_edge_gradients(u @ out @ rv.transpose(1, 2), tets, v.shape[0])
+
+
+# Edge column j of a tet is x_{j+1} - x_0: (3 edges, 4 vertices).
+_EDGE_OF_VERTEX = ((-1.0, 1.0, 0.0, 0.0), (-1.0, 0.0, 1.0, 0.0), (-1.0, 0.0, 0.0, 1.0))
+
+
+def sd_hessian_blocks(u, rv, lam_sym, lam_anti):
+    """Per-tet 12x12 matrices of the Hessian that :func:`sd_hessian_vector_reference`
+    applies (projected or exact, as the frames are).
+
+    With ``R = U^T dE rv = B x`` (``B`` 9x12, ``B[(i, j), (v, a)] = U[a, i] W[v, j]``,
+    ``W = S^T rv`` where ``S`` maps the 4 vertices to the 3 edges), the product is
+    ``B^T (l_d * B + l_o * B_T)``: ``l_d = (lam_sym + lam_anti) / 2`` weighs ``R_ij``
+    and ``l_o = (lam_sym - lam_anti) / 2`` weighs ``R_ji`` (rows ``B_T``), which is
+    ``lam_sym * sym(R) + lam_anti * skew(R)`` entry by entry.
+
+    Parameters
+    ----------
+    u, rv, lam_sym, lam_anti : (K, 3, 3) frames of :func:`sd_projected_hessian_frames`.
+
+    Returns
+    -------
+    (K, 12, 12) symmetric blocks; row and column ``3 v + a`` is coordinate ``a`` of the
+    tet's vertex ``v`` (its order in ``tets``).
+    """
+    k = u.shape[0]
+    s = torch.tensor(_EDGE_OF_VERTEX, dtype=u.dtype, device=u.device)
+    wt = (s.t() @ rv).transpose(1, 2)                     # (K, 3, 4 vertices): W^T
+    b = (u.transpose(1, 2)[:, :, None, None, :] * wt[:, None, :, :, None]).reshape(k, 9, 12)
+    ld = (0.5 * (lam_sym + lam_anti)).reshape(k, 9, 1)
+    lo = (0.5 * (lam_sym - lam_anti)).reshape(k, 9, 1)
+    swap = torch.arange(9, device=u.device).reshape(3, 3).t().reshape(-1)
+    return b.transpose(1, 2) @ (ld * b + lo * b[:, swap])
 
 
 def sd_energy_fused_reference(verts, tets, rest_inv, weights):

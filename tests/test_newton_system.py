@@ -1,0 +1,238 @@
+"""The assembled Newton system (torch_flatten.newton_system) and NewtonDirection's direct
+solve: the per-tet blocks against autograd's Hessian of the reference density, the
+assembled matrix against autograd's Hessian of the whole objective (template term, fitted h
+and fixed vertices included), the positive-definiteness test on matrices of known inertia,
+and the direct step against the system it says it solved."""
+import numpy as np
+import pytest
+import scipy.sparse as sp
+import torch
+
+from torch_flatten import ops
+from torch_flatten.energy import FlattenEnergy
+from torch_flatten.errors import ArgumentError
+from torch_flatten.newton_system import NewtonSystem, factor_if_positive_definite
+from torch_flatten.optim import FlipFreeGD, NewtonDirection
+from torch_flatten.phantoms import curved_slab_mesh
+from torch_flatten.symmetric_dirichlet import (edge_matrices, sd_density_reference,
+                                               sd_hessian_blocks, sd_hessian_vector_reference)
+
+
+def _random_tets(k, seed):
+    """``k`` separate tets: random rest shapes, each deformed by a map with singular values
+    in [0.4, 2] (compressions make negative twist eigenvalues)."""
+    gen = torch.Generator().manual_seed(seed)
+    rest = torch.randn(k, 4, 3, generator=gen, dtype=torch.float64)
+    q1, _ = torch.linalg.qr(torch.randn(k, 3, 3, generator=gen, dtype=torch.float64))
+    q2, _ = torch.linalg.qr(torch.randn(k, 3, 3, generator=gen, dtype=torch.float64))
+    s = 0.4 + 1.6 * torch.rand(k, 3, generator=gen, dtype=torch.float64)
+    a = q1 @ torch.diag_embed(s) @ q2
+    a = a * torch.sign(torch.linalg.det(a))[:, None, None]        # proper: det > 0
+    x = rest @ a.transpose(1, 2) + torch.randn(k, 1, 3, generator=gen, dtype=torch.float64)
+    tets = torch.arange(4 * k).reshape(k, 4)
+    rest, x = rest.reshape(-1, 3), x.reshape(-1, 3)
+    em = edge_matrices(rest, tets)
+    flip = torch.linalg.det(em) < 0                                 # orient every rest tet
+    tets[flip] = tets[flip][:, [0, 2, 1, 3]]
+    rest_inv = torch.linalg.inv(edge_matrices(rest, tets))
+    w = 0.5 + torch.rand(k, generator=gen, dtype=torch.float64)
+    return x, tets, rest_inv, w
+
+
+def test_blocks_are_the_autograd_hessian_of_the_density():
+    x, tets, rest_inv, w = _random_tets(6, seed=3)
+    blocks = sd_hessian_blocks(*ops.sd_hessian_frames(x, tets, rest_inv, w, clamp=False))
+    assert blocks.shape == (6, 12, 12)
+    for k in range(6):
+        def density(y, k=k):
+            v = x.clone()
+            v[tets[k]] = y.reshape(4, 3)
+            return w[k] * sd_density_reference(v, tets[k:k + 1], rest_inv[k:k + 1])[0]
+        want = torch.autograd.functional.hessian(density, x[tets[k]].reshape(-1))
+        assert torch.allclose(blocks[k], want, rtol=1e-9, atol=1e-9 * float(want.abs().max()))
+
+
+def test_projected_blocks_are_psd_and_apply_as_the_hessian_vector_product():
+    x, tets, rest_inv, w = _random_tets(40, seed=4)
+    frames = ops.sd_hessian_frames(x, tets, rest_inv, w)            # clamped
+    assert bool((ops.sd_hessian_frames(x, tets, rest_inv, w, clamp=False)[3] < 0).any())
+    blocks = sd_hessian_blocks(*frames)
+    assert torch.allclose(blocks, blocks.transpose(1, 2), atol=1e-12)
+    lam = torch.linalg.eigvalsh(blocks)
+    assert float(lam.min()) > -1e-10 * float(lam.max())
+    gen = torch.Generator().manual_seed(5)
+    v = torch.randn(x.shape, generator=gen, dtype=torch.float64)
+    by_blocks = (blocks @ v[tets].reshape(-1, 12, 1)).reshape(-1, 3)  # separate tets
+    want = sd_hessian_vector_reference(v, tets, *frames)
+    assert torch.allclose(by_blocks, want[tets.reshape(-1)], atol=1e-11)
+
+
+def _energy(fit_h):
+    verts, tets, _ = curved_slab_mesh(shape="bowl", semi_axes=(14.0, 10.0), half_thickness=3.0,
+                                      spacing=4.0, layers=2)
+    z = verts[:, 2]
+    target = np.where(z > z.mean(), 1.0, -1.0) * 0.8
+    weight = np.where(np.abs(z - z.mean()) > 0.4 * np.ptp(z), 0.05, 0.0)
+    part = {"rest": verts, "tets": tets, "tet_weight": np.full(len(tets), 1.0 / len(tets)),
+            "target": target, "vert_weight": weight}
+    if fit_h:
+        part.update(fit_h=True, h0=0.8, side_sign=np.sign(target) * (weight > 0))
+    return FlattenEnergy.concatenate([part])
+
+
+def _objective(e):
+    """The whole objective in plain torch ops (the reference density, the template term by
+    its definition), as a function of the flattened (N, 3) positions."""
+    def f(y):
+        x = y.reshape(-1, 3)
+        sd = (e.tet_weight * sd_density_reference(x, e.tets, e.rest_inv)).sum()
+        r = x[:, 2] - e.targets(x)
+        return sd + (e.vert_weight * r * r).sum()
+    return f
+
+
+def _deformed(e, seed, scale=0.05):
+    gen = torch.Generator().manual_seed(seed)
+    return e.rest + scale * torch.randn(e.rest.shape, generator=gen, dtype=torch.float64)
+
+
+@pytest.mark.parametrize("fit_h", [False, True])
+def test_assembled_matrix_is_the_autograd_hessian_of_the_objective(fit_h):
+    e = _energy(fit_h)
+    x = _deformed(e, seed=1)
+    n = e.n_verts
+    free = np.ones(n, dtype=bool)
+    free[[0, 5, 9]] = False
+    system = NewtonSystem(e.tets, n, free, e.template_hessian())
+    blocks = sd_hessian_blocks(*ops.sd_hessian_frames(x, e.tets, e.rest_inv, e.tet_weight,
+                                                      clamp=False))
+    got = system.matrix(blocks).toarray()
+    full = torch.autograd.functional.hessian(_objective(e), x.reshape(-1)).numpy()
+    dofs = (np.flatnonzero(free)[:, None] * 3 + np.arange(3)).reshape(-1)
+    assert np.array_equal(system.free_dofs, dofs)
+    want = full[np.ix_(dofs, dofs)]
+    want = want + np.eye(len(dofs)) * 1e-9 * np.trace(want) / len(dofs)
+    assert np.abs(got - want).max() <= 1e-10 * np.abs(want).max()
+
+
+def test_positive_definite_test_on_matrices_of_known_inertia():
+    gen = np.random.default_rng(0)
+    q, _ = np.linalg.qr(gen.standard_normal((30, 30)))
+    lam = np.linspace(0.5, 3.0, 30)
+    spd = sp.csc_matrix(q @ np.diag(lam) @ q.T)
+    lu = factor_if_positive_definite(spd)
+    b = gen.standard_normal(30)
+    assert lu is not None and np.allclose(spd @ lu.solve(b), b, atol=1e-12)
+    lam[7] = -0.1                             # one negative eigenvalue
+    assert factor_if_positive_definite(sp.csc_matrix(q @ np.diag(lam) @ q.T)) is None
+    lam[7] = 0.0                              # singular
+    singular = np.diag(np.r_[np.ones(29), 0.0])
+    assert factor_if_positive_definite(sp.csc_matrix(singular)) is None
+    # positive diagonal, indefinite: a test on the diagonal alone would pass it
+    assert factor_if_positive_definite(sp.csc_matrix([[1.0, 2.0], [2.0, 1.0]])) is None
+
+
+def _direction_at(e, x, fixed, direct_dofs):
+    d = NewtonDirection(direct_dofs=direct_dofs)
+    y = x.clone().requires_grad_(True)
+    FlipFreeGD([y], e.tets, d, energy=e, tol=1e-6, fixed=fixed, local_solve=False)
+    _, g = e.energy_and_grad(x)
+    g[fixed] = 0
+    return d, g
+
+
+def _dense(e, frames, fixed):
+    """The Hessian over the free coordinates, column by column from the matrix-free
+    product (reference HVP plus the template operator)."""
+    n = e.n_verts
+    free = np.setdiff1d(np.arange(n), fixed.numpy())
+    dofs = (free[:, None] * 3 + np.arange(3)).reshape(-1)
+    cols = []
+    for i in dofs:
+        v = torch.zeros(n * 3, dtype=torch.float64)
+        v[i] = 1.0
+        v = v.reshape(n, 3)
+        cols.append((sd_hessian_vector_reference(v, e.tets, *frames)
+                     + e.template_hessian_vector(v)).reshape(-1)[dofs])
+    return torch.stack(cols, 1).numpy(), dofs
+
+
+@pytest.mark.parametrize("squeeze", [1.0, 0.55])
+def test_direct_step_solves_the_system_it_names(squeeze):
+    """At a mild deformation the summed exact Hessian is positive definite and the step
+    solves it; squeezed to 0.55 in z (twists negative in most tets) it is not, and the step
+    solves the projected system instead."""
+    e = _energy(False)
+    x = _deformed(e, seed=2) * torch.tensor([1.0, 1.0, squeeze], dtype=torch.float64)
+    fixed = torch.tensor([0, 5, 9])
+    d, g = _direction_at(e, x, fixed, direct_dofs=10 ** 6)
+    p = d(x, g)
+    (kind,) = d.direct_steps[-1]
+    assert d.cg_iterations[-1] == 0
+    exact = ops.sd_hessian_frames(x, e.tets, e.rest_inv, e.tet_weight, clamp=False)
+    h_exact, dofs = _dense(e, exact, fixed)
+    lam_min = np.linalg.eigvalsh(h_exact).min()
+    assert kind == ("exact" if squeeze == 1.0 else "projected")
+    assert (lam_min > 0) == (kind == "exact")
+    frames = exact if kind == "exact" else ops.sd_hessian_frames(x, e.tets, e.rest_inv,
+                                                                 e.tet_weight)
+    h, _ = _dense(e, frames, fixed)
+    gf = g.reshape(-1)[dofs].numpy()
+    pf = p.reshape(-1)[dofs].numpy()
+    assert np.abs(h @ pf + gf).max() < 1e-6 * np.abs(gf).max()
+    assert torch.equal(p[fixed], torch.zeros(3, 3, dtype=torch.float64))
+    assert float((g * p).sum()) < 0                                 # a descent direction
+
+
+def test_direct_dofs_is_checked_and_bounds_the_direct_solve():
+    for bad in (-1, 1.5, True, "600"):
+        with pytest.raises(ArgumentError, match="direct_dofs"):
+            NewtonDirection(direct_dofs=bad)
+    e = _energy(False)
+    x = _deformed(e, seed=2)
+    fixed = torch.tensor([0])
+    free_dofs = 3 * (e.n_verts - 1)
+    d, g = _direction_at(e, x, fixed, direct_dofs=free_dofs - 1)    # one too few: CG
+    d(x, g)
+    assert d.direct_steps == [] and d.cg_iterations[-1] > 0
+    d, g = _direction_at(e, x, fixed, direct_dofs=free_dofs)
+    d(x, g)
+    assert len(d.direct_steps) == 1 and d.cg_iterations[-1] == 0
+
+
+def test_a_direct_solve_reaches_the_cg_solves_minimum():
+    """The same problem to a tight tolerance along both directions: one minimum, no
+    flipped tet.  (The objective does not see an in-plane rigid motion, so the maps are
+    compared after the best one: z as it is, x and y by Kabsch.)"""
+    e = _energy(True)
+    x0 = _deformed(e, seed=3, scale=0.3)
+    ends = []
+    for direct_dofs in (0, 10 ** 6):
+        x = x0.clone().requires_grad_(True)
+        d = NewtonDirection(direct_dofs=direct_dofs)
+        opt = FlipFreeGD([x], e.tets, d, energy=e, tol=1e-9, local_solve=False)
+
+        def closure():
+            if torch.is_grad_enabled():
+                en, x.grad = e.energy_and_grad(x.detach())
+                return en
+            return e(x)
+        for _ in range(100):
+            opt.step(closure)
+            if not bool(opt.active.any()):
+                break
+        assert bool(opt.converged[0])
+        assert bool((d.direct_steps != []) == (direct_dofs > 0))
+        ends.append((float(e(x.detach())[0]), x.detach().clone()))
+        vol = torch.linalg.det(edge_matrices(x.detach(), e.tets))
+        assert float(vol.min()) > 0
+    assert abs(ends[0][0] - ends[1][0]) < 1e-12 * abs(ends[0][0]) + 1e-14
+    a, b = ends[0][1], ends[1][1]
+    assert float((a[:, 2] - b[:, 2]).abs().max()) < 1e-5          # h too (its row's z)
+    in_tet = torch.unique(e.tets.reshape(-1))                       # the h row's x, y are free
+    a, b = a[in_tet], b[in_tet]
+    pa, pb = a[:, :2] - a[:, :2].mean(0), b[:, :2] - b[:, :2].mean(0)
+    uu, _, vt = torch.linalg.svd(pb.T @ pa)
+    rot = uu @ vt
+    assert float(torch.linalg.det(rot)) > 0
+    assert float((pb @ rot - pa).abs().max()) < 1e-5
