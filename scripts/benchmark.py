@@ -36,7 +36,9 @@ Subcommands
              ``flatten_subject`` solves them, with the local solves off and on, alternated
              ``--repeat`` times in this process: Newton and local iterations, CG
              iterations, and the solve (CPU seconds, the fastest run) as a multiple of one
-             energy-and-gradient evaluation (autograd) of the same mesh.
+             energy-and-gradient evaluation (autograd) of the same mesh.  ``--direct-dofs
+             A,B`` compares two settings of ``local_solve.DIRECT_DOFS`` instead (local
+             solves on in both; the ``off_`` columns are A, the ``on_`` ones B).
 
 Plain descent needs thousands of iterations; ``--gd-max-iter`` caps it, and a capped run
 is reported as a lower bound of its time (``>``).  Every method solves the same problem:
@@ -495,6 +497,16 @@ def cmd_families(args):
     if args.seeds < 1 or args.repeat < 1:
         raise SystemExit(f"benchmark.py families: --seeds and --repeat must be >= 1, got "
                          f"{args.seeds} and {args.repeat}")
+    from torch_flatten import local_solve as L
+    direct, default_direct = None, L.DIRECT_DOFS
+    if args.direct_dofs is not None:
+        try:
+            direct = [int(a) for a in args.direct_dofs.split(",")]
+        except ValueError:
+            direct = []
+        if len(direct) != 2 or min(direct) < 0:
+            raise SystemExit(f"benchmark.py families: --direct-dofs takes two integers >= 0 "
+                             f"(A,B), got {args.direct_dofs!r}")
     rows = []
     captured, restore = _captured_solves()
     try:
@@ -511,7 +523,10 @@ def cmd_families(args):
                     best = {}
                     for _ in range(args.repeat):
                         for local in (False, True):
-                            r = tf.flatten_mesh(**inp, device=args.device, local_solve=local)
+                            if direct is not None:
+                                L.DIRECT_DOFS = direct[local]
+                            r = tf.flatten_mesh(**inp, device=args.device,
+                                                local_solve=local or direct is not None)
                             cpu = captured["cpu"]
                             if local not in best or cpu < best[local][0]:
                                 cg = getattr(captured["opt"].direction, "cg_iterations", [])
@@ -534,6 +549,7 @@ def cmd_families(args):
                           file=sys.stderr, flush=True)
     finally:
         restore()
+        L.DIRECT_DOFS = default_direct
     print(fmt_table(rows, list(rows[0])))
     return rows
 
@@ -632,6 +648,9 @@ def main(argv=None):
     g.add_argument("--first-seed", type=int, default=0)
     g.add_argument("--tets", type=int, default=6500, help="the pipeline's target_tets")
     g.add_argument("--repeat", type=int, default=2, help="solves per mode; the fastest counts")
+    g.add_argument("--direct-dofs", default=None,
+                   help="A,B: compare local_solve.DIRECT_DOFS = A (off_ columns) and B (on_), "
+                        "local solves on in both, instead of local solves off and on")
     sub.add_parser("kernels", add_help=False)
     args, rest = p.parse_known_args(argv)
     if args.cmd == "kernels":

@@ -313,7 +313,7 @@ def test_meshes_that_qualify_together_share_one_local_solve(spur_input):
 
 
 def test_small_local_problems_factorise_their_newton_systems(spur_input, monkeypatch):
-    """By default a local problem of at most ``LocalSolver.direct_dofs`` unknowns solves
+    """By default a local problem of at most ``local_solve.DIRECT_DOFS`` unknowns solves
     each Newton system by factorisation (no CG iteration); forced back to CG, the solve
     reaches the same minimum."""
     from torch_flatten import local_solve as L
@@ -326,7 +326,7 @@ def test_small_local_problems_factorise_their_newton_systems(spur_input, monkeyp
     monkeypatch.setattr(NewtonDirection, "setup", spy)
     direct = tf.flatten_mesh(**spur_input, tol=1e-7)
     local = [d for d in seen[1:]]
-    assert local and all(d.direct_dofs == L.LocalSolver.direct_dofs for d in local)
+    assert local and all(d.direct_dofs == L.DIRECT_DOFS > 0 for d in local)
     assert all(d.direct_steps and set(d.cg_iterations) == {0} for d in local)
     assert {k for d in local for step in d.direct_steps for k in step} <= {"exact", "projected"}
     solve = L._solve

@@ -30,6 +30,11 @@ if TYPE_CHECKING:
     from .energy import FlattenEnergy
 
 
+#: Free coordinates up to which a local problem factorises its Newton systems instead of
+#: running CG (``docs/solver.md``, "Local solves": 600 and 1,500 measured even, 0 slower).
+DIRECT_DOFS = 600
+
+
 def concentrated_vertices(g2: torch.Tensor, share: float) -> torch.Tensor:
     """The fewest entries of ``g2`` whose sum reaches ``share`` of the whole.
 
@@ -92,10 +97,11 @@ class LocalSolver:
     to the tets touching it, with ``h`` held at its current value.  It runs projected
     Newton (the default options, the same preconditioner choice) to gradient norm
     ``tol_share * tol`` or ``max_iter`` iterations.  A problem of at most ``direct_dofs``
-    free coordinates (on the CPU) solves each Newton system by factorisation instead of
-    CG, with the exact Hessian where it is positive definite
-    (:class:`~torch_flatten.optim.NewtonDirection`'s ``direct_dofs``).  All meshes that qualify at one
-    iteration share one local solve (each a mesh of it, converging on its own).
+    free coordinates (default None: :data:`DIRECT_DOFS`, read at each solve) on the CPU
+    solves each Newton system by factorisation instead of CG, with the exact Hessian
+    where it is positive definite (:class:`~torch_flatten.optim.NewtonDirection`'s
+    ``direct_dofs``).  All meshes that qualify at one iteration share one local solve
+    (each a mesh of it, converging on its own).
 
     Attributes
     ----------
@@ -117,7 +123,7 @@ class LocalSolver:
     crawl: float = 0.02
     tol_share: float = 0.3
     max_iter: int = 50
-    direct_dofs: int = 600
+    direct_dofs: Optional[int] = None
 
     def __post_init__(self):
         e = self.energy
@@ -185,7 +191,8 @@ class LocalSolver:
         local_free = free[verts]
         xs, its = _solve(sub, x.detach()[verts], torch.nonzero(~local_free).reshape(-1),
                          tol=self.tol_share * self.tol, max_iter=self.max_iter,
-                         preconditioner=self.preconditioner, direct_dofs=self.direct_dofs)
+                         preconditioner=self.preconditioner,
+                         direct_dofs=DIRECT_DOFS if self.direct_dofs is None else self.direct_dofs)
         with torch.no_grad():
             x[verts[local_free]] = xs[local_free].to(x.dtype)
         # The sub-problem's meshes are the chosen ones, in order (restrict keeps it).
