@@ -236,3 +236,22 @@ def test_a_direct_solve_reaches_the_cg_solves_minimum():
     rot = uu @ vt
     assert float(torch.linalg.det(rot)) > 0
     assert float((pb @ rot - pa).abs().max()) < 1e-5
+
+
+def test_a_system_that_cannot_be_factorised_falls_back_to_cg(monkeypatch):
+    """With every factorisation refused, the step is CG's on the projected frames, with the
+    preconditioner (left out of the direct set-up) factorised on first use: the step of a
+    direction that never tried the direct solve."""
+    from torch_flatten import optim
+    e = _energy(False)
+    x = _deformed(e, seed=2)
+    fixed = torch.tensor([0, 5])
+    cg, g = _direction_at(e, x, fixed, direct_dofs=0)
+    want = cg(x, g)
+    d, _ = _direction_at(e, x, fixed, direct_dofs=10 ** 6)
+    assert d._precond is None                                      # not factorised yet
+    monkeypatch.setattr(optim, "factor_if_positive_definite", lambda m: None)
+    p = d(x, g)
+    assert d.direct_steps == [] and d.cg_iterations == cg.cg_iterations
+    assert d._precond is not None and d.preconditioner.name == cg.preconditioner.name
+    assert torch.equal(p, want)
