@@ -50,9 +50,28 @@ def test_the_cap_holds_inside_and_lifts_after(two_blas_threads):
     assert set(blas_threads()) == {2}
 
 
+def _limits_set_in_a_thread_apply():
+    """Whether a BLAS limit set from a thread other than the main one takes effect: with
+    some OpenBLAS builds (libscipy_openblas 0.3.31 here) it does not once the main
+    thread has set one, so threadpoolctl cannot observe the cap from such a thread."""
+    from threadpoolctl import ThreadpoolController
+    got = []
+
+    def probe():
+        limiter = ThreadpoolController().select(user_api="blas").limit(limits=1)
+        got.append(set(blas_threads()))
+        limiter.restore_original_limits()
+    t = threading.Thread(target=probe)
+    t.start(), t.join(10)
+    return got == [{1}]
+
+
 def test_overlapping_threads_restore_the_limits_found_before(two_blas_threads):
     # A enters, B enters, A leaves while B still runs, then B leaves: B must still be
     # capped after A left, and the two threads found before must come back at the end.
+    if not _limits_set_in_a_thread_apply():
+        pytest.skip("this BLAS ignores a limit set from a non-main thread (the counting "
+                    "itself is checked with a stand-in controller below)")
     a_in, b_in, a_out, b_check = (threading.Event() for _ in range(4))
     seen = {}
 
@@ -76,6 +95,59 @@ def test_overlapping_threads_restore_the_limits_found_before(two_blas_threads):
     assert b_check.is_set()
     assert seen["b_after_a_left"] == {1}
     assert set(blas_threads()) == {2}
+
+
+class _StandInController:
+    """Records the cap as ``one_blas_thread`` sets and lifts it (threadpoolctl's
+    ``limit`` / ``restore_original_limits``), independently of the BLAS build."""
+
+    def __init__(self):
+        self.capped, self.limits, self.restores = False, 0, 0
+
+    def limit(self, limits):
+        assert limits == 1 and not self.capped        # never set twice over
+        self.capped, self.limits = True, self.limits + 1
+        outer = self
+
+        class Limiter:
+            def restore_original_limits(self):
+                outer.capped, outer.restores = False, outer.restores + 1
+        return Limiter()
+
+
+def test_overlapping_threads_share_one_cap(monkeypatch):
+    """The same overlap as above against a stand-in controller: one cap set by the first
+    body in, kept while B runs after A left, lifted once by the last body out."""
+    from torch_flatten import threads
+    ctl = _StandInController()
+    monkeypatch.setattr(threads, "_controller", ctl)
+    a_in, b_in, a_out, b_check = (threading.Event() for _ in range(4))
+    seen = {}
+
+    def a():
+        with one_blas_thread():
+            seen["a_in"] = ctl.capped
+            a_in.set()
+            b_in.wait(10)
+        a_out.set()
+
+    def b():
+        a_in.wait(10)
+        with one_blas_thread():
+            b_in.set()
+            a_out.wait(10)
+            seen["b_after_a_left"] = ctl.capped
+        b_check.set()
+
+    ta, tb = threading.Thread(target=a), threading.Thread(target=b)
+    ta.start(), tb.start()
+    ta.join(10), tb.join(10)
+    assert b_check.is_set()
+    assert seen == {"a_in": True, "b_after_a_left": True}
+    assert not ctl.capped and ctl.limits == 1 and ctl.restores == 1
+    with one_blas_thread():                            # and again from the start
+        assert ctl.capped
+    assert not ctl.capped and ctl.limits == 2 and ctl.restores == 2
 
 
 def test_an_exception_lifts_the_cap(two_blas_threads):

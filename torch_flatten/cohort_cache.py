@@ -73,7 +73,7 @@ def subject_hashes(subject) -> dict:
 # tests/test_cohort.py checks that every module pipeline imports is listed.
 OUTPUT_MODULES = frozenset({
     "_ext.py", "align.py", "energy.py", "errors.py", "flatten.py", "frame.py", "labels.py",
-    "local_solve.py", "mask.py", "mat3.py",
+    "local_solve.py", "mask.py", "mat3.py", "newton_system.py",
     "mesh.py", "mesh_io.py", "meshing.py", "metrics.py", "nifti.py", "ops.py", "optim.py",
     "outputs.py", "pipeline.py", "precondition.py", "preview.py", "qc.py", "resample.py",
     "sides.py",
