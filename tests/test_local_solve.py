@@ -10,22 +10,13 @@ import torch
 
 import torch_flatten as tf
 from torch_flatten import phantoms as P
-from torch_flatten.energy import FlattenEnergy
 from torch_flatten.errors import ArgumentError
 from torch_flatten.local_solve import _solve, concentrated_vertices, grow_region
 from torch_flatten.mesh import tet_signed_volumes
-from torch_flatten.optim import FlipFreeGD, NewtonDirection
-
-from torch_flatten.phantoms import curved_slab_mesh
+from torch_flatten.optim import FlipFreeGD, NewtonDirection, energy_closure
 
 from kernel_params import BACKENDS, use_backend
-
-
-def _box_mesh():
-    """A small bent slab (a few hundred tets)."""
-    v, t, _ = curved_slab_mesh(shape="bowl", semi_axes=(20.0, 14.0), half_thickness=4.0,
-                               spacing=4.0, layers=2)
-    return v, t
+from slab_energy import box_mesh, slab_energy
 
 
 # ---- the pieces ----------------------------------------------------------------------------
@@ -46,7 +37,7 @@ def _neighbours(tets, v):
 
 
 def test_grow_region_matches_brute_force():
-    verts, tets = _box_mesh()
+    verts, tets = box_mesh()
     t = torch.as_tensor(tets)
     n = len(verts)
     seeds = torch.zeros(n, dtype=torch.bool)
@@ -60,27 +51,11 @@ def test_grow_region_matches_brute_force():
         assert touch.tolist() == [bool(set(row) & want) for row in tets.tolist()]
 
 
-def _energy(fit_h, n_meshes=1):
-    parts = []
-    for b in range(n_meshes):
-        verts, tets = _box_mesh()
-        n = len(verts)
-        z = verts[:, 2]
-        target = np.where(z > z.mean(), 1.0, -1.0) * 0.8
-        weight = np.where(np.abs(z - z.mean()) > 0.4 * np.ptp(z), 0.05, 0.0)
-        part = {"rest": verts, "tets": tets, "tet_weight": np.full(len(tets), 1.0 / len(tets)),
-                "target": target, "vert_weight": weight}
-        if fit_h:
-            part.update(fit_h=True, h0=0.8, side_sign=np.sign(target) * (weight > 0))
-        parts.append(part)
-    return FlattenEnergy.concatenate(parts)
-
-
 @pytest.mark.parametrize("fit_h", [False, True])
 def test_restricted_energy_changes_as_the_whole_one(fit_h):
     """Moving only vertices whose tets all lie in the mask changes the whole energy by
     exactly what the restricted energy changes, and their gradients agree."""
-    e = _energy(fit_h, n_meshes=2)
+    e = slab_energy(fit_h, n_meshes=2)
     gen = torch.Generator().manual_seed(0)
     x = e.rest + 0.02 * torch.randn(e.rest.shape, generator=gen, dtype=torch.float64)
     n_mesh0 = int((e.vert_mesh == 0).sum()) - (1 if fit_h else 0)
@@ -103,7 +78,7 @@ def test_restricted_energy_changes_as_the_whole_one(fit_h):
 
 
 def test_local_solve_moves_only_free_vertices_and_lowers_the_energy():
-    e = _energy(False)
+    e = slab_energy(False)
     gen = torch.Generator().manual_seed(1)
     x = e.rest + 0.05 * torch.randn(e.rest.shape, generator=gen, dtype=torch.float64)
     assert tet_signed_volumes(x.numpy(), e.tets.numpy()).min() > 0
@@ -129,7 +104,7 @@ def test_options_are_checked():
     v, t, _ = P.phantom_mesh(P.make_phantom("bowl", seed=1), spacing=8.0, layers=2)
     with pytest.raises(ArgumentError, match="local_solve"):
         tf.flatten_mesh(v, t, local_solve="yes")
-    e = _energy(False)
+    e = slab_energy(False)
     x = e.rest.clone().requires_grad_(True)
     with pytest.raises(ArgumentError, match="local_solve"):
         FlipFreeGD([x], e.tets, "lbfgs", energy=e, tol=1e-4, local_solve=True)
@@ -212,7 +187,7 @@ def test_in_a_batch_only_the_crawling_mesh_gets_local_solves(spur_input):
 
 def test_hessian_vector_without_the_op_equals_the_op():
     from torch_flatten import ops
-    e = _energy(True)
+    e = slab_energy(True)
     gen = torch.Generator().manual_seed(2)
     x = e.rest + 0.02 * torch.randn(e.rest.shape, generator=gen, dtype=torch.float64)
     xx = x.clone().requires_grad_(True)
@@ -234,7 +209,7 @@ def test_hessian_vector_without_the_op_equals_the_op():
 def test_one_mesh_cg_is_the_batched_cg_bitwise(rule):
     """The one-mesh CG (Python-number tests) takes the same step as the per-mesh masked
     CG, bitwise, on a bent start where CG runs many iterations, whichever test stops it."""
-    e = _energy(True)
+    e = slab_energy(True)
     x = e.rest.clone()
     x[:, 2] += 0.05 * x[:, 0] ** 2                     # bend it
     xx = x.clone().requires_grad_(True)
@@ -266,12 +241,7 @@ def test_fixed_vertices_stay_put_through_local_solves(spur_input, monkeypatch):
     fixed = torch.arange(0, 40, 4)
     x = x0.clone().requires_grad_(True)
     opt = FlipFreeGD([x], e.tets, "newton", energy=e, tol=1e-4, fixed=fixed)
-
-    def closure():
-        if torch.is_grad_enabled():
-            en, x.grad = e.energy_and_grad(x.detach())
-            return en
-        return e(x)
+    closure = energy_closure(e, x)
     for _ in range(60):
         opt.step(closure)
         if not bool(opt.active.any()):

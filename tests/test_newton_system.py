@@ -9,13 +9,13 @@ import scipy.sparse as sp
 import torch
 
 from torch_flatten import ops
-from torch_flatten.energy import FlattenEnergy
 from torch_flatten.errors import ArgumentError
 from torch_flatten.newton_system import NewtonSystem, factor_if_positive_definite
-from torch_flatten.optim import FlipFreeGD, NewtonDirection
-from torch_flatten.phantoms import curved_slab_mesh
+from torch_flatten.optim import FlipFreeGD, NewtonDirection, energy_closure
 from torch_flatten.symmetric_dirichlet import (edge_matrices, sd_density_reference,
                                                sd_hessian_blocks, sd_hessian_vector_reference)
+
+from slab_energy import slab_energy
 
 
 def _random_tets(k, seed):
@@ -68,16 +68,7 @@ def test_projected_blocks_are_psd_and_apply_as_the_hessian_vector_product():
 
 
 def _energy(fit_h):
-    verts, tets, _ = curved_slab_mesh(shape="bowl", semi_axes=(14.0, 10.0), half_thickness=3.0,
-                                      spacing=4.0, layers=2)
-    z = verts[:, 2]
-    target = np.where(z > z.mean(), 1.0, -1.0) * 0.8
-    weight = np.where(np.abs(z - z.mean()) > 0.4 * np.ptp(z), 0.05, 0.0)
-    part = {"rest": verts, "tets": tets, "tet_weight": np.full(len(tets), 1.0 / len(tets)),
-            "target": target, "vert_weight": weight}
-    if fit_h:
-        part.update(fit_h=True, h0=0.8, side_sign=np.sign(target) * (weight > 0))
-    return FlattenEnergy.concatenate([part])
+    return slab_energy(fit_h, semi_axes=(14.0, 10.0), half_thickness=3.0)
 
 
 def _objective(e):
@@ -211,12 +202,7 @@ def test_a_direct_solve_reaches_the_cg_solves_minimum():
         x = x0.clone().requires_grad_(True)
         d = NewtonDirection(direct_dofs=direct_dofs)
         opt = FlipFreeGD([x], e.tets, d, energy=e, tol=1e-9, local_solve=False)
-
-        def closure():
-            if torch.is_grad_enabled():
-                en, x.grad = e.energy_and_grad(x.detach())
-                return en
-            return e(x)
+        closure = energy_closure(e, x)
         for _ in range(100):
             opt.step(closure)
             if not bool(opt.active.any()):

@@ -66,17 +66,15 @@ def _limits_set_in_a_thread_apply():
     return got == [{1}]
 
 
-def test_overlapping_threads_restore_the_limits_found_before(two_blas_threads):
-    # A enters, B enters, A leaves while B still runs, then B leaves: B must still be
-    # capped after A left, and the two threads found before must come back at the end.
-    if not _limits_set_in_a_thread_apply():
-        pytest.skip("this BLAS ignores a limit set from a non-main thread (the counting "
-                    "itself is checked with a stand-in controller below)")
+def _overlap(read):
+    """Thread A enters the cap, B enters, A leaves while B still runs, then B leaves:
+    ``read()`` as A is inside and as B is inside after A left."""
     a_in, b_in, a_out, b_check = (threading.Event() for _ in range(4))
     seen = {}
 
     def a():
         with one_blas_thread():
+            seen["a_in"] = read()
             a_in.set()
             b_in.wait(10)
         a_out.set()
@@ -86,13 +84,23 @@ def test_overlapping_threads_restore_the_limits_found_before(two_blas_threads):
         with one_blas_thread():
             b_in.set()
             a_out.wait(10)
-            seen["b_after_a_left"] = set(blas_threads())
+            seen["b_after_a_left"] = read()
         b_check.set()
 
     ta, tb = threading.Thread(target=a), threading.Thread(target=b)
     ta.start(), tb.start()
     ta.join(10), tb.join(10)
     assert b_check.is_set()
+    return seen
+
+
+def test_overlapping_threads_restore_the_limits_found_before(two_blas_threads):
+    # B must still be capped after A left, and the two threads found before must come
+    # back at the end.
+    if not _limits_set_in_a_thread_apply():
+        pytest.skip("this BLAS ignores a limit set from a non-main thread (the counting "
+                    "itself is checked with a stand-in controller below)")
+    seen = _overlap(lambda: set(blas_threads()))
     assert seen["b_after_a_left"] == {1}
     assert set(blas_threads()) == {2}
 
@@ -121,29 +129,7 @@ def test_overlapping_threads_share_one_cap(monkeypatch):
     from torch_flatten import threads
     ctl = _StandInController()
     monkeypatch.setattr(threads, "_controller", ctl)
-    a_in, b_in, a_out, b_check = (threading.Event() for _ in range(4))
-    seen = {}
-
-    def a():
-        with one_blas_thread():
-            seen["a_in"] = ctl.capped
-            a_in.set()
-            b_in.wait(10)
-        a_out.set()
-
-    def b():
-        a_in.wait(10)
-        with one_blas_thread():
-            b_in.set()
-            a_out.wait(10)
-            seen["b_after_a_left"] = ctl.capped
-        b_check.set()
-
-    ta, tb = threading.Thread(target=a), threading.Thread(target=b)
-    ta.start(), tb.start()
-    ta.join(10), tb.join(10)
-    assert b_check.is_set()
-    assert seen == {"a_in": True, "b_after_a_left": True}
+    assert _overlap(lambda: ctl.capped) == {"a_in": True, "b_after_a_left": True}
     assert not ctl.capped and ctl.limits == 1 and ctl.restores == 1
     with one_blas_thread():                            # and again from the start
         assert ctl.capped

@@ -19,7 +19,7 @@ from .frame import (InPlaneFrame, LandmarkLocation, check_landmark, in_plane_fra
                     locate_landmark)
 from .mesh import MeshError, TetMesh
 from .metrics import count_flipped, map_metrics
-from .optim import DIRECTIONS, FlipFreeGD, make_direction
+from .optim import DIRECTIONS, FlipFreeGD, energy_closure, make_direction
 from .precondition import check_preconditioner
 from .sides import label_sides, swap_sides as _swap_sides
 from .template import FETAL, INTERIOR, MATERNAL, RIM, half_height_from_mesh, template_targets
@@ -394,12 +394,7 @@ def _run(energy, x0, *, method, tol, rtol, max_iter, target_energy=None, fixed=N
                      target_energy=target_energy, fixed=fixed, preconditioner=preconditioner,
                      local_solve=None if local_solve else False)
 
-    def closure():
-        # The solver's one energy path: energy and gradient in one fused pass.
-        if torch.is_grad_enabled():
-            e, x.grad = energy.energy_and_grad(x.detach())
-            return e
-        return energy(x)
+    closure = energy_closure(energy, x)   # the solver's one energy path
 
     it = 0
     for it in range(max_iter):

@@ -207,7 +207,7 @@ class LocalSolver:
 def _solve(sub, x0, fixed, *, tol, max_iter, preconditioner, direct_dofs=0):
     """Projected Newton on ``sub`` from ``x0`` with ``fixed`` (local) vertices held:
     the end positions and the (B,) iterations per mesh."""
-    from .optim import FlipFreeGD, NewtonDirection
+    from .optim import FlipFreeGD, NewtonDirection, energy_closure
 
     x = x0.clone().requires_grad_(True)
     opt = FlipFreeGD([x], sub.tets, NewtonDirection(direct_dofs=direct_dofs),
@@ -215,13 +215,7 @@ def _solve(sub, x0, fixed, *, tol, max_iter, preconditioner, direct_dofs=0):
                      n_meshes=sub.n_meshes, energy=sub, tol=tol,
                      fixed=fixed if fixed.numel() else None, preconditioner=preconditioner,
                      local_solve=False)
-
-    def closure():
-        if torch.is_grad_enabled():
-            e, x.grad = sub.energy_and_grad(x.detach())
-            return e
-        return sub(x)
-
+    closure = energy_closure(sub, x)
     for _ in range(max_iter):
         opt.step(closure)
         if not bool(opt.active.any()):

@@ -31,7 +31,7 @@ from .precondition import (AMGPreconditioner, LUPreconditioner, check_preconditi
 from .threads import one_blas_thread
 
 __all__ = ["FlipFreeGD", "Direction", "DirectionContext", "GradientDirection", "LaplacianDirection", "LBFGSDirection",
-           "NewtonDirection",
+           "NewtonDirection", "energy_closure",
            "make_direction", "DIRECTIONS", "FORCING", "MODEL_STOP"]
 
 
@@ -651,6 +651,19 @@ class NewtonDirection(LaplacianDirection):
 
 DIRECTIONS = {"gd": GradientDirection, "preconditioned": LaplacianDirection,
               "lbfgs": LBFGSDirection, "newton": NewtonDirection}
+
+
+def energy_closure(energy, x: torch.Tensor):
+    """The closure :meth:`FlipFreeGD.step` takes for a
+    :class:`~torch_flatten.energy.FlattenEnergy` at the parameter ``x``: with grad
+    enabled, the fused energy and gradient in one pass (the gradient written to
+    ``x.grad``, no autograd graph); under ``no_grad``, the energy alone."""
+    def closure():
+        if torch.is_grad_enabled():
+            e, x.grad = energy.energy_and_grad(x.detach())
+            return e
+        return energy(x)
+    return closure
 
 
 def make_direction(method):
