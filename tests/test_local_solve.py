@@ -185,23 +185,29 @@ def test_in_a_batch_only_the_crawling_mesh_gets_local_solves(spur_input):
 
 # ---- the inner loop ------------------------------------------------------------------------
 
-def test_hessian_vector_without_the_op_equals_the_op():
+@pytest.mark.parametrize("model_dtype", [torch.float64, torch.float32])
+def test_hessian_vector_without_the_op_equals_the_op(model_dtype):
+    """The product the CG applies is the op's (on ``v`` cast to the frames' dtype, and
+    back, where the model is float32 in a float64 solve), bitwise."""
     from torch_flatten import ops
     e = slab_energy(True)
     gen = torch.Generator().manual_seed(2)
     x = e.rest + 0.02 * torch.randn(e.rest.shape, generator=gen, dtype=torch.float64)
     xx = x.clone().requires_grad_(True)
-    opt = FlipFreeGD([xx], e.tets, "newton", energy=e, tol=1e-4)
+    opt = FlipFreeGD([xx], e.tets, NewtonDirection(model_dtype=model_dtype), energy=e,
+                     tol=1e-4)
     d = opt.direction
     eig = d._eigensystem(x)
+    assert eig[0].dtype == model_dtype
     v = torch.randn(x.shape, generator=gen, dtype=torch.float64)
-    want = ops.sd_hessian_vector(v, e.tets, *eig) + e.template_hessian_vector(v)
+    want = (ops.sd_hessian_vector(v.to(model_dtype), e.tets, *eig).double()
+            + e.template_hessian_vector(v))
     assert torch.equal(d.hessian_vector(v, eig), want)
     assert torch.equal(d.hessian_vector(v.t().contiguous().t(), eig), want)  # any layout
     with pytest.raises(ValueError, match="hessian_vector"):
         d.hessian_vector(v[:-1], eig)
-    with pytest.raises(ValueError, match="hessian_vector"):
-        d.hessian_vector(v.float(), eig)
+    with pytest.raises(ValueError, match="hessian_vector"):       # narrower than the frames
+        d.hessian_vector(v.float(), [f.double() for f in eig])
 
 
 @pytest.mark.parametrize("rule", [{"forcing": 1e-3, "model_stop": 0.0},    # residual test

@@ -87,6 +87,38 @@ def test_newton_hessian_matches_finite_differences(bowl):
     assert torch.allclose(hv, fd, rtol=1e-5, atol=1e-8 * float(fd.abs().max()))
 
 
+def test_float32_hessian_model_in_a_float64_solve(bowl):
+    """``model_dtype=float32``: the frames in float32, the product equal to the float64
+    model's to float32 rounding, the solve at the float64 model's minimum; frames that
+    overflow float32 (a tet squashed to 1e-11) are float64 ones."""
+    from torch_flatten.energy import FlattenEnergy
+    from torch_flatten.optim import DirectionContext, NewtonDirection
+    v, t, _ = bowl
+    part = {"rest": v, "tets": t, "tet_weight": np.full(len(t), 1.0 / len(t)),
+            "target": np.zeros(len(v)), "vert_weight": np.zeros(len(v))}
+    energy = FlattenEnergy.concatenate([part])
+    ctx = DirectionContext(vert_mesh=energy.vert_mesh, n_meshes=1, energy=energy,
+                           laplacian=energy.laplacian(), vert_weight=np.zeros(len(v)))
+    d32, d64 = NewtonDirection(model_dtype=torch.float32), NewtonDirection()
+    d32.setup(ctx), d64.setup(ctx)
+    x = torch.from_numpy(v * np.array([1.3, 0.8, 1.1]))
+    e32, e64 = d32._eigensystem(x), d64._eigensystem(x)
+    assert e32[0].dtype == torch.float32 and e64[0].dtype == torch.float64
+    dv = torch.randn(x.shape, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    h32, h64 = d32.hessian_vector(dv, e32), d64.hessian_vector(dv, e64)
+    assert h32.dtype == torch.float64
+    err = float((h32 - h64).abs().max() / h64.abs().max())
+    assert 0 < err < 1e-5                       # float32 rounding, not another operator
+    squashed = torch.from_numpy(v * np.array([1.0, 1.0, 1e-11]))
+    assert d32._eigensystem(squashed)[0].dtype == torch.float64
+    ends = [tf.flatten_mesh(v, t, voxel_size=2.0, tol=1e-8, method=m)
+            for m in (NewtonDirection(model_dtype=torch.float32), NewtonDirection())]
+    for r in ends:
+        assert r.converged and r.metrics["flipped_tets"] == 0
+    en32, en64 = (r.metrics["energy"] for r in ends)
+    assert abs(en32 - en64) < 1e-11 * en64
+
+
 def test_fitted_h_is_optimal(bowl):
     from torch_flatten.mesh import TetMesh
     v, t, truth = bowl

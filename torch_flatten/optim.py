@@ -389,6 +389,18 @@ class NewtonDirection(LaplacianDirection):
         vertices); ``cg_iterations`` reads 0 for those steps.  Local solves use it
         (:class:`~torch_flatten.local_solve.LocalSolver`): on a few hundred vertices a
         CG iteration costs its dispatch, and a factorisation about two of them.
+    model_dtype : ``torch.float64`` (default) or ``torch.float32``: the precision of the
+        Hessian model, the eigensystem and the CG's products with it, where it is below
+        the positions' (float32 in a float64 solve): half the memory traffic of the
+        frames and the products, the costliest parts of a Newton iteration on a large
+        mesh.  The CG vectors, the template term, the gradient, the line search and the
+        flip-free bound stay in the solve's dtype, so the model's rounding changes the
+        steps, not the objective, its minimum or the injectivity.  Frames that are not
+        finite in float32 (a tet too thin for it) are computed in float64 instead.  The
+        direct solve (``direct_dofs``) keeps the solve's dtype.  Not the default: on the
+        CPU it saved 3-25 % on most benchmark shapes but cost 18 % on the 250k tube
+        (``docs/solver.md``, "Where the remaining time goes"); on a GPU with slow
+        float64 it may pay more (not measured).
     """
 
     name = "newton"
@@ -397,7 +409,8 @@ class NewtonDirection(LaplacianDirection):
 
     def __init__(self, cg_max: int = 60, forcing: Optional[float] = None, scale: float = 8.0,
                  tol_share: float = 0.3, reweight_after: Optional[int] = None,
-                 model_stop: Optional[float] = None, direct_dofs: int = 0):
+                 model_stop: Optional[float] = None, direct_dofs: int = 0,
+                 model_dtype: torch.dtype = torch.float64):
         super().__init__(scale)
         self.cg_max, self.forcing_arg, self.tol_share = cg_max, forcing, tol_share
         self.forcing = forcing
@@ -415,6 +428,10 @@ class NewtonDirection(LaplacianDirection):
             raise ArgumentError("direct_dofs", f"must be an integer >= 0, got {direct_dofs!r}")
         self.direct_dofs = int(direct_dofs)
         self._systems = None
+        if model_dtype not in (torch.float32, torch.float64):
+            raise ArgumentError("model_dtype", f"must be torch.float32 or torch.float64, got "
+                                               f"{model_dtype!r}")
+        self.model_dtype = model_dtype
 
     def _amg_min_verts(self):
         return precondition.NEWTON_AMG_MIN_VERTS
@@ -454,6 +471,7 @@ class NewtonDirection(LaplacianDirection):
                            else MODEL_STOP[exact])
         e = ctx.energy
         self.tets, self.rest_inv, self.tet_weight = e.tets, e.rest_inv, e.tet_weight
+        self._model_inputs = {}               # dtype -> (rest_inv, tet_weight) in it
         self.template_hv = e.template_hessian_operator()
         self._hv = ops.hessian_vector_unchecked(e.tets.device)
         self.fixed_t = None if ctx.fixed is None else torch.as_tensor(ctx.fixed, device=e.tets.device)
@@ -482,17 +500,35 @@ class NewtonDirection(LaplacianDirection):
         self._tick("factorisation", t0)
 
     def _eigensystem(self, x):
-        return ops.sd_hessian_frames(x, self.tets, self.rest_inv, self.tet_weight)
+        """The projected frames at ``x``, in ``model_dtype`` where that is below ``x``'s
+        (the frames of a tet too thin for it, non-finite there, are computed in ``x``'s
+        dtype instead)."""
+        if self.model_dtype.itemsize >= x.dtype.itemsize:
+            return ops.sd_hessian_frames(x, self.tets, self.rest_inv, self.tet_weight)
+        dt = self.model_dtype
+        if dt not in self._model_inputs:
+            self._model_inputs[dt] = (self.rest_inv.to(dt), self.tet_weight.to(dt))
+        frames = ops.sd_hessian_frames(x.to(dt), self.tets, *self._model_inputs[dt])
+        if not bool(torch.isfinite(frames[2]).all()):
+            return ops.sd_hessian_frames(x, self.tets, self.rest_inv, self.tet_weight)
+        return frames
 
     def hessian_vector(self, v, eig):
-        """Projected Hessian of the whole objective times ``v`` (N, 3)."""
+        """Projected Hessian of the whole objective times ``v`` (N, 3): the tets' part in
+        the frames' dtype (``v`` cast to it and the product back, where the frames are
+        in a lower ``model_dtype``), the template term in ``v``'s."""
         t0 = time.perf_counter()
-        if v.shape != (self.ctx.vert_mesh.shape[0], 3) or v.dtype != eig[0].dtype:
+        if (v.shape != (self.ctx.vert_mesh.shape[0], 3)
+                or v.dtype.itemsize < eig[0].dtype.itemsize):
             raise ValueError(f"hessian_vector: v must be (N, 3) of the frames' dtype "
-                             f"{eig[0].dtype}, got {tuple(v.shape)} {v.dtype}")
+                             f"{eig[0].dtype} or wider, got {tuple(v.shape)} {v.dtype}")
         # Checked frames (the op made them) and a checked v: the backend without the op,
         # whose own checks and dispatch cost as much as the product on a small mesh.
-        hv = self._hv(v.contiguous(), self.tets, *eig) + self.template_hv(v)
+        if v.dtype == eig[0].dtype:
+            hv = self._hv(v.contiguous(), self.tets, *eig) + self.template_hv(v)
+        else:
+            hv = (self._hv(v.to(eig[0].dtype).contiguous(), self.tets, *eig).to(v.dtype)
+                  + self.template_hv(v))
         if self.fixed_t is not None:
             hv[self.fixed_t] = v[self.fixed_t]
         self._tick("hessian_vector", t0)
@@ -500,14 +536,12 @@ class NewtonDirection(LaplacianDirection):
 
     def _direct(self, x, g):
         """The Newton step by factorisation (``direct_dofs``), per mesh: with the exact
-        Hessian where it is positive definite, else the projected one.  Returns ``(p,
-        eig)``: ``p`` None if some mesh had neither (then CG runs on ``eig``, the
-        projected frames)."""
+        Hessian where it is positive definite, else the projected one; None if some mesh
+        had neither (then the step is CG's)."""
         t0 = time.perf_counter()
         u, rv, ls, la = ops.sd_hessian_frames(x, self.tets, self.rest_inv, self.tet_weight,
                                               clamp=False)
         la_clamped = torch.clamp(la, min=0.0)          # the projection, as clamp=True
-        eig = (u, rv, ls, la_clamped)
         self._tick("eigensystem", t0)
         t0 = time.perf_counter()
         blocks = sd_hessian_blocks(u, rv, ls, la)
@@ -527,24 +561,23 @@ class NewtonDirection(LaplacianDirection):
                 lu, kind = factor_if_positive_definite(system.matrix(blocks_b)), "projected"
             if lu is None:
                 self._tick("direct", t0)
-                return None, eig
+                return None
             p[system.free_dofs] = torch.from_numpy(lu.solve(-gf[system.free_dofs]))
             kinds.append(kind)
         self.direct_steps.append(kinds)
         self._tick("direct", t0)
-        return p.reshape(-1, 3).to(device=g.device, dtype=g.dtype), eig
+        return p.reshape(-1, 3).to(device=g.device, dtype=g.dtype)
 
     def __call__(self, x, g):
         vm = self.ctx.vert_mesh
         if self._systems is not None:
-            p, eig = self._direct(x.detach(), g)
+            p = self._direct(x.detach(), g)
             if p is not None:
                 self.cg_iterations.append(0)
                 return p
-        else:
-            t0 = time.perf_counter()
-            eig = self._eigensystem(x.detach())
-            self._tick("eigensystem", t0)
+        t0 = time.perf_counter()
+        eig = self._eigensystem(x.detach())
+        self._tick("eigensystem", t0)
         if self.reweighting:
             self._reweight(eig)
         gn = torch.sqrt(self._dot(g, g))
