@@ -25,9 +25,9 @@ from .energy import WeightedLaplacian, per_mesh_sum
 from .errors import ArgumentError
 from .local_solve import LocalSolver
 from .newton_system import NewtonSystem, factor_if_positive_definite
-from .symmetric_dirichlet import sd_hessian_blocks
 from .precondition import (AMGPreconditioner, LUPreconditioner, check_preconditioner,
                            make_preconditioner)
+from .symmetric_dirichlet import sd_hessian_blocks
 from .threads import one_blas_thread
 
 __all__ = ["FlipFreeGD", "Direction", "DirectionContext", "GradientDirection", "LaplacianDirection", "LBFGSDirection",
