@@ -19,9 +19,9 @@ from typing import Optional
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 import torch
 
+from .precondition import symmetric_splu
 from .symmetric_dirichlet import sd_hessian_blocks
 
 __all__ = ["NewtonSystem", "factor_if_positive_definite"]
@@ -34,8 +34,8 @@ _SHIFT = 1e-9
 def factor_if_positive_definite(m: sp.spmatrix):
     """SuperLU factor of a symmetric ``m`` when it is positive definite, else None.
 
-    Symmetric mode with the diagonal as pivot, as :class:`~torch_flatten.precondition.
-    LUPreconditioner`: without row exchanges the factorisation is ``L D L^T`` of ``m``
+    :func:`~torch_flatten.precondition.symmetric_splu`, as the LU preconditioner's
+    factor: without row exchanges the factorisation is ``L D L^T`` of ``m``
     under one symmetric permutation, ``D`` the diagonal of ``U``, and by Sylvester's law
     of inertia ``m`` is positive definite exactly when every entry of ``D`` is positive.
 
@@ -48,8 +48,7 @@ def factor_if_positive_definite(m: sp.spmatrix):
     ``scipy.sparse.linalg.SuperLU`` or None (indefinite, singular, or a row exchange).
     """
     try:
-        lu = spla.splu(sp.csc_matrix(m), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                       options=dict(SymmetricMode=True))
+        lu = symmetric_splu(m)
     except RuntimeError:                      # exactly singular
         return None
     if not np.array_equal(lu.perm_r, lu.perm_c):

@@ -28,7 +28,7 @@ from .errors import ArgumentError
 
 __all__ = ["Preconditioner", "LUPreconditioner", "AMGPreconditioner", "PRECONDITIONERS",
            "AMG_MIN_VERTS", "NEWTON_AMG_MIN_VERTS", "check_preconditioner", "choose_preconditioner",
-           "make_preconditioner", "symmetric_vcycle"]
+           "make_preconditioner", "symmetric_splu", "symmetric_vcycle"]
 
 #: ``"auto"`` uses algebraic multigrid from this many rows (vertices) of ``P`` on, for
 #: the first-order directions (L-BFGS, ``"preconditioned"``), which apply it once a step.
@@ -57,6 +57,15 @@ class Preconditioner(Protocol):
     def solve(self, b: np.ndarray) -> np.ndarray: ...
 
 
+def symmetric_splu(m: sp.spmatrix):
+    """SuperLU of a symmetric ``m`` in symmetric mode: a minimum-degree ordering of
+    ``m + m^T`` (less fill than the default column ordering) and the diagonal taken as
+    pivot, so that without a zero pivot it is ``L D L^T`` under one symmetric
+    permutation.  Raises RuntimeError where ``m`` is exactly singular."""
+    return spla.splu(sp.csc_matrix(m), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                     options=dict(SymmetricMode=True))
+
+
 class LUPreconditioner:
     """Exact ``P^{-1}`` by sparse LU (SuperLU) in symmetric mode.
 
@@ -80,8 +89,7 @@ class LUPreconditioner:
 
     def __init__(self, m: sp.spmatrix):
         self.n = m.shape[0]
-        lu = spla.splu(sp.csc_matrix(m), permc_spec="MMD_AT_PLUS_A",
-                       diag_pivot_thresh=0.0, options=dict(SymmetricMode=True))
+        lu = symmetric_splu(m)
         self.nnz = int(lu.L.nnz + lu.U.nnz)
         self._kernel = _lu_solve_kernel() if self.n > 0 else None
         if self._kernel is None:
