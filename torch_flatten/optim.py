@@ -438,7 +438,6 @@ class NewtonDirection(LaplacianDirection):
 
     def _defer_factorisation(self, ctx) -> bool:
         # The direct solve needs no preconditioner; CG builds it if the solve ever falls back.
-        self._systems = self._newton_systems(ctx)
         return self._systems is not None
 
     def _newton_systems(self, ctx):
@@ -454,7 +453,7 @@ class NewtonDirection(LaplacianDirection):
         if 3 * np.bincount(vm[free], minlength=ctx.n_meshes).max(initial=0) > self.direct_dofs:
             return None
         tm = e.tet_mesh.cpu()
-        tpl = ctx.template_hessian
+        tpl = None if ctx.template_hessian is None else sp.coo_matrix(ctx.template_hessian)
         systems = []
         for b in range(ctx.n_meshes):
             tets_b = torch.nonzero(tm == b).reshape(-1)
@@ -463,7 +462,11 @@ class NewtonDirection(LaplacianDirection):
         return systems
 
     def setup(self, ctx: DirectionContext):
+        t0 = time.perf_counter()
+        self._systems = self._newton_systems(ctx)
+        pattern_s = time.perf_counter() - t0
         super().setup(ctx)
+        self.timings["factorisation"] += pattern_s      # the direct solve's set-up
         exact = (precondition.choose_preconditioner(ctx.preconditioner, self._largest,
                                                     self._amg_min_verts()) == "lu")
         self.forcing = self.forcing_arg if self.forcing_arg is not None else FORCING[exact]
@@ -471,7 +474,10 @@ class NewtonDirection(LaplacianDirection):
                            else MODEL_STOP[exact])
         e = ctx.energy
         self.tets, self.rest_inv, self.tet_weight = e.tets, e.rest_inv, e.tet_weight
-        self._model_inputs = {}               # dtype -> (rest_inv, tet_weight) in it
+        # rest_inv and the weights in the model's dtype, where it is below the energy's.
+        md = self.model_dtype
+        self._model_inputs = ((e.rest_inv.to(md), e.tet_weight.to(md))
+                              if md.itemsize < e.rest_inv.dtype.itemsize else None)
         self.template_hv = e.template_hessian_operator()
         self._hv = ops.hessian_vector_unchecked(e.tets.device)
         self.fixed_t = None if ctx.fixed is None else torch.as_tensor(ctx.fixed, device=e.tets.device)
@@ -503,12 +509,9 @@ class NewtonDirection(LaplacianDirection):
         """The projected frames at ``x``, in ``model_dtype`` where that is below ``x``'s
         (the frames of a tet too thin for it, non-finite there, are computed in ``x``'s
         dtype instead)."""
-        if self.model_dtype.itemsize >= x.dtype.itemsize:
+        if self._model_inputs is None:
             return ops.sd_hessian_frames(x, self.tets, self.rest_inv, self.tet_weight)
-        dt = self.model_dtype
-        if dt not in self._model_inputs:
-            self._model_inputs[dt] = (self.rest_inv.to(dt), self.tet_weight.to(dt))
-        frames = ops.sd_hessian_frames(x.to(dt), self.tets, *self._model_inputs[dt])
+        frames = ops.sd_hessian_frames(x.to(self.model_dtype), self.tets, *self._model_inputs)
         if not bool(torch.isfinite(frames[2]).all()):
             return ops.sd_hessian_frames(x, self.tets, self.rest_inv, self.tet_weight)
         return frames
@@ -524,11 +527,8 @@ class NewtonDirection(LaplacianDirection):
                              f"{eig[0].dtype} or wider, got {tuple(v.shape)} {v.dtype}")
         # Checked frames (the op made them) and a checked v: the backend without the op,
         # whose own checks and dispatch cost as much as the product on a small mesh.
-        if v.dtype == eig[0].dtype:
-            hv = self._hv(v.contiguous(), self.tets, *eig) + self.template_hv(v)
-        else:
-            hv = (self._hv(v.to(eig[0].dtype).contiguous(), self.tets, *eig).to(v.dtype)
-                  + self.template_hv(v))
+        dt = eig[0].dtype                     # .to() is the tensor itself where equal
+        hv = self._hv(v.to(dt).contiguous(), self.tets, *eig).to(v.dtype) + self.template_hv(v)
         if self.fixed_t is not None:
             hv[self.fixed_t] = v[self.fixed_t]
         self._tick("hessian_vector", t0)
@@ -541,7 +541,6 @@ class NewtonDirection(LaplacianDirection):
         t0 = time.perf_counter()
         u, rv, ls, la = ops.sd_hessian_frames(x, self.tets, self.rest_inv, self.tet_weight,
                                               clamp=False)
-        la_clamped = torch.clamp(la, min=0.0)          # the projection, as clamp=True
         self._tick("eigensystem", t0)
         t0 = time.perf_counter()
         blocks = sd_hessian_blocks(u, rv, ls, la)
@@ -554,10 +553,11 @@ class NewtonDirection(LaplacianDirection):
                 continue
             blocks_b = blocks[tets_b]
             lu, kind = factor_if_positive_definite(system.matrix(blocks_b)), "exact"
-            if lu is None:                    # only tets with a negative twist change
+            if lu is None:                    # projected: the tets with a negative twist
                 neg = torch.nonzero((la[tets_b] < 0).flatten(1).any(1)).reshape(-1)
-                k = tets_b[neg]
-                blocks_b[neg] = sd_hessian_blocks(u[k], rv[k], ls[k], la_clamped[k])
+                k = tets_b[neg]                # their twists clamped at 0, as clamp=True
+                blocks_b[neg] = sd_hessian_blocks(u[k], rv[k], ls[k],
+                                                  torch.clamp(la[k], min=0.0))
                 lu, kind = factor_if_positive_definite(system.matrix(blocks_b)), "projected"
             if lu is None:
                 self._tick("direct", t0)
