@@ -34,6 +34,11 @@ TORCH_LIBRARY(torch_flatten_C, m) {
   m.def("lu_solve(Tensor l_indptr, Tensor l_indices, Tensor l_data, Tensor u_indptr, "
         "Tensor u_indices, Tensor u_data, Tensor u_diag, Tensor perm_r, Tensor perm_c, "
         "Tensor b) -> Tensor");
+  m.def("newton_pcg(Tensor g, Tensor tets, Tensor u, Tensor rv, Tensor lam_sym, "
+        "Tensor lam_anti, Tensor t_indptr, Tensor t_indices, Tensor t_data, Tensor fixed, "
+        "Tensor l_indptr, Tensor l_indices, Tensor l_data, Tensor u_indptr, "
+        "Tensor u_indices, Tensor u_data, Tensor u_diag, Tensor perm_r, Tensor perm_c, "
+        "int cg_max, float model_stop, float stop) -> (Tensor, Tensor)");
 }
 
 extern "C" {

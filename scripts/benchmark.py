@@ -425,6 +425,7 @@ def cmd_profile(args):
             "eigensystem": ("_eigensystem", "optim"),
             "cg_hessian_vector": ("hessian_vector", "optim"),
             "preconditioner_solves": ("apply_inverse",),
+            "compiled_cg": ("_cg_compiled", "optim"),           # products and solves in C++
             "factorisation": ("splu",),                        # LU only (older trees)
             "preconditioner_setup": ("make_preconditioner",),
             "bound": ("flip_free_step", "ops"),
@@ -435,7 +436,7 @@ def cmd_profile(args):
         # The set-up of the preconditioner, LU or AMG; older trees only have splu.
         ph["factorisation"] = max(ph["factorisation"], ph.pop("preconditioner_setup"))
         ph["cg_other"] = ph["direction"] - ph["eigensystem"] - ph["cg_hessian_vector"] \
-            - ph["preconditioner_solves"]
+            - ph["preconditioner_solves"] - ph["compiled_cg"]
         ph["python_other"] = ph["steps"] - ph["direction"] - ph["bound"] - ph["evaluations"]
         ph["setup_and_final"] = prow["solve_seconds"] - ph["steps"]
         out = {"size": size, "tets": row["tets"],

@@ -1,9 +1,12 @@
 """A small bent slab and its FlattenEnergy (template targets +-0.8 on its outer layers,
-optionally with a fitted h), shared by the local-solve and Newton-system tests."""
+optionally with a fitted h), and the dense Newton matrix of such an energy, shared by the
+local-solve, Newton-system and compiled-CG tests."""
 import numpy as np
+import torch
 
 from torch_flatten.energy import FlattenEnergy
 from torch_flatten.phantoms import curved_slab_mesh
+from torch_flatten.symmetric_dirichlet import sd_hessian_vector_reference
 
 
 def box_mesh(semi_axes=(20.0, 14.0), half_thickness=4.0):
@@ -27,3 +30,20 @@ def slab_energy(fit_h, n_meshes=1, **mesh):
             part.update(fit_h=True, h0=0.8, side_sign=np.sign(target) * (weight > 0))
         parts.append(part)
     return FlattenEnergy.concatenate(parts)
+
+
+def dense_hessian(e, frames, fixed):
+    """The Hessian over the free coordinates (all but the vertices ``fixed``), column by
+    column from the matrix-free product: the reference HVP of ``frames`` plus the template
+    operator.  Returns ``(matrix, dofs)``, ``dofs`` the free flattened coordinates."""
+    n = e.n_verts
+    free = np.setdiff1d(np.arange(n), np.asarray(fixed))
+    dofs = (free[:, None] * 3 + np.arange(3)).reshape(-1)
+    cols = []
+    for i in dofs:
+        v = torch.zeros(n * 3, dtype=torch.float64)
+        v[i] = 1.0
+        v = v.reshape(n, 3)
+        cols.append((sd_hessian_vector_reference(v, e.tets, *frames)
+                     + e.template_hessian_vector(v)).reshape(-1)[dofs])
+    return torch.stack(cols, 1).numpy(), dofs

@@ -212,9 +212,12 @@ def test_hessian_vector_without_the_op_equals_the_op(model_dtype):
 
 @pytest.mark.parametrize("rule", [{"forcing": 1e-3, "model_stop": 0.0},    # residual test
                                   {"model_stop": 0.001}])                  # model test
-def test_one_mesh_cg_is_the_batched_cg_bitwise(rule):
-    """The one-mesh CG (Python-number tests) takes the same step as the per-mesh masked
-    CG, bitwise, on a bent start where CG runs many iterations, whichever test stops it."""
+def test_one_mesh_cg_is_the_batched_cg_bitwise(rule, monkeypatch):
+    """The one-mesh CG in Python (Python-number tests; the loop that runs where the
+    compiled ``newton_pcg`` does not) takes the same step as the per-mesh masked CG,
+    bitwise, on a bent start where CG runs many iterations, whichever test stops it."""
+    from torch_flatten import optim
+    monkeypatch.setattr(optim, "_newton_pcg_kernel", lambda: None)
     e = slab_energy(True)
     x = e.rest.clone()
     x[:, 2] += 0.05 * x[:, 0] ** 2                     # bend it

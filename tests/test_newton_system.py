@@ -15,7 +15,7 @@ from torch_flatten.optim import FlipFreeGD, NewtonDirection, energy_closure
 from torch_flatten.symmetric_dirichlet import (edge_matrices, sd_density_reference,
                                                sd_hessian_blocks, sd_hessian_vector_reference)
 
-from slab_energy import slab_energy
+from slab_energy import dense_hessian, slab_energy
 
 
 def _random_tets(k, seed):
@@ -132,22 +132,6 @@ def _direction_at(e, x, fixed, direct_dofs):
     return d, g
 
 
-def _dense(e, frames, fixed):
-    """The Hessian over the free coordinates, column by column from the matrix-free
-    product (reference HVP plus the template operator)."""
-    n = e.n_verts
-    free = np.setdiff1d(np.arange(n), fixed.numpy())
-    dofs = (free[:, None] * 3 + np.arange(3)).reshape(-1)
-    cols = []
-    for i in dofs:
-        v = torch.zeros(n * 3, dtype=torch.float64)
-        v[i] = 1.0
-        v = v.reshape(n, 3)
-        cols.append((sd_hessian_vector_reference(v, e.tets, *frames)
-                     + e.template_hessian_vector(v)).reshape(-1)[dofs])
-    return torch.stack(cols, 1).numpy(), dofs
-
-
 @pytest.mark.parametrize("squeeze", [1.0, 0.55])
 def test_direct_step_solves_the_system_it_names(squeeze):
     """At a mild deformation the summed exact Hessian is positive definite and the step
@@ -161,13 +145,13 @@ def test_direct_step_solves_the_system_it_names(squeeze):
     (kind,) = d.direct_steps[-1]
     assert d.cg_iterations[-1] == 0
     exact = ops.sd_hessian_frames(x, e.tets, e.rest_inv, e.tet_weight, clamp=False)
-    h_exact, dofs = _dense(e, exact, fixed)
+    h_exact, dofs = dense_hessian(e, exact, fixed)
     lam_min = np.linalg.eigvalsh(h_exact).min()
     assert kind == ("exact" if squeeze == 1.0 else "projected")
     assert (lam_min > 0) == (kind == "exact")
     frames = exact if kind == "exact" else ops.sd_hessian_frames(x, e.tets, e.rest_inv,
                                                                  e.tet_weight)
-    h, _ = _dense(e, frames, fixed)
+    h, _ = dense_hessian(e, frames, fixed)
     gf = g.reshape(-1)[dofs].numpy()
     pf = p.reshape(-1)[dofs].numpy()
     assert np.abs(h @ pf + gf).max() < 1e-6 * np.abs(gf).max()

@@ -365,12 +365,19 @@ def _raw_kernel_args(name, device):
     empty = (torch.tensor([0, 0, 0], dtype=torch.int32), torch.zeros(0, dtype=torch.int32),
              torch.zeros(0, dtype=torch.float64))              # strictly triangular: none
     perm = torch.arange(2)
+    n = x.shape[0]                                             # newton_pcg: one row a vertex
+    none_n = (torch.zeros(n + 1, dtype=torch.int32), torch.zeros(0, dtype=torch.int32),
+              torch.zeros(0, dtype=torch.float64))
+    identity_lu = (*none_n, *none_n, torch.ones(n, dtype=torch.float64), torch.arange(n),
+                   torch.arange(n))
     args = {"amg_smooth_down": (*csr, *csr, b, 1), "amg_smooth_up": (*csr, *csr, b, b, b, 1),
             "lu_solve": (*empty, *empty, torch.ones(2, dtype=torch.float64), perm, perm, b),
             "sd_density": (x, tets, rinv), "sd_density_backward": (w, x, tets, rinv),
             "sd_energy_fused": (x, tets, rinv, w), "sd_energy_and_grad": (x, tets, rinv, w),
             "flip_free_step": (x, x, tets), "sd_hessian_vector": (x, tets, *frames),
-            "sd_hessian_frames": (x, tets, rinv, w, True)}[name]
+            "sd_hessian_frames": (x, tets, rinv, w, True),
+            "newton_pcg": (x.double(), tets, *(f.double() for f in frames), *none_n,
+                           torch.zeros(0, dtype=torch.int64), *identity_lu, 5, 0.05, 0.0)}[name]
     return tuple(a.to(device) if isinstance(a, torch.Tensor) else a for a in args)
 
 

@@ -437,11 +437,11 @@ def test_compiled_lu_solve_refuses_bad_factors():
     wrong = sp.csr_matrix(np.tril(np.ones((n, n)), 0))             # diagonal stored in L
     with pytest.raises(RuntimeError, match="L row 0 has the column index 0"):
         k(*args(low=wrong), b)
-    with pytest.raises(RuntimeError, match=r"U row 3 has the column index 2, not strictly above the diagonal \(4 rows\)"):
+    with pytest.raises(RuntimeError, match=r"U row 1 has the column index 0, not strictly above the diagonal \(4 rows\)"):
         k(*args(up=sp.csr_matrix(np.triu(np.ones((n, n)), 1) + np.eye(n, k=-1))), b)
     with pytest.raises(RuntimeError, match="perm_r is not a permutation"):
         k(*args(pr=[0, 1, 1, 3]), b)
-    with pytest.raises(RuntimeError, match="perm_c must be a contiguous int64"):
+    with pytest.raises(RuntimeError, match="perm_c must be an int64 CPU tensor of 4 entries"):
         k(*args()[:8], torch.arange(3), b)
     with pytest.raises(RuntimeError, match="zero on its diagonal at row 2"):
         k(*args(d=np.array([1.0, 1.0, 0.0, 1.0])), b)

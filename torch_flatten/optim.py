@@ -486,6 +486,7 @@ class NewtonDirection(LaplacianDirection):
         self.reweighting = False
         self.direct_steps = []
         self._rest_preconditioner, self._weighted = None, None
+        self._pcg_operands = None
 
     def _reweight(self, eig):
         """Precondition with the Hessian-weighted Laplacian of ``eig`` (see
@@ -637,6 +638,34 @@ class NewtonDirection(LaplacianDirection):
             rz = torch.where(active, rz_new, rz)
         return p, its
 
+    def _compiled_cg_args(self, g, eig):
+        """``(kernel, template CSR..., fixed, LU factor...)`` for the compiled CG of
+        :meth:`_cg_one`, or None where it does not apply (no extension, a float32
+        model or solve, an AMG preconditioner)."""
+        kernel = _newton_pcg_kernel()
+        if kernel is None or g.dtype != torch.float64 or eig[0].dtype != torch.float64:
+            return None
+        factor = getattr(self.preconditioner, "factor_tensors", None)
+        if factor is None:
+            return None
+        if self._pcg_operands is None:
+            fixed = (torch.zeros(0, dtype=torch.int64) if self.fixed_t is None
+                     else self.fixed_t.to(torch.int64).contiguous())
+            tpl = sp.csr_matrix(self._tpl)
+            self._pcg_operands = (*(torch.from_numpy(np.ascontiguousarray(a)) for a in
+                                    (tpl.indptr, tpl.indices, tpl.data.astype(np.float64))),
+                                  fixed)
+        return (kernel, *self._pcg_operands, *factor)
+
+    def _cg_compiled(self, args, g, eig, stop):
+        """:meth:`_cg_one`'s loop as one call of ``newton_pcg`` (``args`` from
+        :meth:`_compiled_cg_args`, stopping at residual ``stop``)."""
+        t0 = time.perf_counter()
+        p, its = args[0](g.contiguous(), self.tets, *eig, *args[1:], int(self.cg_max),
+                         float(self.model_stop), stop)
+        self._tick("compiled_cg", t0)
+        return p, int(its)
+
     def _model_stalled(self, its, dq, q):
         """Nash and Sofer's test, per mesh: ``its dq / q <= model_stop`` for the model
         ``q < 0`` after ``its`` iterations and its last change ``dq``, multiplied by
@@ -647,10 +676,16 @@ class NewtonDirection(LaplacianDirection):
         """:meth:`_cg_batched` for one mesh on the CPU: the same arithmetic on the same
         tensors (so the same step, bitwise), with the tests as Python numbers instead of
         masks: about 20 tensor operations an iteration instead of 35, which on a 123-vertex
-        problem took the loop's own cost from 0.42 to 0.28 ms an iteration."""
+        problem took the loop's own cost from 0.42 to 0.28 ms an iteration.  With the
+        extension, float64 frames and the LU preconditioner, the whole loop is one call of
+        the compiled ``newton_pcg`` (the same operations; sums in another order, so equal
+        to rounding)."""
         p = torch.zeros_like(g)
         if not float(gn) > 0:
             return p, 1
+        args = self._compiled_cg_args(g, eig)
+        if args is not None:
+            return self._cg_compiled(args, g, eig, float(eta * gn))
         r = -g.clone()
         z = self.apply_inverse(r)
         d = z.clone()
@@ -680,6 +715,12 @@ class NewtonDirection(LaplacianDirection):
             d = z.addcmul_(d, beta.to(z.dtype))
             rz = rz_new
         return p, its
+
+
+def _newton_pcg_kernel():
+    """The extension's ``newton_pcg`` (CPU), or None without it."""
+    from . import _ext
+    return _ext.kernel("newton_pcg", torch.device("cpu"))
 
 
 DIRECTIONS = {"gd": GradientDirection, "preconditioned": LaplacianDirection,

@@ -97,6 +97,12 @@ class LUPreconditioner:
         else:                                 # the factor in CSR for the compiled solve
             self._factor = _lu_factor_tensors(lu)
 
+    @property
+    def factor_tensors(self):
+        """The factor as the arguments of the compiled ``lu_solve`` (L and U in CSR, U's
+        diagonal, the two permutations), or None without the extension."""
+        return None if self._kernel is None else self._factor
+
     def solve(self, b: np.ndarray) -> np.ndarray:
         """(N, 3) ``P^{-1} b`` of (N, 3) float64 ``b``."""
         b = np.asarray(b, dtype=np.float64)

@@ -67,8 +67,8 @@ TF_HD void sd_hvp_corners(const scalar_t e[3][3], const scalar_t u[3][3],
 // Shape / dtype / device checks, run first by the CPU and CUDA entry points.
 inline void check_hvp_args(const at::Tensor& v, const at::Tensor& tets, const at::Tensor& u,
                            const at::Tensor& rv, const at::Tensor& lam_sym,
-                           const at::Tensor& lam_anti) {
-  const char* what = "sd_hessian_vector";
+                           const at::Tensor& lam_anti,
+                           const char* what = "sd_hessian_vector") {
   TORCH_CHECK(v.dim() == 2 && v.size(1) == 3, what, ": v must be (N, 3), got ", v.sizes());
   TORCH_CHECK(v.scalar_type() == at::kFloat || v.scalar_type() == at::kDouble, what,
               ": v must be float32 or float64, got ", v.scalar_type());

@@ -1,0 +1,20 @@
+// The projected Newton step's preconditioned CG for one mesh on the CPU, with the LU
+// preconditioner: the loop of torch_flatten/optim.py::NewtonDirection._cg_one, operation
+// for operation, in one call (in Python each iteration is about 20 tensor operations, a
+// third of an iteration's time on a mesh of a few thousand tets).  CPU only, float64;
+// the schema is in ext.cpp and newton_pcg_cpu.cpp registers the kernel.
+//
+//   newton_pcg(g, tets, u, rv, lam_sym, lam_anti, t_indptr, t_indices, t_data, fixed,
+//              l_indptr, l_indices, l_data, u_indptr, u_indices, u_data, u_diag,
+//              perm_r, perm_c, cg_max, model_stop, stop) -> (p, its)
+//
+// Solves H p = -g from p = 0, where H v = sd_hessian_vector(v, tets, u, rv, lam_sym,
+// lam_anti) plus the template term T (N x N CSR) on the z column, with the rows of the
+// `fixed` vertices (int64 indices) replaced by the identity; the preconditioner is
+// lu_solve's factor (lu_solve.h).  g is (N, 3); the frames (K, 3, 3) as for
+// sd_hessian_vector; all float64.  The loop stops after cg_max iterations, at the first
+// d.Hd <= 0 (d discarded), once |r| <= stop, or once the quadratic model Q < 0 gained
+// less than model_stop times its average gain (i dQ >= model_stop Q; model_stop 0: off).
+// Returns p (N, 3) and the iterations run (int64, 0-dim).  Inner products are float64
+// sums in index order; deterministic, one thread.
+#pragma once
