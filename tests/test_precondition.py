@@ -369,9 +369,11 @@ def _superlu(m):
 @requires_extension
 @pytest.mark.parametrize("q", [1, 3, 5])
 @pytest.mark.parametrize("fit_h", [False, True])
-def test_compiled_lu_solve_is_superlus_solve(bowl, q, fit_h):
-    # The same factor, substituted row by row with the columns together: equal to
-    # SuperLU's own solve and to a dense solve up to rounding.
+def test_compiled_lu_solve_is_superlus_solve(bowl, q, fit_h, monkeypatch):
+    # SuperLU's factor (the preconditioner's where the compiled LDL^T is not taken),
+    # substituted row by row with the columns together: equal to SuperLU's own solve and
+    # to a dense solve up to rounding.
+    monkeypatch.setattr(pc, "symmetric_ldl", lambda m: None)
     m = _metric(*bowl[:2], fit_h=fit_h)
     lu = pc.LUPreconditioner(m)
     assert lu._kernel is not None

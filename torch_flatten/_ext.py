@@ -21,12 +21,14 @@ log = logging.getLogger("torch_flatten")
 # The schemas of csrc/ext.cpp.
 KERNELS = ("sd_density", "sd_density_backward", "sd_energy_fused", "sd_energy_and_grad",
            "flip_free_step", "sd_hessian_vector", "sd_hessian_frames", "amg_smooth_down",
-           "amg_smooth_up", "lu_solve", "newton_pcg")
+           "amg_smooth_up", "lu_solve", "newton_pcg", "ldl_factor", "nd_order")
 
-# Kernels with a CPU implementation only: the preconditioner's multigrid levels and LU
-# substitution, which run on the CPU whatever the solver's device (csrc/amg_vcycle,
-# csrc/lu_solve), and the Newton CG of one CPU mesh with that LU (csrc/newton_pcg).
-CPU_ONLY_KERNELS = ("amg_smooth_down", "amg_smooth_up", "lu_solve", "newton_pcg")
+# Kernels with a CPU implementation only: the preconditioner's multigrid levels, LU
+# factorisation and substitution, which run on the CPU whatever the solver's device
+# (csrc/amg_vcycle, csrc/ldl_factor, csrc/lu_solve), and the Newton CG of one CPU mesh
+# with that LU (csrc/newton_pcg).
+CPU_ONLY_KERNELS = ("amg_smooth_down", "amg_smooth_up", "lu_solve", "newton_pcg",
+                    "ldl_factor", "nd_order")
 
 _loaded = None
 

@@ -21,7 +21,7 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
-from .precondition import symmetric_splu
+from .precondition import symmetric_ldl, symmetric_splu
 from .symmetric_dirichlet import sd_hessian_blocks
 
 __all__ = ["NewtonSystem", "factor_if_positive_definite"]
@@ -32,12 +32,14 @@ _SHIFT = 1e-9
 
 
 def factor_if_positive_definite(m: sp.spmatrix):
-    """SuperLU factor of a symmetric ``m`` when it is positive definite, else None.
+    """A factor of a symmetric ``m`` when it is positive definite, else None.
 
+    With the extension, :func:`~torch_flatten.precondition.symmetric_ldl`: ``L D L^T``
+    without pivoting, which exists with ``D > 0`` exactly when ``m`` is positive definite
+    (Sylvester's law of inertia).  Without it,
     :func:`~torch_flatten.precondition.symmetric_splu`, as the LU preconditioner's
-    factor: without row exchanges the factorisation is ``L D L^T`` of ``m``
-    under one symmetric permutation, ``D`` the diagonal of ``U``, and by Sylvester's law
-    of inertia ``m`` is positive definite exactly when every entry of ``D`` is positive.
+    factor: without row exchanges that factorisation is ``L D L^T`` of ``m`` under one
+    symmetric permutation, ``D`` the diagonal of ``U``, and the same test applies.
 
     Parameters
     ----------
@@ -45,8 +47,12 @@ def factor_if_positive_definite(m: sp.spmatrix):
 
     Returns
     -------
-    ``scipy.sparse.linalg.SuperLU`` or None (indefinite, singular, or a row exchange).
+    An object whose ``solve(b)`` gives ``m^{-1} b`` (:class:`~torch_flatten.precondition.
+    SparseLDL` or ``scipy.sparse.linalg.SuperLU``), or None (indefinite, singular, or a
+    row exchange).
     """
+    if _ext_kernels():
+        return symmetric_ldl(m)
     try:
         lu = symmetric_splu(m)
     except RuntimeError:                      # exactly singular
@@ -55,6 +61,14 @@ def factor_if_positive_definite(m: sp.spmatrix):
         return None
     d = lu.U.diagonal()
     return lu if bool(np.all(np.isfinite(d)) and np.all(d > 0)) else None
+
+
+def _ext_kernels() -> bool:
+    """Whether the compiled factorisation (``nd_order``, ``ldl_factor``, ``lu_solve``) is
+    there."""
+    from . import _ext
+    cpu = torch.device("cpu")
+    return all(_ext.kernel(k, cpu) is not None for k in ("nd_order", "ldl_factor", "lu_solve"))
 
 
 class NewtonSystem:

@@ -4,7 +4,8 @@ The Laplacian-preconditioned directions of :mod:`torch_flatten.optim` apply ``P^
 (N, 3) fields: once per L-BFGS / preconditioned step and once per CG iteration of a Newton
 step.  Two implementations follow the :class:`Preconditioner` protocol:
 
-- :class:`LUPreconditioner`: the exact inverse, a sparse LU factor (SuperLU).  Cheapest for
+- :class:`LUPreconditioner`: the exact inverse, a sparse factor (``L D L^T`` under nested
+  dissection with the extension, :class:`SparseLDL`; SuperLU without it).  Cheapest for
   small meshes; its fill grows superlinearly with the mesh (26 M non-zeros at 59k vertices).
 - :class:`AMGPreconditioner`: one symmetric V-cycle of smoothed-aggregation algebraic
   multigrid (``pyamg``) on the scalar matrix, applied to x, y and z.  Linear set-up and
@@ -28,7 +29,8 @@ from .errors import ArgumentError
 
 __all__ = ["Preconditioner", "LUPreconditioner", "AMGPreconditioner", "PRECONDITIONERS",
            "AMG_MIN_VERTS", "NEWTON_AMG_MIN_VERTS", "check_preconditioner", "choose_preconditioner",
-           "make_preconditioner", "symmetric_splu", "symmetric_vcycle"]
+           "make_preconditioner", "symmetric_splu", "symmetric_ldl", "SparseLDL", "dense_rows",
+           "symmetric_vcycle"]
 
 #: ``"auto"`` uses algebraic multigrid from this many rows (vertices) of ``P`` on, for
 #: the first-order directions (L-BFGS, ``"preconditioned"``), which apply it once a step.
@@ -66,14 +68,78 @@ def symmetric_splu(m: sp.spmatrix):
                      options=dict(SymmetricMode=True))
 
 
-class LUPreconditioner:
-    """Exact ``P^{-1}`` by sparse LU (SuperLU) in symmetric mode.
+#: Parts of at most this many vertices end the nested dissection of :func:`symmetric_ldl`
+#: (8 to 64 measured on the pipeline's meshes: 8 gave the least fill, 1.07x SuperLU's
+#: minimum degree).
+ND_LEAF = 8
 
-    A minimum-degree ordering of ``P + P^T`` makes less fill than the default column
-    ordering; the diagonal is taken as pivot (``P`` is symmetric positive definite).
-    With the extension the factor is kept in CSR and solved by ``lu_solve``
+
+def dense_rows(m: sp.csr_matrix) -> np.ndarray:
+    """Rows with many more non-zeros than the others (over 16 times the median, and over
+    64): the fitted-``h`` row of the template term, which couples to every fetal and
+    maternal vertex.  Orderings and coarsenings set them apart."""
+    row_nnz = np.diff(m.indptr)
+    n = m.shape[0]
+    return np.flatnonzero(row_nnz > max(64, 16 * int(np.median(row_nnz)) if n else 64))
+
+
+class SparseLDL:
+    """``Q A Q^T = L D L^T`` of a symmetric positive definite sparse ``A``: a nested
+    dissection ordering ``Q`` (``csrc/ldl_factor``, ``nd_order``; the dense rows last), an
+    up-looking factorisation without pivoting (``ldl_factor``), and the solve by
+    ``lu_solve`` (``U = D L^T``).  Built by :func:`symmetric_ldl`.
+
+    Attributes
+    ----------
+    n : rows.
+    nnz : non-zeros of the factor as ``lu_solve`` holds it (L and U, diagonals included).
+    factor : the arguments of ``lu_solve`` (L, U in CSR, D, the permutations).
+    """
+
+    def __init__(self, factor, kernel):
+        self.factor, self._kernel = factor, kernel
+        self.n = int(factor[6].shape[0])
+        self.nnz = int(2 * (factor[1].shape[0] + self.n))
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        """``A^{-1} b`` for (n,) or (n, q) float64 ``b`` (the shape of ``b``)."""
+        b = np.asarray(b, dtype=np.float64)
+        if b.ndim == 1:
+            return self.solve(b[:, None])[:, 0]
+        if b.shape[1] > 16:
+            return _lu_reference_solve(self.factor, b)
+        return self._kernel(*self.factor, _tensor(np.ascontiguousarray(b))).numpy()
+
+
+def symmetric_ldl(m: sp.spmatrix) -> "SparseLDL | None":
+    """:class:`SparseLDL` of a symmetric ``m`` with the extension, or None: without it,
+    or where a pivot is not positive (``m`` not positive definite, by Sylvester's law of
+    inertia: the factorisation does not pivot, so ``D > 0`` exactly when ``m`` is
+    positive definite; up to rounding where it is nearly singular)."""
+    kernels = _cpu_kernels("nd_order", "ldl_factor", "lu_solve")
+    if kernels is None:
+        return None
+    nd, ldl, solve = kernels
+    m = sp.csr_matrix(m)
+    if m.shape[0] == 0:
+        return None
+    indptr, indices = _tensor(m.indptr), _tensor(m.indices)
+    order = nd(indptr, indices, _tensor(dense_rows(m).astype(np.int64)), ND_LEAF)
+    *factor, info = ldl(indptr, indices, _tensor(m.data.astype(np.float64)), order)
+    return SparseLDL(tuple(factor), solve) if int(info) < 0 else None
+
+
+class LUPreconditioner:
+    """Exact ``P^{-1}`` by a sparse factorisation.
+
+    With the extension, ``L D L^T`` under a nested dissection ordering
+    (:func:`symmetric_ldl`, ``csrc/ldl_factor``), solved by ``lu_solve``
     (``csrc/lu_solve``: the three columns in one pass over the factor, about twice as fast
-    as SuperLU's solve, equal to rounding); without it by SuperLU.
+    as SuperLU's solve); at 6,300 tets the ordering and factorisation take about half of
+    SuperLU's time with the conversion of its factor.  Without the extension (or should
+    ``P`` not factorise so), SuperLU in symmetric mode (:func:`symmetric_splu`): a
+    minimum-degree ordering of ``P + P^T``, the diagonal taken as pivot.  The two agree to
+    rounding.
 
     Parameters
     ----------
@@ -89,6 +155,10 @@ class LUPreconditioner:
 
     def __init__(self, m: sp.spmatrix):
         self.n = m.shape[0]
+        ldl = symmetric_ldl(m)
+        if ldl is not None:
+            self.nnz, self._kernel, self._factor = ldl.nnz, ldl._kernel, ldl.factor
+            return
         lu = symmetric_splu(m)
         self.nnz = int(lu.L.nnz + lu.U.nnz)
         self._kernel = _lu_solve_kernel() if self.n > 0 else None
@@ -153,11 +223,9 @@ class AMGPreconditioner:
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise ArgumentError(key, f"must be an integer >= 1, got {v!r}")
         m = _sorted_csr(m)
-        self.n = n = m.shape[0]
+        self.n = m.shape[0]
         self.sweeps = int(sweeps)
-        row_nnz = np.diff(m.indptr)
-        dense = np.flatnonzero(row_nnz > max(64, 16 * int(np.median(row_nnz)) if n else 64))
-        self.dense = dense
+        self.dense = dense_rows(m)
         a = self._split(m)
         # Gershgorin ("local") weights for the prolongation smoother: the default global
         # weight comes from a spectral-radius estimate started from a random vector.
