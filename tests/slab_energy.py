@@ -47,3 +47,18 @@ def dense_hessian(e, frames, fixed):
         cols.append((sd_hessian_vector_reference(v, e.tets, *frames)
                      + e.template_hessian_vector(v)).reshape(-1)[dofs])
     return torch.stack(cols, 1).numpy(), dofs
+
+
+def solve_from(e, x0, direction, tol=1e-9, max_steps=100, **options):
+    """A :class:`~torch_flatten.optim.FlipFreeGD` solve of ``e`` from ``x0`` along
+    ``direction`` (``options``: the optimizer's), stepped until no mesh is active:
+    ``(optimizer, positions)``."""
+    from torch_flatten.optim import FlipFreeGD, energy_closure
+    x = x0.clone().requires_grad_(True)
+    opt = FlipFreeGD([x], e.tets, direction, energy=e, tol=tol, **options)
+    closure = energy_closure(e, x)
+    for _ in range(max_steps):
+        opt.step(closure)
+        if not bool(opt.active.any()):
+            break
+    return opt, x.detach()

@@ -7,11 +7,11 @@ import pytest
 import torch
 
 from torch_flatten import ops, optim
-from torch_flatten.optim import FlipFreeGD, NewtonDirection, energy_closure
+from torch_flatten.optim import FlipFreeGD, NewtonDirection
 from torch_flatten.symmetric_dirichlet import edge_matrices
 
 from kernel_params import C, requires_extension
-from slab_energy import dense_hessian, slab_energy
+from slab_energy import dense_hessian, slab_energy, solve_from
 
 pytestmark = requires_extension
 KERNEL = optim._newton_pcg_kernel             # before any test patches it
@@ -93,17 +93,10 @@ def test_compiled_and_python_solves_reach_one_minimum(monkeypatch):
     for compiled in (False, True):
         monkeypatch.setattr(optim, "_newton_pcg_kernel",
                             KERNEL if compiled else (lambda: None))
-        x = x0.clone().requires_grad_(True)
-        opt = FlipFreeGD([x], e.tets, NewtonDirection(), energy=e, tol=1e-9,
-                         local_solve=False)
-        closure = energy_closure(e, x)
-        for _ in range(100):
-            opt.step(closure)
-            if not bool(opt.active.any()):
-                break
+        opt, x = solve_from(e, x0, NewtonDirection(), local_solve=False)
         assert bool(opt.converged[0])
-        assert float(torch.linalg.det(edge_matrices(x.detach(), e.tets)).min()) > 0
-        ends.append(float(e(x.detach())[0]))
+        assert float(torch.linalg.det(edge_matrices(x, e.tets)).min()) > 0
+        ends.append(float(e(x)[0]))
     assert abs(ends[0] - ends[1]) < 1e-12 * abs(ends[0])
 
 

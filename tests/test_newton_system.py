@@ -11,11 +11,11 @@ import torch
 from torch_flatten import ops
 from torch_flatten.errors import ArgumentError
 from torch_flatten.newton_system import NewtonSystem, factor_if_positive_definite
-from torch_flatten.optim import FlipFreeGD, NewtonDirection, energy_closure
+from torch_flatten.optim import FlipFreeGD, NewtonDirection
 from torch_flatten.symmetric_dirichlet import (edge_matrices, sd_density_reference,
                                                sd_hessian_blocks, sd_hessian_vector_reference)
 
-from slab_energy import dense_hessian, slab_energy
+from slab_energy import dense_hessian, slab_energy, solve_from
 
 
 def _random_tets(k, seed):
@@ -183,18 +183,12 @@ def test_a_direct_solve_reaches_the_cg_solves_minimum():
     x0 = _deformed(e, seed=3, scale=0.3)
     ends = []
     for direct_dofs in (0, 10 ** 6):
-        x = x0.clone().requires_grad_(True)
         d = NewtonDirection(direct_dofs=direct_dofs)
-        opt = FlipFreeGD([x], e.tets, d, energy=e, tol=1e-9, local_solve=False)
-        closure = energy_closure(e, x)
-        for _ in range(100):
-            opt.step(closure)
-            if not bool(opt.active.any()):
-                break
+        opt, x = solve_from(e, x0, d, local_solve=False)
         assert bool(opt.converged[0])
         assert bool((d.direct_steps != []) == (direct_dofs > 0))
-        ends.append((float(e(x.detach())[0]), x.detach().clone()))
-        vol = torch.linalg.det(edge_matrices(x.detach(), e.tets))
+        ends.append((float(e(x)[0]), x.clone()))
+        vol = torch.linalg.det(edge_matrices(x, e.tets))
         assert float(vol.min()) > 0
     assert abs(ends[0][0] - ends[1][0]) < 1e-12 * abs(ends[0][0]) + 1e-14
     a, b = ends[0][1], ends[1][1]
