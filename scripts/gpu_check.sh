@@ -5,7 +5,9 @@
 # sd_density_backward, sd_energy_fused, sd_energy_and_grad, flip_free_step,
 # sd_hessian_vector and sd_hessian_frames (the projected Newton eigensystem; its CUDA
 # tests are the cuda params of tests/test_kernels.py -k frames).  The preconditioner's
-# kernels (amg_smooth_down, amg_smooth_up, lu_solve) are CPU-only: it runs on the CPU.  Logs and results go to $OUT (default
+# kernels (amg_smooth_down, amg_smooth_up, nd_order, ldl_factor, lu_solve) and the
+# one-mesh CPU Newton CG (newton_pcg) are CPU-only: the preconditioner runs on the CPU,
+# and a CUDA solve runs its CG in torch.  Logs and results go to $OUT (default
 # ./gpu_check_out).
 # Usage: OUT=/some/dir bash scripts/gpu_check.sh
 set -uo pipefail
