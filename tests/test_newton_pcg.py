@@ -86,6 +86,33 @@ def test_compiled_loop_is_the_python_loop(options, fit_h, fixed, monkeypatch):
     assert float((got - want).abs().max()) <= 1e-10 * float(want.abs().max())
 
 
+@pytest.mark.parametrize("options", [{}, {"model_stop": 0.0, "forcing": 1e-4}],
+                         ids=["model", "residual"])
+def test_compiled_loop_is_the_batched_python_loop(options, monkeypatch):
+    """Two meshes in one solve, each with its own alpha, beta and stopping, the second
+    with a zero gradient (it must not move): the per-mesh Python loop's iterations and
+    step, to rounding."""
+    e = slab_energy(True, n_meshes=2, semi_axes=(14.0, 10.0), half_thickness=3.0)
+    x = _deformed(e, seed=5, scale=0.2)
+    steps = []
+    for compiled in (False, True):
+        monkeypatch.setattr(optim, "_newton_pcg_kernel",
+                            KERNEL if compiled else (lambda: None))
+        d = NewtonDirection(**options)
+        y = x.clone().requires_grad_(True)
+        FlipFreeGD([y], e.tets, d, energy=e, vert_mesh=e.vert_mesh, n_meshes=2,
+                   tol=1e-6, local_solve=False)
+        assert d.ctx.n_meshes == 2
+        _, g = e.energy_and_grad(x)
+        second = d.ctx.vert_mesh == 1
+        g[second] = 0
+        steps.append((d(x, g), d.cg_iterations[-1], second))
+    (want, its_py, second), (got, its, _) = steps
+    assert its == its_py > 1
+    assert torch.equal(got[second], torch.zeros_like(got[second]))
+    assert float((got - want).abs().max()) <= 1e-10 * float(want.abs().max())
+
+
 def test_compiled_and_python_solves_reach_one_minimum(monkeypatch):
     e = _energy(True)
     x0 = _deformed(e, seed=3, scale=0.3)
@@ -127,9 +154,11 @@ def _kernel_args(n_fixed=0):
     FlipFreeGD([y], e.tets, d, energy=e, tol=1e-6, local_solve=False)
     _, g = e.energy_and_grad(x)
     frames = ops.sd_hessian_frames(x, e.tets, e.rest_inv, e.tet_weight)
-    _, t_ip, t_ix, t_x, _, *factor = d._compiled_cg_args(g, frames)
+    _, t_ip, t_ix, t_x, _, vm, *factor = d._compiled_cg_args(g, frames)
     fixed = torch.arange(n_fixed, dtype=torch.int64)
-    return [g, e.tets, *frames, t_ip, t_ix, t_x, fixed, *factor, 60, 0.05, 1e-8]
+    gn = torch.sqrt((g * g).sum()).reshape(1)
+    return [g, e.tets, *frames, t_ip, t_ix, t_x, fixed, vm, gn, torch.full_like(gn, 1e-8),
+            *factor, 60, 0.05]
 
 
 def test_kernel_takes_non_contiguous_inputs():
@@ -157,9 +186,11 @@ def test_kernel_refuses_bad_input():
     refused(0, args[0].float(), "float64")
     refused(9, torch.tensor([n]), f"fixed vertex {n} outside")
     refused(7, torch.full_like(args[7], n), "template column index")
-    refused(10, args[10][:-1], "rows")                        # a factor of n - 1 rows
-    refused(17, torch.zeros_like(args[17]), "perm_r is not a permutation")
+    refused(10, torch.ones_like(args[10]), r"vert_mesh\[0\] = 1 outside \[0, 1\)")
+    refused(11, args[11].repeat(2), "gn and eta must be")
+    refused(13, args[13][:-1], "rows")                        # a factor of n - 1 rows
+    refused(20, torch.zeros_like(args[20]), "perm_r is not a permutation")
     tets = args[1].clone()
     tets[3, 2] = n
     refused(1, tets, r"tets\[3\] has a vertex index outside")
-    refused(19, 0, "cg_max must be >= 1")
+    refused(22, 0, "cg_max must be >= 1")

@@ -378,7 +378,9 @@ def _raw_kernel_args(name, device):
             "sd_hessian_frames": (x, tets, rinv, w, True),
             "ldl_factor": (*csr, perm), "nd_order": (*csr[:2], torch.zeros(0, dtype=torch.int64), 8),
             "newton_pcg": (x.double(), tets, *(f.double() for f in frames), *none_n,
-                           torch.zeros(0, dtype=torch.int64), *identity_lu, 5, 0.05, 0.0)}[name]
+                           torch.zeros(0, dtype=torch.int64), torch.zeros(n, dtype=torch.int64),
+                           torch.ones(1, dtype=torch.float64), torch.zeros(1, dtype=torch.float64),
+                           *identity_lu, 5, 0.05)}[name]
     return tuple(a.to(device) if isinstance(a, torch.Tensor) else a for a in args)
 
 

@@ -588,7 +588,10 @@ class NewtonDirection(LaplacianDirection):
         if self.tol_share > 0 and self.ctx.tol > 0:
             eta = torch.maximum(eta, self.tol_share * self.ctx.tol / torch.clamp(gn, min=1e-300))
         # PCG on H p = -g, per mesh (its own alpha, beta and stopping).
-        if self.ctx.n_meshes == 1 and g.device.type == "cpu":
+        compiled = self._compiled_cg_args(g, eig)
+        if compiled is not None:
+            p, its = self._cg_compiled(compiled, g, eig, gn, eta)
+        elif self.ctx.n_meshes == 1 and g.device.type == "cpu":
             p, its = self._cg_one(g, eig, eta, gn)
         else:
             p, its = self._cg_batched(g, eig, eta, gn)
@@ -639,11 +642,12 @@ class NewtonDirection(LaplacianDirection):
         return p, its
 
     def _compiled_cg_args(self, g, eig):
-        """``(kernel, template CSR..., fixed, LU factor...)`` for the compiled CG of
-        :meth:`_cg_one`, or None where it does not apply (no extension, a float32
-        model or solve, an AMG preconditioner)."""
+        """``(kernel, template CSR..., fixed, vert_mesh, LU factor...)`` for the compiled
+        CG (:meth:`_cg_compiled`), or None where it does not apply (no extension, CUDA, a
+        float32 model or solve, an AMG preconditioner)."""
         kernel = _newton_pcg_kernel()
-        if kernel is None or g.dtype != torch.float64 or eig[0].dtype != torch.float64:
+        if (kernel is None or g.device.type != "cpu" or g.dtype != torch.float64
+                or eig[0].dtype != torch.float64):
             return None
         factor = getattr(self.preconditioner, "factor_tensors", None)
         if factor is None:
@@ -654,15 +658,18 @@ class NewtonDirection(LaplacianDirection):
             tpl = sp.csr_matrix(self._tpl)
             self._pcg_operands = (*(torch.from_numpy(np.ascontiguousarray(a)) for a in
                                     (tpl.indptr, tpl.indices, tpl.data.astype(np.float64))),
-                                  fixed)
+                                  fixed, self.ctx.vert_mesh.to(torch.int64).contiguous())
         return (kernel, *self._pcg_operands, *factor)
 
-    def _cg_compiled(self, args, g, eig, stop):
-        """:meth:`_cg_one`'s loop as one call of ``newton_pcg`` (``args`` from
-        :meth:`_compiled_cg_args`, stopping at residual ``stop``)."""
+    def _cg_compiled(self, args, g, eig, gn, eta):
+        """:meth:`_cg_batched`'s loop (:meth:`_cg_one`'s for one mesh) as one call of
+        ``newton_pcg`` (``args`` from :meth:`_compiled_cg_args`): the same operations,
+        its sums in another order, so the same step to rounding."""
         t0 = time.perf_counter()
-        p, its = args[0](g.contiguous(), self.tets, *eig, *args[1:], int(self.cg_max),
-                         float(self.model_stop), stop)
+        f = args[6:]
+        p, its = args[0](g.contiguous(), self.tets, *eig, *args[1:6],
+                         gn.double().contiguous(), eta.double().reshape(gn.shape).contiguous(),
+                         *f, int(self.cg_max), float(self.model_stop))
         self._tick("compiled_cg", t0)
         return p, int(its)
 
@@ -676,16 +683,10 @@ class NewtonDirection(LaplacianDirection):
         """:meth:`_cg_batched` for one mesh on the CPU: the same arithmetic on the same
         tensors (so the same step, bitwise), with the tests as Python numbers instead of
         masks: about 20 tensor operations an iteration instead of 35, which on a 123-vertex
-        problem took the loop's own cost from 0.42 to 0.28 ms an iteration.  With the
-        extension, float64 frames and the LU preconditioner, the whole loop is one call of
-        the compiled ``newton_pcg`` (the same operations; sums in another order, so equal
-        to rounding)."""
+        problem took the loop's own cost from 0.42 to 0.28 ms an iteration."""
         p = torch.zeros_like(g)
         if not float(gn) > 0:
             return p, 1
-        args = self._compiled_cg_args(g, eig)
-        if args is not None:
-            return self._cg_compiled(args, g, eig, float(eta * gn))
         r = -g.clone()
         z = self.apply_inverse(r)
         d = z.clone()

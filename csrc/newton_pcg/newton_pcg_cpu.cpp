@@ -45,14 +45,28 @@ void hessian(const double* d, double* hd, const int64_t* tp, const double* const
     for (int k = 0; k < 3; ++k) hd[3 * fixed[f] + k] = d[3 * fixed[f] + k];
 }
 
+// Per-mesh inner products of two (N, 3) fields: out[b] = sum over mesh b's vertices, in
+// vertex order.
+void mesh_dots(const double* a, const double* b, const int64_t* mesh, int64_t n,
+               std::vector<double>& out) {
+  std::fill(out.begin(), out.end(), 0.0);
+  if (out.size() == 1) {
+    out[0] = dot(a, b, 3 * n);
+    return;
+  }
+  for (int64_t i = 0; i < n; ++i)
+    out[mesh[i]] += a[3 * i] * b[3 * i] + a[3 * i + 1] * b[3 * i + 1] + a[3 * i + 2] * b[3 * i + 2];
+}
+
 std::tuple<at::Tensor, at::Tensor> newton_pcg_cpu(
     const at::Tensor& g_, const at::Tensor& tets_, const at::Tensor& u_, const at::Tensor& rv_,
     const at::Tensor& lam_sym_, const at::Tensor& lam_anti_, const at::Tensor& t_indptr,
     const at::Tensor& t_indices, const at::Tensor& t_data, const at::Tensor& fixed_,
+    const at::Tensor& vert_mesh_, const at::Tensor& gn_, const at::Tensor& eta_,
     const at::Tensor& l_indptr, const at::Tensor& l_indices, const at::Tensor& l_data,
     const at::Tensor& u_indptr, const at::Tensor& u_indices, const at::Tensor& u_data,
     const at::Tensor& u_diag, const at::Tensor& perm_r, const at::Tensor& perm_c,
-    int64_t cg_max, double model_stop, double stop) {
+    int64_t cg_max, double model_stop) {
   TORCH_CHECK(g_.scalar_type() == at::kDouble && g_.device().is_cpu(), kOp,
               ": g and the frames must be float64 on the CPU");
   check_hvp_args(g_, tets_, u_, rv_, lam_sym_, lam_anti_, kOp);
@@ -75,6 +89,19 @@ std::tuple<at::Tensor, at::Tensor> newton_pcg_cpu(
   const int64_t* fp = fixed.data_ptr<int64_t>();
   for (int64_t f = 0; f < n_fixed; ++f)
     TORCH_CHECK(fp[f] >= 0 && fp[f] < n, kOp, ": fixed vertex ", fp[f], " outside [0, ", n, ")");
+  TORCH_CHECK(gn_.dim() == 1 && gn_.size(0) >= 1 && gn_.scalar_type() == at::kDouble &&
+              eta_.sizes() == gn_.sizes() && eta_.scalar_type() == at::kDouble &&
+              gn_.device().is_cpu() && eta_.device().is_cpu(), kOp,
+              ": gn and eta must be (B,) float64 CPU tensors, B >= 1");
+  const int64_t n_meshes = gn_.size(0);
+  TORCH_CHECK(vert_mesh_.dim() == 1 && vert_mesh_.size(0) == n &&
+              vert_mesh_.scalar_type() == at::kLong && vert_mesh_.device().is_cpu(), kOp,
+              ": vert_mesh must be an int64 CPU tensor of ", n, " entries");
+  auto vert_mesh = vert_mesh_.contiguous();
+  const int64_t* mesh = vert_mesh.data_ptr<int64_t>();
+  for (int64_t i = 0; i < n; ++i)
+    TORCH_CHECK(mesh[i] >= 0 && mesh[i] < n_meshes, kOp, ": vert_mesh[", i, "] = ", mesh[i],
+                " outside [0, ", n_meshes, ")");
   TORCH_CHECK(cg_max >= 1, kOp, ": cg_max must be >= 1, got ", cg_max);
   TORCH_CHECK(model_stop >= 0, kOp, ": model_stop must be >= 0, got ", model_stop);
   auto g = g_.contiguous();
@@ -86,40 +113,69 @@ std::tuple<at::Tensor, at::Tensor> newton_pcg_cpu(
   for (int64_t k = 0; k < n_tets; ++k) check_tet_indices(tp + 4 * k, n, k);
   const double* frames[4] = {u.data_ptr<double>(), rv.data_ptr<double>(), ls.data_ptr<double>(),
                              la.data_ptr<double>()};
+  const double* gn = gn_.contiguous().data_ptr<double>();
+  auto eta_c = eta_.contiguous();
+  const double* eta = eta_c.data_ptr<double>();
 
+  // The per-mesh loop of NewtonDirection._cg_batched: each mesh its own alpha, beta and
+  // stopping; a mesh that stopped keeps its p, r and d.
   const int64_t m = 3 * n;
+  const size_t nb = static_cast<size_t>(n_meshes);
   auto p_t = at::zeros_like(g);
   double* p = p_t.data_ptr<double>();
   const double* gp = g.data_ptr<double>();
   std::vector<double> r(m), z(m), d(m), hd(m), w(m);
+  std::vector<double> rz(nb), rz_new(nb), dhd(nb), rr(nb), q(nb, 0.0), alpha(nb), beta(nb),
+      stop(nb);
+  std::vector<char> active(nb), ok(nb);
+  for (size_t b = 0; b < nb; ++b) {
+    active[b] = gn[b] > 0;
+    stop[b] = eta[b] * gn[b];
+  }
   for (int64_t i = 0; i < m; ++i) r[i] = -gp[i];
   lu_cpu::solve(lu, r.data(), z.data(), w.data(), 3);
   d = z;
-  double rz = dot(r.data(), z.data(), m);
-  double q = 0.0;
+  mesh_dots(r.data(), z.data(), mesh, n, rz);
   int64_t its = 0;
   with_index(tpl, [&](auto* mp, auto* mj) {
     const double* tx = tpl.data.data_ptr<double>();
     for (its = 1; its <= cg_max; ++its) {
       hessian(d.data(), hd.data(), tp, frames, n_tets, n, mp, mj, tx, fp, n_fixed);
-      const double dhd = dot(d.data(), hd.data(), m);
-      if (!(dhd > 0)) break;
-      const double alpha = rz / dhd;
-      for (int64_t i = 0; i < m; ++i) {
-        p[i] += d[i] * alpha;
-        r[i] -= hd[i] * alpha;
+      mesh_dots(d.data(), hd.data(), mesh, n, dhd);
+      for (size_t b = 0; b < nb; ++b) {
+        ok[b] = active[b] && dhd[b] > 0;
+        alpha[b] = ok[b] ? rz[b] / dhd[b] : 0.0;
       }
-      if (!(std::sqrt(dot(r.data(), r.data(), m)) > stop)) break;
-      if (model_stop > 0) {
-        const double dq = -0.5 * alpha * rz;
-        q += dq;
-        if (q < 0 && static_cast<double>(its) * dq >= model_stop * q) break;
+      for (int64_t i = 0; i < n; ++i) {
+        const double a = alpha[nb == 1 ? 0 : mesh[i]];
+        for (int k = 0; k < 3; ++k) {
+          p[3 * i + k] += d[3 * i + k] * a;
+          r[3 * i + k] -= hd[3 * i + k] * a;
+        }
       }
+      mesh_dots(r.data(), r.data(), mesh, n, rr);
+      bool any = false;
+      for (size_t b = 0; b < nb; ++b) {
+        active[b] = ok[b] && std::sqrt(rr[b]) > stop[b];
+        if (model_stop > 0) {
+          const double dq = -0.5 * alpha[b] * rz[b];
+          q[b] += dq;
+          if (q[b] < 0 && static_cast<double>(its) * dq >= model_stop * q[b]) active[b] = 0;
+        }
+        any = any || active[b];
+      }
+      if (!any) break;
       lu_cpu::solve(lu, r.data(), z.data(), w.data(), 3);
-      const double rz_new = dot(r.data(), z.data(), m);
-      const double beta = rz != 0 ? rz_new / rz : rz_new;
-      for (int64_t i = 0; i < m; ++i) d[i] = z[i] + d[i] * beta;
-      rz = rz_new;
+      mesh_dots(r.data(), z.data(), mesh, n, rz_new);
+      for (size_t b = 0; b < nb; ++b)
+        beta[b] = active[b] ? rz_new[b] / (rz[b] != 0 ? rz[b] : 1.0) : 0.0;
+      for (int64_t i = 0; i < n; ++i) {
+        const size_t b = nb == 1 ? 0 : static_cast<size_t>(mesh[i]);
+        if (!active[b]) continue;
+        for (int k = 0; k < 3; ++k) d[3 * i + k] = z[3 * i + k] + d[3 * i + k] * beta[b];
+      }
+      for (size_t b = 0; b < nb; ++b)
+        if (active[b]) rz[b] = rz_new[b];
     }
     if (its > cg_max) its = cg_max;
   });
