@@ -6,7 +6,7 @@
 # sd_hessian_vector and sd_hessian_frames (the projected Newton eigensystem; its CUDA
 # tests are the cuda params of tests/test_kernels.py -k frames).  The preconditioner's
 # kernels (amg_smooth_down, amg_smooth_up, nd_order, ldl_factor, lu_solve) and the
-# one-mesh CPU Newton CG (newton_pcg) are CPU-only: the preconditioner runs on the CPU,
+# CPU Newton CG with that LU (newton_pcg) are CPU-only: the preconditioner runs on the CPU,
 # and a CUDA solve runs its CG in torch.  Logs and results go to $OUT (default
 # ./gpu_check_out).
 # Usage: OUT=/some/dir bash scripts/gpu_check.sh

@@ -25,8 +25,8 @@ KERNELS = ("sd_density", "sd_density_backward", "sd_energy_fused", "sd_energy_an
 
 # Kernels with a CPU implementation only: the preconditioner's multigrid levels, LU
 # factorisation and substitution, which run on the CPU whatever the solver's device
-# (csrc/amg_vcycle, csrc/ldl_factor, csrc/lu_solve), and the Newton CG of one CPU mesh
-# with that LU (csrc/newton_pcg).
+# (csrc/amg_vcycle, csrc/ldl_factor, csrc/lu_solve), and the Newton CG on the CPU with
+# that LU (csrc/newton_pcg).
 CPU_ONLY_KERNELS = ("amg_smooth_down", "amg_smooth_up", "lu_solve", "newton_pcg",
                     "ldl_factor", "nd_order")
 
