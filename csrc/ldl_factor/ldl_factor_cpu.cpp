@@ -16,6 +16,7 @@
 #include <vector>
 
 #include "common/csr.h"
+#include "lu_solve/lu_solve_cpu.h"  // lu_cpu::permutation
 
 namespace torch_flatten {
 namespace {
@@ -80,17 +81,10 @@ Factor ldl_factor_cpu(const at::Tensor& indptr, const at::Tensor& indices,
                       const at::Tensor& data, const at::Tensor& order_) {
   const int64_t n = indptr.size(0) - 1;
   const Csr a = csr_inputs(indptr, indices, data, n, kOp, "A");
-  TORCH_CHECK(order_.dim() == 1 && order_.size(0) == n && order_.scalar_type() == at::kLong &&
-              order_.device().is_cpu(), kOp, ": order must be an int64 CPU tensor of ", n,
-              " entries");
-  auto order_t = order_.contiguous();
+  const at::Tensor order_t = lu_cpu::permutation(order_, n, kOp, "order");
   const int64_t* order = order_t.data_ptr<int64_t>();
-  std::vector<int64_t> inv(n, -1);
-  for (int64_t k = 0; k < n; ++k) {
-    TORCH_CHECK(order[k] >= 0 && order[k] < n && inv[order[k]] < 0, kOp,
-                ": order is not a permutation of 0..", n - 1);
-    inv[order[k]] = k;
-  }
+  std::vector<int64_t> inv(n);
+  for (int64_t k = 0; k < n; ++k) inv[order[k]] = k;
   Upper up;
   with_index(a, [&](auto* ap, auto* aj) {
     up = permuted_upper(ap, aj, a.data.data_ptr<double>(), n, order, inv);

@@ -33,12 +33,12 @@ double dot(const double* a, const double* b, int64_t m) {
 // hd = H d: the tets' product, the template term on z, the fixed rows the identity.
 template <typename index_t>
 void hessian(const double* d, double* hd, const int64_t* tp, const double* const frames[4],
-             int64_t n_tets, int64_t n, const index_t* tp_, const index_t* tj,
-             const double* tx, const int64_t* fixed, int64_t n_fixed) {
+             int64_t n_tets, int64_t n, const index_t* t_p, const index_t* t_j,
+             const double* t_x, const int64_t* fixed, int64_t n_fixed) {
   hvp_cpu::apply<double, false>(d, tp, frames, n_tets, n, hd);
   for (int64_t i = 0; i < n; ++i) {
     double acc = 0.0;
-    for (index_t jj = tp_[i]; jj < tp_[i + 1]; ++jj) acc += tx[jj] * d[3 * tj[jj] + 2];
+    for (index_t jj = t_p[i]; jj < t_p[i + 1]; ++jj) acc += t_x[jj] * d[3 * t_j[jj] + 2];
     hd[3 * i + 2] += acc;
   }
   for (int64_t f = 0; f < n_fixed; ++f)
@@ -113,8 +113,8 @@ std::tuple<at::Tensor, at::Tensor> newton_pcg_cpu(
   for (int64_t k = 0; k < n_tets; ++k) check_tet_indices(tp + 4 * k, n, k);
   const double* frames[4] = {u.data_ptr<double>(), rv.data_ptr<double>(), ls.data_ptr<double>(),
                              la.data_ptr<double>()};
-  const double* gn = gn_.contiguous().data_ptr<double>();
-  auto eta_c = eta_.contiguous();
+  auto gn_c = gn_.contiguous(), eta_c = eta_.contiguous();
+  const double* gn = gn_c.data_ptr<double>();
   const double* eta = eta_c.data_ptr<double>();
 
   // The per-mesh loop of NewtonDirection._cg_batched: each mesh its own alpha, beta and
