@@ -154,7 +154,7 @@ def _kernel_args(n_fixed=0):
     FlipFreeGD([y], e.tets, d, energy=e, tol=1e-6, local_solve=False)
     _, g = e.energy_and_grad(x)
     frames = ops.sd_hessian_frames(x, e.tets, e.rest_inv, e.tet_weight)
-    _, t_ip, t_ix, t_x, _, vm, *factor = d._compiled_cg_args(g, frames)
+    _, (t_ip, t_ix, t_x, _, vm), factor = d._compiled_cg_args(g, frames)
     fixed = torch.arange(n_fixed, dtype=torch.int64)
     gn = torch.sqrt((g * g).sum()).reshape(1)
     return [g, e.tets, *frames, t_ip, t_ix, t_x, fixed, vm, gn, torch.full_like(gn, 1e-8),

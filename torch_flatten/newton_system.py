@@ -21,7 +21,7 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
-from .precondition import symmetric_ldl, symmetric_splu
+from .precondition import ldl_kernels, symmetric_ldl, symmetric_splu
 from .symmetric_dirichlet import sd_hessian_blocks
 
 __all__ = ["NewtonSystem", "factor_if_positive_definite"]
@@ -51,7 +51,7 @@ def factor_if_positive_definite(m: sp.spmatrix):
     SparseLDL` or ``scipy.sparse.linalg.SuperLU``), or None (indefinite, singular, or a
     row exchange).
     """
-    if _ext_kernels():
+    if ldl_kernels() is not None:
         return symmetric_ldl(m)
     try:
         lu = symmetric_splu(m)
@@ -61,14 +61,6 @@ def factor_if_positive_definite(m: sp.spmatrix):
         return None
     d = lu.U.diagonal()
     return lu if bool(np.all(np.isfinite(d)) and np.all(d > 0)) else None
-
-
-def _ext_kernels() -> bool:
-    """Whether the compiled factorisation (``nd_order``, ``ldl_factor``, ``lu_solve``) is
-    there."""
-    from . import _ext
-    cpu = torch.device("cpu")
-    return all(_ext.kernel(k, cpu) is not None for k in ("nd_order", "ldl_factor", "lu_solve"))
 
 
 class NewtonSystem:

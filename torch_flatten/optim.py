@@ -642,9 +642,10 @@ class NewtonDirection(LaplacianDirection):
         return p, its
 
     def _compiled_cg_args(self, g, eig):
-        """``(kernel, template CSR..., fixed, vert_mesh, LU factor...)`` for the compiled
-        CG (:meth:`_cg_compiled`), or None where it does not apply (no extension, CUDA, a
-        float32 model or solve, an AMG preconditioner)."""
+        """``(kernel, operands, factor)`` for the compiled CG (:meth:`_cg_compiled`):
+        ``operands`` the template term in CSR, the fixed vertices and ``vert_mesh``,
+        ``factor`` the LU factor's tensors; or None where it does not apply (no
+        extension, CUDA, a float32 model or solve, an AMG preconditioner)."""
         kernel = _newton_pcg_kernel()
         if (kernel is None or g.device.type != "cpu" or g.dtype != torch.float64
                 or eig[0].dtype != torch.float64):
@@ -659,17 +660,16 @@ class NewtonDirection(LaplacianDirection):
             self._pcg_operands = (*(torch.from_numpy(np.ascontiguousarray(a)) for a in
                                     (tpl.indptr, tpl.indices, tpl.data.astype(np.float64))),
                                   fixed, self.ctx.vert_mesh.to(torch.int64).contiguous())
-        return (kernel, *self._pcg_operands, *factor)
+        return kernel, self._pcg_operands, factor
 
     def _cg_compiled(self, args, g, eig, gn, eta):
         """:meth:`_cg_batched`'s loop (:meth:`_cg_one`'s for one mesh) as one call of
         ``newton_pcg`` (``args`` from :meth:`_compiled_cg_args`): the same operations,
         its sums in another order, so the same step to rounding."""
         t0 = time.perf_counter()
-        f = args[6:]
-        p, its = args[0](g.contiguous(), self.tets, *eig, *args[1:6],
-                         gn.double().contiguous(), eta.double().reshape(gn.shape).contiguous(),
-                         *f, int(self.cg_max), float(self.model_stop))
+        kernel, operands, factor = args
+        p, its = kernel(g.contiguous(), self.tets, *eig, *operands, gn.contiguous(),
+                        eta.contiguous(), *factor, int(self.cg_max), float(self.model_stop))
         self._tick("compiled_cg", t0)
         return p, int(its)
 

@@ -29,8 +29,8 @@ from .errors import ArgumentError
 
 __all__ = ["Preconditioner", "LUPreconditioner", "AMGPreconditioner", "PRECONDITIONERS",
            "AMG_MIN_VERTS", "NEWTON_AMG_MIN_VERTS", "check_preconditioner", "choose_preconditioner",
-           "make_preconditioner", "symmetric_splu", "symmetric_ldl", "SparseLDL", "dense_rows",
-           "symmetric_vcycle"]
+           "make_preconditioner", "symmetric_splu", "symmetric_ldl", "ldl_kernels", "SparseLDL",
+           "dense_rows", "symmetric_vcycle"]
 
 #: ``"auto"`` uses algebraic multigrid from this many rows (vertices) of ``P`` on, for
 #: the first-order directions (L-BFGS, ``"preconditioned"``), which apply it once a step.
@@ -106,9 +106,13 @@ class SparseLDL:
         b = np.asarray(b, dtype=np.float64)
         if b.ndim == 1:
             return self.solve(b[:, None])[:, 0]
-        if b.shape[1] > 16:
-            return _lu_reference_solve(self.factor, b)
-        return self._kernel(*self.factor, _tensor(np.ascontiguousarray(b))).numpy()
+        return _factor_solve(self._kernel, self.factor, b)
+
+
+def ldl_kernels():
+    """``(nd_order, ldl_factor, lu_solve)`` of the extension (CPU), or None without it:
+    whether :func:`symmetric_ldl` can factorise at all."""
+    return _cpu_kernels("nd_order", "ldl_factor", "lu_solve")
 
 
 def symmetric_ldl(m: sp.spmatrix) -> "SparseLDL | None":
@@ -116,7 +120,7 @@ def symmetric_ldl(m: sp.spmatrix) -> "SparseLDL | None":
     or where a pivot is not positive (``m`` not positive definite, by Sylvester's law of
     inertia: the factorisation does not pivot, so ``D > 0`` exactly when ``m`` is
     positive definite; up to rounding where it is nearly singular)."""
-    kernels = _cpu_kernels("nd_order", "ldl_factor", "lu_solve")
+    kernels = ldl_kernels()
     if kernels is None:
         return None
     nd, ldl, solve = kernels
@@ -155,13 +159,13 @@ class LUPreconditioner:
 
     def __init__(self, m: sp.spmatrix):
         self.n = m.shape[0]
-        ldl = symmetric_ldl(m)
+        self._kernel = _lu_solve_kernel() if self.n > 0 else None
+        ldl = None if self._kernel is None else symmetric_ldl(m)
         if ldl is not None:
-            self.nnz, self._kernel, self._factor = ldl.nnz, ldl._kernel, ldl.factor
+            self.nnz, self._factor = ldl.nnz, ldl.factor
             return
         lu = symmetric_splu(m)
         self.nnz = int(lu.L.nnz + lu.U.nnz)
-        self._kernel = _lu_solve_kernel() if self.n > 0 else None
         if self._kernel is None:
             self._lu = lu
         else:                                 # the factor in CSR for the compiled solve
@@ -178,9 +182,7 @@ class LUPreconditioner:
         b = np.asarray(b, dtype=np.float64)
         if self._kernel is None:
             return self._lu.solve(b)
-        if b.ndim != 2 or b.shape[1] > 16:    # shapes the kernel does not take
-            return _lu_reference_solve(self._factor, b)
-        return self._kernel(*self._factor, _tensor(np.ascontiguousarray(b))).numpy()
+        return _factor_solve(self._kernel, self._factor, b)
 
 
 class AMGPreconditioner:
@@ -425,6 +427,14 @@ def _strict_csr(m, n):
     off = ~on
     return (indptr, np.ascontiguousarray(m.indices[off]),
             np.ascontiguousarray(m.data[off], dtype=np.float64), diag)
+
+
+def _factor_solve(kernel, factor, b: np.ndarray) -> np.ndarray:
+    """``lu_solve`` of the float64 ``b`` with ``factor`` (its arguments), in scipy for the
+    shapes the kernel does not take (not (n, q), or q over 16)."""
+    if b.ndim != 2 or b.shape[1] > 16:
+        return _lu_reference_solve(factor, b)
+    return kernel(*factor, _tensor(np.ascontiguousarray(b))).numpy()
 
 
 def _lu_reference_solve(factor, b):
