@@ -158,10 +158,7 @@ class LaplacianDirection:
         n = lap.shape[0]
         d = lap.diagonal()
         eps = 1e-9 * float(d.mean())          # x/y translations are free: keep P regular
-        tpl = ctx.template_hessian
-        if tpl is None:
-            tpl = sp.diags(2.0 * (np.zeros(n) if ctx.vert_weight is None else ctx.vert_weight))
-        self._tpl, self._eps = tpl, eps
+        self._tpl, self._eps = _template_hessian(ctx, n), eps
         self._largest = (n if ctx.n_meshes == 1 else
                          int(torch.bincount(ctx.vert_mesh.cpu(), minlength=ctx.n_meshes).max()))
         self._precond, self._precond_lap = None, lap
@@ -453,7 +450,7 @@ class NewtonDirection(LaplacianDirection):
         if 3 * np.bincount(vm[free], minlength=ctx.n_meshes).max(initial=0) > self.direct_dofs:
             return None
         tm = e.tet_mesh.cpu()
-        tpl = None if ctx.template_hessian is None else sp.coo_matrix(ctx.template_hessian)
+        tpl = sp.coo_matrix(_template_hessian(ctx, e.n_verts))
         systems = []
         for b in range(ctx.n_meshes):
             tets_b = torch.nonzero(tm == b).reshape(-1)
@@ -750,6 +747,14 @@ def make_direction(method):
     except KeyError:
         raise ArgumentError("method", f"unknown method {method!r}; choose one of "
                                       f"{sorted(DIRECTIONS)}") from None
+
+
+def _template_hessian(ctx: DirectionContext, n: int) -> sp.spmatrix:
+    """The (n, n) Hessian of the template term in z: ``ctx.template_hessian``, or
+    ``2 diag(vert_weight)`` where the context has none."""
+    if ctx.template_hessian is not None:
+        return ctx.template_hessian
+    return sp.diags(2.0 * (np.zeros(n) if ctx.vert_weight is None else ctx.vert_weight))
 
 
 def _mesh_sum(values: torch.Tensor, index: torch.Tensor, n: int) -> torch.Tensor:
