@@ -13,10 +13,10 @@ from torch_flatten import phantoms as P
 from torch_flatten.errors import ArgumentError
 from torch_flatten.local_solve import _solve, concentrated_vertices, grow_region
 from torch_flatten.mesh import tet_signed_volumes
-from torch_flatten.optim import FlipFreeGD, NewtonDirection, energy_closure
+from torch_flatten.optim import FlipFreeGD, NewtonDirection
 
 from kernel_params import BACKENDS, use_backend
-from slab_energy import box_mesh, slab_energy
+from slab_energy import box_mesh, slab_energy, solve_from
 
 
 # ---- the pieces ----------------------------------------------------------------------------
@@ -248,13 +248,7 @@ def test_fixed_vertices_stay_put_through_local_solves(spur_input, monkeypatch):
     tf.flatten_mesh(**spur_input, max_iter=1)
     e, x0 = got["energy"], got["x0"]
     fixed = torch.arange(0, 40, 4)
-    x = x0.clone().requires_grad_(True)
-    opt = FlipFreeGD([x], e.tets, "newton", energy=e, tol=1e-4, fixed=fixed)
-    closure = energy_closure(e, x)
-    for _ in range(60):
-        opt.step(closure)
-        if not bool(opt.active.any()):
-            break
+    opt, x = solve_from(e, x0, "newton", tol=1e-4, max_steps=60, fixed=fixed)
     assert bool(opt.converged[0])
     assert int(opt.local.solves[0]) >= 1
     assert torch.equal(x.detach()[fixed], x0[fixed])
