@@ -284,6 +284,51 @@ def test_accepted_unit_steps_expand_while_the_energy_falls(expand):
         assert float(opt.history[0]["step"]) > 1     # the short step did grow
 
 
+class _ScaledNewton(_ShortStep):
+    """``alpha`` times the Newton step of ``E = sum |x - a|^2`` (``-g / 2``)."""
+
+    def __init__(self, alpha):
+        super().__init__(True)
+        self.alpha = alpha
+
+    def __call__(self, x, g):
+        return -0.5 * self.alpha * g
+
+
+@pytest.mark.parametrize("alpha, want_step, want_evals", [(1.0, 1.0, 2), (0.25, 4.0, 5)])
+def test_a_unit_step_is_doubled_only_where_a_quadratic_fit_says_it_pays(alpha, want_step,
+                                                                         want_evals):
+    """On a quadratic, ``p = alpha`` times Newton's step lowers E by ``(1 - alpha / 2)
+    |slope|`` at t = 1, and E(2) < E(1) exactly when alpha < 2/3.  Newton's own step (a
+    decrease of |slope| / 2, under EXPAND_MIN_DECREASE) is taken without a doubling trial:
+    one gradient and one energy evaluation.  A quarter step doubles to 4 (alpha t = 1, the
+    minimum), 8 (back at E(0)) refused: three trials more.  The map is a rigid shift, so
+    no tet bounds the step."""
+    v, t, _ = curved_slab_mesh(shape="flat", **SMALL)
+    tets = torch.from_numpy(t)
+    a = torch.from_numpy(v).clone()
+    a[:, 2] += 0.3
+    x = torch.from_numpy(v).clone().requires_grad_(True)
+    opt = tf.FlipFreeGD([x], tets, _ScaledNewton(alpha))
+    evals = []
+
+    def closure():
+        evals.append(torch.is_grad_enabled())
+        e = ((x - a) ** 2).sum()
+        if torch.is_grad_enabled():
+            e.backward()
+        return e
+
+    e0 = closure().item()
+    x.grad = None
+    evals.clear()
+    opt.step(closure)
+    assert float(opt.history[-1]["step"]) == want_step
+    assert len(evals) == want_evals
+    assert float(((x.detach() - a) ** 2).sum()) == pytest.approx(
+        e0 * (1 - alpha * want_step) ** 2, rel=1e-9)
+
+
 def test_relax_recovers_rigid_map_from_twist():
     v, t, _ = curved_slab_mesh(semi_axes=(30.0, 15.0), half_thickness=5.0, spacing=5.0,
                                layers=2, shape="flat")

@@ -869,6 +869,10 @@ class FlipFreeGD(torch.optim.Optimizer):
 
     # Doublings of an accepted unit step at most (x16), for directions with expand_step.
     MAX_EXPANSIONS = 4
+    # ... tried only where the unit step lowered the energy by at least this share of
+    # -slope (``_expand``: a quadratic through E(0), E'(0) and E(1) has E(2) < E(1)
+    # from 2/3).
+    EXPAND_MIN_DECREASE = 0.6
 
     def __init__(self, params, tets, direction="preconditioned", *, vert_mesh=None,
                  tet_mesh=None, n_meshes=1, laplacian=None, vert_weight=None, energy=None,
@@ -983,10 +987,17 @@ class FlipFreeGD(torch.optim.Optimizer):
         passing Armijo, so injectivity and descent hold as for the first trial) costs one
         energy evaluation a try.  Where 2t does not lower the energy, t stands.
 
+        Only where the unit step lowered the energy by at least ``EXPAND_MIN_DECREASE``
+        times ``-slope``: along ``p`` a quadratic through the energy and slope at 0 and
+        the energy at 1 is lower at 2 than at 1 exactly when that decrease is above 2/3
+        of ``-slope``.  Newton's own step on an accurate model lowers it by about 1/2,
+        and its doubling fails (the last iterations of every solve); only the crawl
+        above reads more.
+
         Returns ``(t, new_energy, moved)``; ``moved`` says whether ``x`` was written.
         """
         x = self.x
-        grow = accepted & (t >= 1)
+        grow = accepted & (t >= 1) & (energy - new_energy >= self.EXPAND_MIN_DECREASE * t * -slope)
         moved = False
         for _ in range(self.MAX_EXPANSIONS):
             t2 = t * 2.0
