@@ -42,6 +42,7 @@ TORCH_LIBRARY(torch_flatten_C, m) {
   m.def("ldl_factor(Tensor indptr, Tensor indices, Tensor data, Tensor order) -> (Tensor, "
         "Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor)");
   m.def("nd_order(Tensor indptr, Tensor indices, Tensor last, int leaf) -> Tensor");
+  m.def("sd_hessian_blocks(Tensor u, Tensor rv, Tensor lam_sym, Tensor lam_anti) -> Tensor");
 }
 
 extern "C" {

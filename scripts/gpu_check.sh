@@ -7,7 +7,8 @@
 # tests are the cuda params of tests/test_kernels.py -k frames).  The preconditioner's
 # kernels (amg_smooth_down, amg_smooth_up, nd_order, ldl_factor, lu_solve) and the
 # CPU Newton CG with that LU (newton_pcg) are CPU-only: the preconditioner runs on the CPU,
-# and a CUDA solve runs its CG in torch.  Logs and results go to $OUT (default
+# and a CUDA solve runs its CG in torch.  So are the Hessian blocks of the direct Newton
+# steps (sd_hessian_blocks), which only a CPU solve takes.  Logs and results go to $OUT (default
 # ./gpu_check_out).
 # Usage: OUT=/some/dir bash scripts/gpu_check.sh
 set -uo pipefail

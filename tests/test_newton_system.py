@@ -10,11 +10,13 @@ import torch
 
 from torch_flatten import ops
 from torch_flatten.errors import ArgumentError
-from torch_flatten.newton_system import NewtonSystem, factor_if_positive_definite
+from torch_flatten.newton_system import (NewtonSystem, factor_if_positive_definite,
+                                         hessian_blocks)
 from torch_flatten.optim import FlipFreeGD, NewtonDirection
 from torch_flatten.symmetric_dirichlet import (edge_matrices, sd_density_reference,
                                                sd_hessian_blocks, sd_hessian_vector_reference)
 
+from kernel_params import C, RTOL, requires_extension
 from slab_energy import dense_hessian, slab_energy, solve_from
 
 
@@ -65,6 +67,68 @@ def test_projected_blocks_are_psd_and_apply_as_the_hessian_vector_product():
     by_blocks = (blocks @ v[tets].reshape(-1, 12, 1)).reshape(-1, 3)  # separate tets
     want = sd_hessian_vector_reference(v, tets, *frames)
     assert torch.allclose(by_blocks, want[tets.reshape(-1)], atol=1e-11)
+
+
+@requires_extension
+@pytest.mark.parametrize("clamp", [False, True])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_compiled_blocks_are_the_reference_blocks_exactly_symmetric(dtype, clamp):
+    x, tets, rest_inv, w = _random_tets(50, seed=6)
+    frames = [f.to(dtype) for f in ops.sd_hessian_frames(x, tets, rest_inv, w, clamp=clamp)]
+    got = C.sd_hessian_blocks(*frames)
+    want = sd_hessian_blocks(*frames)
+    assert got.dtype == dtype and got.shape == (50, 12, 12)
+    scale = float(want.abs().max())
+    assert float((got - want).abs().max()) <= RTOL[dtype] * scale
+    assert torch.equal(got, got.transpose(1, 2))
+    assert torch.equal(hessian_blocks(*frames), got)          # the helper takes the kernel
+
+
+@requires_extension
+def test_compiled_blocks_empty_non_contiguous_and_bad_arguments():
+    x, tets, rest_inv, w = _random_tets(6, seed=7)
+    frames = ops.sd_hessian_frames(x, tets, rest_inv, w)
+    assert C.sd_hessian_blocks(*(f[:0] for f in frames)).shape == (0, 12, 12)
+    strided = [torch.stack([f, f], 1)[:, 0] for f in frames]     # every other tet's frames
+    assert not strided[0].is_contiguous()
+    assert torch.equal(C.sd_hessian_blocks(*strided), C.sd_hessian_blocks(*frames))
+    u, rv, ls, la = frames
+    with pytest.raises(RuntimeError, match="rv must be"):
+        C.sd_hessian_blocks(u, rv[:-1], ls, la)
+    with pytest.raises(RuntimeError, match="dtype of u"):
+        C.sd_hessian_blocks(u, rv, ls.float(), la)
+    with pytest.raises(RuntimeError, match="float32 or float64"):
+        C.sd_hessian_blocks(*(f.to(torch.int64) for f in frames))
+
+
+@pytest.mark.parametrize("fit_h", [False, True])
+def test_system_factor_solves_its_matrix_and_refuses_an_indefinite_one(fit_h):
+    """NewtonSystem.factor (the compiled factorisation straight from the blocks, its
+    ordering kept between calls) against its own matrix, exact and projected, and None
+    where factor_if_positive_definite of that matrix says it is not positive definite."""
+    e = _energy(fit_h)
+    n = e.n_verts
+    free = np.ones(n, dtype=bool)
+    free[[0, 5]] = False
+    system = NewtonSystem(e.tets, n, free, e.template_hessian())
+    gen = np.random.default_rng(1)
+    seen = set()
+    for seed, scale in ((1, 0.05), (2, 0.6), (3, 0.6)):
+        x = _deformed(e, seed=seed, scale=scale)
+        for clamp in (False, True):
+            blocks = hessian_blocks(*ops.sd_hessian_frames(x, e.tets, e.rest_inv,
+                                                           e.tet_weight, clamp=clamp))
+            m = system.matrix(blocks)
+            lu = system.factor(blocks)
+            assert (lu is None) == (factor_if_positive_definite(m) is None)
+            want_pd = bool(np.linalg.eigvalsh(m.toarray()).min() > 0)
+            assert (lu is not None) == want_pd
+            seen.add(want_pd)
+            if lu is not None:
+                b = gen.standard_normal(system.size)
+                r = m @ lu.solve(b) - b
+                assert np.abs(r).max() <= 1e-9 * np.abs(b).max()
+    assert seen == {True, False}                 # both outcomes were exercised
 
 
 def _energy(fit_h):
@@ -214,7 +278,7 @@ def test_a_system_that_cannot_be_factorised_falls_back_to_cg(monkeypatch):
     want = cg(x, g)
     d, _ = _direction_at(e, x, fixed, direct_dofs=10 ** 6)
     assert d._precond is None                                      # not factorised yet
-    monkeypatch.setattr(optim, "factor_if_positive_definite", lambda m: None)
+    monkeypatch.setattr(optim.NewtonSystem, "factor", lambda self, blocks: None)
     p = d(x, g)
     assert d.direct_steps == [] and d.cg_iterations == cg.cg_iterations
     assert d._precond is not None and d.preconditioner.name == cg.preconditioner.name

@@ -376,6 +376,7 @@ def _raw_kernel_args(name, device):
             "sd_energy_fused": (x, tets, rinv, w), "sd_energy_and_grad": (x, tets, rinv, w),
             "flip_free_step": (x, x, tets), "sd_hessian_vector": (x, tets, *frames),
             "sd_hessian_frames": (x, tets, rinv, w, True),
+            "sd_hessian_blocks": frames,
             "ldl_factor": (*csr, perm), "nd_order": (*csr[:2], torch.zeros(0, dtype=torch.int64), 8),
             "newton_pcg": (x.double(), tets, *(f.double() for f in frames), *none_n,
                            torch.zeros(0, dtype=torch.int64), torch.zeros(n, dtype=torch.int64),

@@ -21,10 +21,11 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
-from .precondition import ldl_kernels, symmetric_ldl, symmetric_splu
+from .precondition import (ND_LEAF, SparseLDL, dense_rows, ldl_kernels, symmetric_ldl,
+                           symmetric_splu)
 from .symmetric_dirichlet import sd_hessian_blocks
 
-__all__ = ["NewtonSystem", "factor_if_positive_definite"]
+__all__ = ["NewtonSystem", "factor_if_positive_definite", "hessian_blocks"]
 
 # Diagonal shift relative to the mean diagonal: x/y translations of a mesh without a
 # fixed vertex are free, as in the preconditioner.
@@ -61,6 +62,29 @@ def factor_if_positive_definite(m: sp.spmatrix):
         return None
     d = lu.U.diagonal()
     return lu if bool(np.all(np.isfinite(d)) and np.all(d > 0)) else None
+
+
+def hessian_blocks(u, rv, lam_sym, lam_anti) -> torch.Tensor:
+    """:func:`~torch_flatten.symmetric_dirichlet.sd_hessian_blocks` of frames made by
+    :func:`~torch_flatten.ops.sd_hessian_frames`: the compiled kernel on the CPU where the
+    extension is built (``csrc/sd_hessian_blocks``, each block exactly symmetric), else
+    the reference.  On a local solve's few hundred tets the reference's dozen tensor
+    operations cost about 1.4 ms, more than the factorisation; the kernel a few
+    microseconds.
+
+    Parameters
+    ----------
+    u, rv, lam_sym, lam_anti : (K, 3, 3) frames, one dtype and device.
+
+    Returns
+    -------
+    (K, 12, 12) blocks of their dtype.
+    """
+    from . import _ext
+    k = _ext.kernel("sd_hessian_blocks", u.device)
+    if k is not None:
+        return k(u, rv, lam_sym, lam_anti)
+    return sd_hessian_blocks(u, rv, lam_sym, lam_anti)
 
 
 class NewtonSystem:
@@ -103,23 +127,58 @@ class NewtonSystem:
         else:
             tr = tc = np.zeros(0, dtype=np.int64)
             tv = np.zeros(0)
-        # Keys in column-major order: np.unique sorts them into a CSC pattern.
-        key = np.concatenate([cols * n + rows, tc * n + tr])
+        # Keys in row-major order: np.unique sorts them into a CSR pattern (indices
+        # increasing in each row), the form the factorisation reads.  The whole diagonal
+        # is in it for the shift (a fitted h's x and y are in no tet).
+        diag = np.arange(n, dtype=np.int64) * (n + 1)
+        key = np.concatenate([rows * n + cols, tr * n + tc, diag])
         uniq, inv = np.unique(key, return_inverse=True)
         self._pos = inv[:len(rows)]
         self._nnz = len(uniq)
         self._indices = (uniq % max(n, 1)).astype(np.int32)
         self._indptr = np.concatenate([[0], np.cumsum(np.bincount(uniq // max(n, 1),
                                                                   minlength=n))]).astype(np.int32)
-        self._template = np.bincount(inv[len(rows):], weights=tv, minlength=self._nnz)
+        self._diag = inv[len(rows) + len(tr):]
+        self._template = np.bincount(inv[len(rows):len(rows) + len(tr)], weights=tv,
+                                     minlength=self._nnz)
+        self._order = None                     # the factorisation's ordering, found once
 
-    def matrix(self, blocks: torch.Tensor) -> sp.csc_matrix:
+    def values(self, blocks: torch.Tensor) -> np.ndarray:
+        """(nnz,) float64 entries, in the pattern's CSR order, of the matrix of
+        :meth:`matrix`."""
+        vals = blocks.detach().cpu().double().numpy().reshape(-1)[self._keep]
+        data = self._template + np.bincount(self._pos, weights=vals, minlength=self._nnz)
+        if self.size:
+            d = data[self._diag]
+            data[self._diag] = d + _SHIFT * float(d.mean())
+        return data
+
+    def matrix(self, blocks: torch.Tensor) -> sp.csr_matrix:
         """The (size, size) matrix of per-tet ``blocks`` (K, 12, 12) of this mesh's tets
         (:func:`~torch_flatten.symmetric_dirichlet.sd_hessian_blocks`), plus the
         template term and a diagonal shift of ``1e-9`` times the mean diagonal."""
-        vals = blocks.detach().cpu().double().numpy().reshape(-1)[self._keep]
-        data = self._template + np.bincount(self._pos, weights=vals, minlength=self._nnz)
-        m = sp.csc_matrix((data, self._indices, self._indptr), shape=(self.size, self.size))
-        if self.size:
-            m = m + sp.diags(np.full(self.size, _SHIFT * float(m.diagonal().mean())))
-        return m
+        return sp.csr_matrix((self.values(blocks), self._indices, self._indptr),
+                             shape=(self.size, self.size))
+
+    def factor(self, blocks: torch.Tensor):
+        """:func:`factor_if_positive_definite` of :meth:`matrix`: a factor whose
+        ``solve(b)`` gives the step, or None where the matrix is not positive definite.
+
+        With the extension the matrix is never built: its entries go to ``ldl_factor``
+        in this pattern, under a nested dissection ordering found at the first call
+        (the pattern is the same at every step), the factorisation and ordering of
+        :func:`~torch_flatten.precondition.symmetric_ldl`.
+        """
+        kernels = ldl_kernels()
+        if kernels is None or self.size == 0:
+            return factor_if_positive_definite(self.matrix(blocks))
+        nd, ldl, solve = kernels
+        indptr, indices = torch.from_numpy(self._indptr), torch.from_numpy(self._indices)
+        if self._order is None:
+            pattern = sp.csr_matrix((np.ones(self._nnz), self._indices, self._indptr),
+                                    shape=(self.size, self.size))
+            self._order = nd(indptr, indices, torch.from_numpy(dense_rows(pattern)),
+                             ND_LEAF)
+        *factor, info = ldl(indptr, indices, torch.from_numpy(self.values(blocks)),
+                            self._order)
+        return SparseLDL(tuple(factor), solve) if int(info) < 0 else None

@@ -24,10 +24,9 @@ from . import ops, precondition
 from .energy import WeightedLaplacian, per_mesh_sum
 from .errors import ArgumentError
 from .local_solve import LocalSolver
-from .newton_system import NewtonSystem, factor_if_positive_definite
+from .newton_system import NewtonSystem, hessian_blocks
 from .precondition import (AMGPreconditioner, LUPreconditioner, check_preconditioner,
                            make_preconditioner)
-from .symmetric_dirichlet import sd_hessian_blocks
 from .threads import one_blas_thread
 
 __all__ = ["FlipFreeGD", "Direction", "DirectionContext", "GradientDirection", "LaplacianDirection", "LBFGSDirection",
@@ -541,7 +540,7 @@ class NewtonDirection(LaplacianDirection):
                                               clamp=False)
         self._tick("eigensystem", t0)
         t0 = time.perf_counter()
-        blocks = sd_hessian_blocks(u, rv, ls, la)
+        blocks = hessian_blocks(u, rv, ls, la)
         p = torch.zeros(x.shape[0] * 3, dtype=torch.float64)
         gf = g.detach().cpu().double().reshape(-1).numpy()
         kinds = []
@@ -550,13 +549,12 @@ class NewtonDirection(LaplacianDirection):
                 kinds.append("none")
                 continue
             blocks_b = blocks[tets_b]
-            lu, kind = factor_if_positive_definite(system.matrix(blocks_b)), "exact"
+            lu, kind = system.factor(blocks_b), "exact"
             if lu is None:                    # projected: the tets with a negative twist
                 neg = torch.nonzero((la[tets_b] < 0).flatten(1).any(1)).reshape(-1)
                 k = tets_b[neg]                # their twists clamped at 0, as clamp=True
-                blocks_b[neg] = sd_hessian_blocks(u[k], rv[k], ls[k],
-                                                  torch.clamp(la[k], min=0.0))
-                lu, kind = factor_if_positive_definite(system.matrix(blocks_b)), "projected"
+                blocks_b[neg] = hessian_blocks(u[k], rv[k], ls[k], torch.clamp(la[k], min=0.0))
+                lu, kind = system.factor(blocks_b), "projected"
             if lu is None:
                 self._tick("direct", t0)
                 return None
