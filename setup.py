@@ -8,6 +8,10 @@ on plain torch.
 The translation units compile in parallel with ninja (``pip install ninja``; ``MAX_JOBS``
 caps the jobs) and without debug information (``-g0``: Python's own CFLAGS carry ``-g``,
 which nearly doubled the compile time).  Set ``TORCH_FLATTEN_DEBUG=1`` to keep ``-g``.
+``-fno-math-errno``: ``sqrt`` and the other math calls without the branch that sets
+``errno`` (which nothing reads); the same IEEE results, bitwise (every kernel's outputs
+compared on a 6,300-tet mesh), and GCC then vectorises the frames kernel's last lane loop
+(``csrc/sd_hessian_frames``: 4.6 -> 3.9 ms there, float32 3.6 -> 2.8 ms).
 """
 import glob
 import os
@@ -33,7 +37,8 @@ if os.environ.get("TORCH_FLATTEN_NO_EXT", "") in ("", "0"):
                                       and torch.version.cuda is not None))
         if cpp:
             debug = os.environ.get("TORCH_FLATTEN_DEBUG", "0") not in ("", "0")
-            extra = {"cxx": ["-O3", "-std=c++17", "-fopenmp"] + ([] if debug else ["-g0"])}
+            extra = {"cxx": ["-O3", "-std=c++17", "-fopenmp", "-fno-math-errno"]
+                     + ([] if debug else ["-g0"])}
             sources = cpp
             Ext = ce.CppExtension
             if with_cuda:

@@ -24,9 +24,11 @@
 #include "common/tet_math.h"
 
 // sqrt without errno: the same IEEE square root, without GCC's branch to libm (for errno)
-// after every call.  The lane functions carry the attribute and call the builtin directly,
-// since std::sqrt is compiled with the file's flags.  (GCC still does not vectorise the
-// lane loops, for their selects; the lanes give independent chains that the core
+// after every call.  setup.py compiles every file with -fno-math-errno, with which GCC
+// vectorises the last lane loop of frames_lanes (the U, s and eigenvalue formulas); the
+// attribute keeps the lane functions so in a build without the flag.  (The rotations stay
+// scalar: their select of a divisor could trap under -ftrapping-math, and vectorised two
+// wide without it they ran no faster; the lanes give independent chains that the core
 // overlaps.)
 #if defined(__GNUC__) && !defined(__clang__)
 #define TF_LANES __attribute__((optimize("no-math-errno")))
