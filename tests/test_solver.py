@@ -422,6 +422,36 @@ def test_energy_and_grad_equals_autograd_of_the_energy(bowl, fit_h, n):
     assert torch.allclose(grad, xr.grad, rtol=1e-11, atol=1e-13 * float(xr.grad.abs().max()))
 
 
+@pytest.mark.parametrize("fit_h,n", [(False, 1), (True, 1), (True, 2)])
+def test_line_search_energy_is_the_energy_and_grad_energy(bowl, fit_h, n):
+    """FlattenEnergy.value (the closure's energy under no_grad): for one float64 mesh
+    bitwise the energy that energy_and_grad gives at the same point (so a trial of step 0
+    would read no change), equal to self(x) to rounding, inf once a tet is inverted; a
+    batch and float32 take self(x) itself."""
+    v, t, _ = bowl
+    energy = _energy_of(v, t, fit_h, n)
+    g = torch.Generator().manual_seed(2)
+    # self(x) sums the same terms another way: on the fitted-h mesh it differs in the
+    # last bit at some of these points, where value() must not.
+    sums_differ = False
+    for _ in range(8):
+        x = energy.rest * 1.1 + 0.01 * torch.randn(energy.rest.shape, generator=g,
+                                                    dtype=torch.float64)
+        got = energy.value(x)
+        assert got.dtype == torch.float64 and got.shape == (n,)
+        assert torch.allclose(got, energy(x), rtol=1e-13)
+        if n == 1:
+            assert torch.equal(got, energy.energy_and_grad(x)[0])
+            sums_differ |= not torch.equal(energy(x), got)
+        else:
+            assert torch.equal(got, energy(x))
+    assert sums_differ or n > 1 or not fit_h
+    bad = x.clone()
+    k = energy.tets[0]
+    bad[k[0]] = 2 * bad[k[1:]].mean(0) - bad[k[0]]            # first tet through its face
+    assert bool(torch.isinf(energy.value(bad)[0]))
+
+
 def test_directions_follow_the_protocol_and_name_what_they_need(bowl):
     from torch_flatten.optim import DIRECTIONS, Direction
     for name, cls in DIRECTIONS.items():

@@ -207,6 +207,23 @@ class FlattenEnergy:
         solve's line search sees decreases down to the rounding of the per-tet terms."""
         return self.distortion(x) + self.template(x)
 
+    def value(self, x: torch.Tensor) -> torch.Tensor:
+        """(B,) float64 energies without autograd: the solver's line-search path.
+
+        One float64 mesh runs the fused kernel (:func:`torch_flatten.ops.sd_energy_fused`,
+        the weighted sum in one pass over the tets, no per-tet densities) and the template
+        term as :meth:`energy_and_grad` does, so a trial at the current point reads the
+        energy that :meth:`energy_and_grad` gave there, bitwise; a batch or a lower dtype
+        takes ``self(x)``.  ``inf`` where a tet of nonzero weight is inverted.
+        """
+        x = x.detach()
+        if self.n_meshes != 1 or x.dtype != torch.float64:
+            return self(x)
+        e_sd = ops.sd_energy_fused(x, self.tets, self.rest_inv, self.tet_weight)
+        r = x[:, 2] - self.targets(x)
+        return e_sd.reshape(1).double() + per_mesh_sum((self.vert_weight * r * r).double(),
+                                                       self.vert_mesh, self.n_meshes)
+
     def energy_and_grad(self, x: torch.Tensor):
         """(B,) float64 energies and their (N, 3) gradient w.r.t. ``x``, without autograd.
 

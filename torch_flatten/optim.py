@@ -727,12 +727,13 @@ def energy_closure(energy, x: torch.Tensor):
     """The closure :meth:`FlipFreeGD.step` takes for a
     :class:`~torch_flatten.energy.FlattenEnergy` at the parameter ``x``: with grad
     enabled, the fused energy and gradient in one pass (the gradient written to
-    ``x.grad``, no autograd graph); under ``no_grad``, the energy alone."""
+    ``x.grad``, no autograd graph); under ``no_grad``, the energy alone
+    (:meth:`~torch_flatten.energy.FlattenEnergy.value`)."""
     def closure():
         if torch.is_grad_enabled():
             e, x.grad = energy.energy_and_grad(x.detach())
             return e
-        return energy(x)
+        return energy.value(x)
     return closure
 
 
