@@ -68,9 +68,8 @@ def hessian_blocks(u, rv, lam_sym, lam_anti) -> torch.Tensor:
     """:func:`~torch_flatten.symmetric_dirichlet.sd_hessian_blocks` of frames made by
     :func:`~torch_flatten.ops.sd_hessian_frames`: the compiled kernel on the CPU where the
     extension is built (``csrc/sd_hessian_blocks``, each block exactly symmetric), else
-    the reference.  On a local solve's few hundred tets the reference's dozen tensor
-    operations cost about 1.4 ms, more than the factorisation; the kernel a few
-    microseconds.
+    the reference.  On a local solve's 382-tet region the reference's dozen tensor
+    operations cost about 1.4 ms, more than the factorisation; the kernel 0.4 ms.
 
     Parameters
     ----------
