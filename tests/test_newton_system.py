@@ -101,6 +101,23 @@ def test_compiled_blocks_empty_non_contiguous_and_bad_arguments():
         C.sd_hessian_blocks(*(f.to(torch.int64) for f in frames))
 
 
+def test_unique_keys_by_marks_equal_numpy_unique(monkeypatch):
+    """The marked table of newton_system._unique_keys gives np.unique's sorted values and
+    inverse exactly, with repeats, both ends of the range and one key; above the table
+    size it sorts."""
+    from torch_flatten import newton_system
+    gen = np.random.default_rng(3)
+    for bound, m in ((1, 5), (97, 400), (600 * 600, 50000)):
+        key = gen.integers(0, bound, m)
+        key[:2] = (0, bound - 1)
+        got, want = newton_system._unique_keys(key, bound), np.unique(key, return_inverse=True)
+        assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1].reshape(-1))
+    monkeypatch.setattr(newton_system, "_MARK_KEYS", 10)
+    key = gen.integers(0, 97, 400)
+    got, want = newton_system._unique_keys(key, 97), np.unique(key, return_inverse=True)
+    assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
+
+
 @pytest.mark.parametrize("fit_h", [False, True])
 def test_system_factor_solves_its_matrix_and_refuses_an_indefinite_one(fit_h):
     """NewtonSystem.factor (the compiled factorisation straight from the blocks, its

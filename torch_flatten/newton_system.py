@@ -86,6 +86,25 @@ def hessian_blocks(u, rv, lam_sym, lam_anti) -> torch.Tensor:
     return sd_hessian_blocks(u, rv, lam_sym, lam_anti)
 
 
+#: Key ranges up to which :func:`_unique_keys` marks a table instead of sorting (a local
+#: problem of 600 unknowns has 360,000 keys; np.unique took 5-17 ms there).
+_MARK_KEYS = 1 << 22
+
+
+def _unique_keys(key: np.ndarray, bound: int):
+    """``np.unique(key, return_inverse=True)`` for int64 keys in ``[0, bound)``: by a
+    table of ``bound`` marks where it is at most :data:`_MARK_KEYS` (the same sorted
+    values and inverse, in time linear in ``bound`` and ``len(key)``), else by sorting."""
+    if bound > _MARK_KEYS:
+        return np.unique(key, return_inverse=True)
+    mark = np.zeros(bound, dtype=bool)
+    mark[key] = True
+    uniq = np.flatnonzero(mark)
+    rank = np.zeros(bound, dtype=np.int64)
+    rank[uniq] = np.arange(len(uniq))
+    return uniq, rank[key]
+
+
 class NewtonSystem:
     """The Hessian of a symmetric Dirichlet plus template objective over the free
     coordinates of one mesh, as a sparse matrix with its pattern found once.
@@ -131,7 +150,7 @@ class NewtonSystem:
         # is in it for the shift (a fitted h's x and y are in no tet).
         diag = np.arange(n, dtype=np.int64) * (n + 1)
         key = np.concatenate([rows * n + cols, tr * n + tc, diag])
-        uniq, inv = np.unique(key, return_inverse=True)
+        uniq, inv = _unique_keys(key, n * n)
         self._pos = inv[:len(rows)]
         self._nnz = len(uniq)
         self._indices = (uniq % max(n, 1)).astype(np.int32)
