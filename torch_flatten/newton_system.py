@@ -132,11 +132,25 @@ class NewtonSystem:
         self.size = n = len(self.free_dofs)
         where = np.full(3 * n_verts, -1, dtype=np.int64)
         where[self.free_dofs] = np.arange(n)
-        dof = where[(t[:, :, None] * 3 + np.arange(3)).reshape(-1, 12)]
-        rows = np.repeat(dof, 12, axis=1).reshape(-1)
-        cols = np.tile(dof, (1, 12)).reshape(-1)
-        self._keep = np.flatnonzero((rows >= 0) & (cols >= 0))
-        rows, cols = rows[self._keep], cols[self._keep]
+        # A block's entries couple two free vertices in 3 x 3: found per vertex pair (16 a
+        # tet), then spread to the pair's nine unknowns.
+        nf = int(free.sum())
+        vert = np.full(n_verts, -1, dtype=np.int64)
+        vert[free] = np.arange(nf)
+        ft = vert[t]
+        vi, vj = np.repeat(ft, 4, axis=1).reshape(-1), np.tile(ft, (1, 4)).reshape(-1)
+        pair = np.flatnonzero((vi >= 0) & (vj >= 0))            # k * 16 + 4 v + w
+        puniq, pinv = _unique_keys(vi[pair] * nf + vj[pair], nf * nf)
+        three = np.arange(3)
+        shape = (len(puniq), 3, 3)                                 # 9 per distinct pair
+        rows = np.broadcast_to((3 * (puniq // max(nf, 1)))[:, None, None]
+                               + three[None, :, None], shape).reshape(-1)
+        cols = np.broadcast_to((3 * (puniq % max(nf, 1)))[:, None, None]
+                               + three[None, None, :], shape).reshape(-1)
+        k, vw = pair // 16, pair % 16
+        corner = 36 * (vw // 4) + 3 * (vw % 4)                     # (3v) * 12 + 3w
+        self._keep = ((144 * k + corner)[:, None, None] + 12 * three[None, :, None]
+                      + three[None, None, :]).reshape(-1)
         if template_hessian is not None:
             tpl = sp.coo_matrix(template_hessian)
             tr, tc = where[3 * tpl.row + 2], where[3 * tpl.col + 2]
@@ -151,7 +165,7 @@ class NewtonSystem:
         diag = np.arange(n, dtype=np.int64) * (n + 1)
         key = np.concatenate([rows * n + cols, tr * n + tc, diag])
         uniq, inv = _unique_keys(key, n * n)
-        self._pos = inv[:len(rows)]
+        self._pos = inv[:len(rows)].reshape(-1, 9)[pinv].reshape(-1)
         self._nnz = len(uniq)
         self._indices = (uniq % max(n, 1)).astype(np.int32)
         self._indptr = np.concatenate([[0], np.cumsum(np.bincount(uniq // max(n, 1),
