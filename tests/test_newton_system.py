@@ -95,7 +95,7 @@ def test_compiled_blocks_empty_non_contiguous_and_bad_arguments():
     u, rv, ls, la = frames
     with pytest.raises(RuntimeError, match="rv must be"):
         C.sd_hessian_blocks(u, rv[:-1], ls, la)
-    with pytest.raises(RuntimeError, match="dtype of u"):
+    with pytest.raises(RuntimeError, match="lam_sym dtype must match u"):
         C.sd_hessian_blocks(u, rv, ls.float(), la)
     with pytest.raises(RuntimeError, match="float32 or float64"):
         C.sd_hessian_blocks(*(f.to(torch.int64) for f in frames))

@@ -11,28 +11,13 @@
 
 #include <cstdint>
 
+#include "sd_hessian_vector/sd_hessian_vector.h"  // check_frame_tensors
+
 namespace torch_flatten {
 namespace {
 
 constexpr const char* kOp = "sd_hessian_blocks";
 constexpr int64_t kGrain = 256;
-
-void check_frames(const at::Tensor& u, const at::Tensor& rv, const at::Tensor& ls,
-                  const at::Tensor& la) {
-  const at::Tensor* fr[4] = {&u, &rv, &ls, &la};
-  const char* names[4] = {"u", "rv", "lam_sym", "lam_anti"};
-  TORCH_CHECK(u.scalar_type() == at::kFloat || u.scalar_type() == at::kDouble, kOp,
-              ": u must be float32 or float64, got ", u.scalar_type());
-  for (int i = 0; i < 4; ++i) {
-    const at::Tensor& f = *fr[i];
-    TORCH_CHECK(f.dim() == 3 && f.size(0) == u.size(0) && f.size(1) == 3 && f.size(2) == 3,
-                kOp, ": ", names[i], " must be (K, 3, 3) with K = ", u.size(0), ", got ",
-                f.sizes());
-    TORCH_CHECK(f.scalar_type() == u.scalar_type(), kOp, ": ", names[i],
-                " must have the dtype of u (", u.scalar_type(), "), got ", f.scalar_type());
-    TORCH_CHECK(f.device().is_cpu(), kOp, ": ", names[i], " must be on the CPU");
-  }
-}
 
 // The block of one tet (see sd_hessian_blocks.h) into h (144, row-major).
 template <typename T>
@@ -66,7 +51,11 @@ void block_of(const T* u, const T* rv, const T* ls, const T* la, T* h) {
 
 at::Tensor sd_hessian_blocks_cpu(const at::Tensor& u_, const at::Tensor& rv_,
                                  const at::Tensor& ls_, const at::Tensor& la_) {
-  check_frames(u_, rv_, ls_, la_);
+  TORCH_CHECK(u_.scalar_type() == at::kFloat || u_.scalar_type() == at::kDouble, kOp,
+              ": u must be float32 or float64, got ", u_.scalar_type());
+  TORCH_CHECK(u_.device().is_cpu(), kOp, ": u must be on the CPU");
+  TORCH_CHECK(u_.dim() == 3, kOp, ": u must be (K, 3, 3), got ", u_.sizes());
+  check_frame_tensors(u_, rv_, ls_, la_, u_.size(0), u_, "u", kOp);
   auto u = u_.contiguous();
   auto rv = rv_.contiguous();
   auto ls = ls_.contiguous();

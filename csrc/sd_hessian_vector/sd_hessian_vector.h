@@ -64,6 +64,24 @@ TF_HD void sd_hvp_corners(const scalar_t e[3][3], const scalar_t u[3][3],
 
 }  // namespace tet
 
+// The four frames of sd_hessian_frames: each (K, 3, 3), of the dtype and device of `like`
+// (named `like_name` in the error).
+inline void check_frame_tensors(const at::Tensor& u, const at::Tensor& rv,
+                                const at::Tensor& lam_sym, const at::Tensor& lam_anti,
+                                int64_t k, const at::Tensor& like, const char* like_name,
+                                const char* what) {
+  const at::Tensor* frames[4] = {&u, &rv, &lam_sym, &lam_anti};
+  const char* names[4] = {"u", "rv", "lam_sym", "lam_anti"};
+  for (int i = 0; i < 4; ++i) {
+    const at::Tensor& f = *frames[i];
+    TORCH_CHECK(f.dim() == 3 && f.size(0) == k && f.size(1) == 3 && f.size(2) == 3,
+                what, ": ", names[i], " must be (K, 3, 3), got ", f.sizes());
+    TORCH_CHECK(f.scalar_type() == like.scalar_type(), what, ": ", names[i],
+                " dtype must match ", like_name);
+    TORCH_CHECK(f.device() == like.device(), what, ": all tensors must be on one device");
+  }
+}
+
 // Shape / dtype / device checks, run first by the CPU and CUDA entry points.
 inline void check_hvp_args(const at::Tensor& v, const at::Tensor& tets, const at::Tensor& u,
                            const at::Tensor& rv, const at::Tensor& lam_sym,
@@ -76,16 +94,7 @@ inline void check_hvp_args(const at::Tensor& v, const at::Tensor& tets, const at
               tets.sizes());
   TORCH_CHECK(tets.scalar_type() == at::kLong, what, ": tets must be int64");
   TORCH_CHECK(tets.device() == v.device(), what, ": all tensors must be on one device");
-  const at::Tensor* frames[4] = {&u, &rv, &lam_sym, &lam_anti};
-  const char* names[4] = {"u", "rv", "lam_sym", "lam_anti"};
-  for (int i = 0; i < 4; ++i) {
-    const at::Tensor& f = *frames[i];
-    TORCH_CHECK(f.dim() == 3 && f.size(0) == tets.size(0) && f.size(1) == 3 && f.size(2) == 3,
-                what, ": ", names[i], " must be (K, 3, 3), got ", f.sizes());
-    TORCH_CHECK(f.scalar_type() == v.scalar_type(), what, ": ", names[i],
-                " dtype must match v");
-    TORCH_CHECK(f.device() == v.device(), what, ": all tensors must be on one device");
-  }
+  check_frame_tensors(u, rv, lam_sym, lam_anti, tets.size(0), v, "v", what);
 }
 
 }  // namespace torch_flatten
