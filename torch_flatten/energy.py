@@ -220,9 +220,15 @@ class FlattenEnergy:
         if self.n_meshes != 1 or x.dtype != torch.float64:
             return self(x)
         e_sd = ops.sd_energy_fused(x, self.tets, self.rest_inv, self.tet_weight)
+        return e_sd.reshape(1).double() + self._template_term(x)[1]
+
+    def _template_term(self, x: torch.Tensor):
+        """``r = z - target`` (N,) and the (B,) float64 template energy
+        ``sum_m w_m r_m^2``: the one sum that :meth:`energy_and_grad` and :meth:`value`
+        add to the tets' (so their energies agree bitwise)."""
         r = x[:, 2] - self.targets(x)
-        return e_sd.reshape(1).double() + per_mesh_sum((self.vert_weight * r * r).double(),
-                                                       self.vert_mesh, self.n_meshes)
+        return r, per_mesh_sum((self.vert_weight * r * r).double(), self.vert_mesh,
+                               self.n_meshes)
 
     def energy_and_grad(self, x: torch.Tensor):
         """(B,) float64 energies and their (N, 3) gradient w.r.t. ``x``, without autograd.
@@ -244,9 +250,8 @@ class FlattenEnergy:
             d = ops.sd_density(x, self.tets, self.rest_inv)
             e_sd = per_mesh_sum((self.tet_weight * d).double(), self.tet_mesh, self.n_meshes)
             g = ops.sd_density_backward(self.tet_weight, x, self.tets, self.rest_inv)
-        tgt = self.targets(x)
-        r = x[:, 2] - tgt
-        e = e_sd + per_mesh_sum((self.vert_weight * r * r).double(), self.vert_mesh, self.n_meshes)
+        r, e_tpl = self._template_term(x)
+        e = e_sd + e_tpl
         gz = 2.0 * self.vert_weight * r
         g[:, 2] += gz
         if self.h_row is not None:            # target = side_sign * h: d/dh = -side_sign * gz
