@@ -21,8 +21,7 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
-from .precondition import (ND_LEAF, SparseLDL, dense_rows, ldl_kernels, symmetric_ldl,
-                           symmetric_splu)
+from .precondition import ldl_kernels, ldl_of, ldl_order, symmetric_ldl, symmetric_splu
 from .symmetric_dirichlet import sd_hessian_blocks
 
 __all__ = ["NewtonSystem", "factor_if_positive_definite", "hessian_blocks"]
@@ -201,16 +200,9 @@ class NewtonSystem:
         (the pattern is the same at every step), the factorisation and ordering of
         :func:`~torch_flatten.precondition.symmetric_ldl`.
         """
-        kernels = ldl_kernels()
-        if kernels is None or self.size == 0:
+        if ldl_kernels() is None or self.size == 0:
             return factor_if_positive_definite(self.matrix(blocks))
-        nd, ldl, solve = kernels
         indptr, indices = torch.from_numpy(self._indptr), torch.from_numpy(self._indices)
         if self._order is None:
-            pattern = sp.csr_matrix((np.ones(self._nnz), self._indices, self._indptr),
-                                    shape=(self.size, self.size))
-            self._order = nd(indptr, indices, torch.from_numpy(dense_rows(pattern)),
-                             ND_LEAF)
-        *factor, info = ldl(indptr, indices, torch.from_numpy(self.values(blocks)),
-                            self._order)
-        return SparseLDL(tuple(factor), solve) if int(info) < 0 else None
+            self._order = ldl_order(indptr, indices)
+        return ldl_of(indptr, indices, torch.from_numpy(self.values(blocks)), self._order)

@@ -29,8 +29,8 @@ from .errors import ArgumentError
 
 __all__ = ["Preconditioner", "LUPreconditioner", "AMGPreconditioner", "PRECONDITIONERS",
            "AMG_MIN_VERTS", "NEWTON_AMG_MIN_VERTS", "check_preconditioner", "choose_preconditioner",
-           "make_preconditioner", "symmetric_splu", "symmetric_ldl", "ldl_kernels", "SparseLDL",
-           "dense_rows", "symmetric_vcycle"]
+           "make_preconditioner", "symmetric_splu", "symmetric_ldl", "ldl_kernels", "ldl_order",
+           "ldl_of", "SparseLDL", "dense_rows", "symmetric_vcycle"]
 
 #: ``"auto"`` uses algebraic multigrid from this many rows (vertices) of ``P`` on, for
 #: the first-order directions (L-BFGS, ``"preconditioned"``), which apply it once a step.
@@ -78,9 +78,14 @@ def dense_rows(m: sp.csr_matrix) -> np.ndarray:
     """Rows with many more non-zeros than the others (over 16 times the median, and over
     64): the fitted-``h`` row of the template term, which couples to every fetal and
     maternal vertex.  Orderings and coarsenings set them apart."""
-    row_nnz = np.diff(m.indptr)
-    n = m.shape[0]
-    return np.flatnonzero(row_nnz > max(64, 16 * int(np.median(row_nnz)) if n else 64))
+    return _dense_rows(m.indptr)
+
+
+def _dense_rows(indptr: np.ndarray) -> np.ndarray:
+    """:func:`dense_rows` of the CSR pattern ``indptr``."""
+    row_nnz = np.diff(indptr)
+    return np.flatnonzero(row_nnz > max(64, 16 * int(np.median(row_nnz)) if len(row_nnz)
+                                        else 64))
 
 
 class SparseLDL:
@@ -120,16 +125,30 @@ def symmetric_ldl(m: sp.spmatrix) -> "SparseLDL | None":
     or where a pivot is not positive (``m`` not positive definite, by Sylvester's law of
     inertia: the factorisation does not pivot, so ``D > 0`` exactly when ``m`` is
     positive definite; up to rounding where it is nearly singular)."""
-    kernels = ldl_kernels()
-    if kernels is None:
+    if ldl_kernels() is None:
         return None
-    nd, ldl, solve = kernels
     m = sp.csr_matrix(m)
     if m.shape[0] == 0:
         return None
     indptr, indices = _tensor(m.indptr), _tensor(m.indices)
-    order = nd(indptr, indices, _tensor(dense_rows(m).astype(np.int64)), ND_LEAF)
-    *factor, info = ldl(indptr, indices, _tensor(m.data.astype(np.float64)), order)
+    return ldl_of(indptr, indices, _tensor(m.data.astype(np.float64)),
+                  ldl_order(indptr, indices))
+
+
+def ldl_order(indptr, indices):
+    """The elimination order of :func:`symmetric_ldl` for a CSR pattern (CPU tensors,
+    int32 or int64): nested dissection (``nd_order``, parts of :data:`ND_LEAF`), the
+    dense rows (:func:`dense_rows`) last; (n,) int64.  Needs the extension."""
+    nd = ldl_kernels()[0]
+    return nd(indptr, indices, _tensor(_dense_rows(indptr.numpy()).astype(np.int64)), ND_LEAF)
+
+
+def ldl_of(indptr, indices, data, order) -> "SparseLDL | None":
+    """:class:`SparseLDL` of the symmetric CSR matrix (``indptr``, ``indices``, float64
+    ``data``, CPU tensors) under ``order``, or None where a pivot is not positive (see
+    :func:`symmetric_ldl`).  Needs the extension."""
+    _, ldl, solve = ldl_kernels()
+    *factor, info = ldl(indptr, indices, data, order)
     return SparseLDL(tuple(factor), solve) if int(info) < 0 else None
 
 
