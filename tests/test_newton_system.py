@@ -295,8 +295,43 @@ def test_a_system_that_cannot_be_factorised_falls_back_to_cg(monkeypatch):
     want = cg(x, g)
     d, _ = _direction_at(e, x, fixed, direct_dofs=10 ** 6)
     assert d._precond is None                                      # not factorised yet
+    assert d.ctx.laplacian is None                                 # nor the Laplacian built
+    assert cg.ctx.laplacian is not None
     monkeypatch.setattr(optim.NewtonSystem, "factor", lambda self, blocks: None)
     p = d(x, g)
     assert d.direct_steps == [] and d.cg_iterations == cg.cg_iterations
     assert d._precond is not None and d.preconditioner.name == cg.preconditioner.name
+    assert (d.ctx.laplacian != cg.ctx.laplacian).nnz == 0
     assert torch.equal(p, want)
+
+
+def test_a_direction_that_reads_the_laplacian_directly_still_gets_it():
+    """The Laplacian is left to ``DirectionContext.rest_laplacian`` only for a direction
+    that says so (``lazy_laplacian``); one that reads ``ctx.laplacian`` in ``setup`` (the
+    protocol before it) finds it there, the energy's."""
+    e = _energy(False)
+    seen = {}
+
+    class Reads:
+        name, unit_step, needs_laplacian, needs_energy = "reads", True, True, False
+
+        def setup(self, ctx):
+            seen["lap"] = ctx.laplacian
+
+        def __call__(self, x, g):
+            return -g
+
+        def update(self, s, y, accepted):
+            pass
+
+        def reset(self, meshes):
+            pass
+
+    y = e.rest.clone().requires_grad_(True)
+    FlipFreeGD([y], e.tets, Reads(), energy=e, tol=1e-6)
+    assert sp.issparse(seen["lap"]) and (seen["lap"] != e.laplacian()).nnz == 0
+    d = NewtonDirection(direct_dofs=10 ** 6)
+    FlipFreeGD([e.rest.clone().requires_grad_(True)], e.tets, d, energy=e, tol=1e-6,
+               fixed=torch.tensor([0]), local_solve=False)
+    assert d.ctx.laplacian is None
+    assert (d.ctx.rest_laplacian() != e.laplacian()).nnz == 0 and d.ctx.laplacian is not None

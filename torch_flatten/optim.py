@@ -43,7 +43,9 @@ class DirectionContext:
     ----------
     vert_mesh : (N,) int64 mesh index of each vertex.
     n_meshes : number of meshes B.
-    laplacian : (N, N) rest Laplacian (scipy); set when ``direction.needs_laplacian``.
+    laplacian : (N, N) rest Laplacian (scipy); set when ``direction.needs_laplacian``,
+        except for a direction with ``lazy_laplacian`` given an energy and no Laplacian:
+        then None until :meth:`rest_laplacian` builds it.
     vert_weight : (N,) float64 numpy template weights (zeros without a template term).
     template_hessian : (N, N) Hessian of the template term in z (scipy), or None (then
         ``2 diag(vert_weight)``).
@@ -66,6 +68,15 @@ class DirectionContext:
     preconditioner: str = "auto"
     tol: float = 0.0
 
+    def rest_laplacian(self) -> sp.spmatrix:
+        """(N, N) ``laplacian``, built from ``energy`` on the first call where it was left
+        None (a direct Newton solve never needs it)."""
+        if self.laplacian is None:
+            if self.energy is None:
+                raise ArgumentError("laplacian", "the direction needs the rest laplacian")
+            self.laplacian = self.energy.laplacian()
+        return self.laplacian
+
 
 @runtime_checkable
 class Direction(Protocol):
@@ -80,6 +91,8 @@ class Direction(Protocol):
     meshes.  ``timings`` (seconds by phase) is read by the profile, when present.
     ``expand_step`` (optional, default False) lets the line search double an accepted
     unit step while the energy keeps falling (:meth:`FlipFreeGD._expand`).
+    ``lazy_laplacian`` (optional, default False) says that ``setup`` reads the Laplacian
+    through :meth:`DirectionContext.rest_laplacian`, so an energy's is built only if used.
     """
 
     name: str
@@ -144,6 +157,7 @@ class LaplacianDirection:
     name = "preconditioned"
     unit_step = True
     needs_laplacian = True
+    lazy_laplacian = True
     needs_energy = False
 
     def __init__(self, scale: float = 8.0):
@@ -153,17 +167,13 @@ class LaplacianDirection:
         self.ctx = ctx
         self.timings = {}
         t0 = time.perf_counter()
-        lap = ctx.laplacian * self.scale
-        n = lap.shape[0]
-        d = lap.diagonal()
-        eps = 1e-9 * float(d.mean())          # x/y translations are free: keep P regular
-        self._tpl, self._eps = _template_hessian(ctx, n), eps
+        n = ctx.vert_mesh.shape[0]
+        self._tpl, self._eps = _template_hessian(ctx, n), None
         self._largest = (n if ctx.n_meshes == 1 else
                          int(torch.bincount(ctx.vert_mesh.cpu(), minlength=ctx.n_meshes).max()))
-        self._precond, self._precond_lap = None, lap
+        self._precond = None
         if not self._defer_factorisation(ctx):
             self._factorise()
-            self._precond_lap = None
         self._tick("factorisation", t0)
 
     def _defer_factorisation(self, ctx) -> bool:
@@ -171,8 +181,8 @@ class LaplacianDirection:
         return False
 
     def _factorise(self):
-        self._precond = make_preconditioner(self.ctx.preconditioner,
-                                            self._metric(self._precond_lap),
+        lap = self.ctx.rest_laplacian() * self.scale
+        self._precond = make_preconditioner(self.ctx.preconditioner, self._metric(lap),
                                             self._amg_min_verts(), size=self._largest)
 
     @property
@@ -191,6 +201,8 @@ class LaplacianDirection:
     def _metric(self, lap):
         """``P = lap + T + eps I`` (identity rows at fixed vertices), CSR."""
         n = lap.shape[0]
+        if self._eps is None:                 # x/y translations are free: keep P regular
+            self._eps = 1e-9 * float(self.scale * self.ctx.rest_laplacian().diagonal().mean())
         m = (lap + self._tpl + sp.diags(np.full(n, self._eps))).tocsr()
         if self.ctx.fixed is not None:
             m = _identity_rows(m, self.ctx.fixed)
@@ -907,10 +919,11 @@ class FlipFreeGD(torch.optim.Optimizer):
         tpl = None
         if needs_lap:
             if energy is not None:
-                laplacian = energy.laplacian() if laplacian is None else laplacian
+                if laplacian is None and not getattr(dirn, "lazy_laplacian", False):
+                    laplacian = energy.laplacian()
                 vert_weight = energy.vert_weight if vert_weight is None else vert_weight
                 tpl = energy.template_hessian()
-            if laplacian is None:
+            elif laplacian is None:
                 raise ArgumentError("laplacian", f"direction {dirn.name!r} needs the rest laplacian")
         ctx = DirectionContext(
             vert_mesh=self.vert_mesh, n_meshes=self.n_meshes,
