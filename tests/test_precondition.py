@@ -291,6 +291,21 @@ def test_compiled_v_cycle_equals_the_python_one(bowl, monkeypatch, q, sweeps):
 
 
 @requires_extension
+def test_the_cycle_on_tensors_made_once_is_symmetric_vcycles(bowl):
+    # The preconditioner converts its levels to tensors on the first application and
+    # keeps them: the same cycle as symmetric_vcycle on the scipy levels, to the bit, for
+    # the hierarchy it was built with and for a reweighted one (whose tensors are its own).
+    m0, m1 = _reweighted_metric(*bowl[:2], seed=3)
+    amg = pc.AMGPreconditioner(m0)
+    b = _rhs(m0.shape[0], 4)
+    for prec in (amg, amg.reweighted(m1), amg):
+        want = pc.symmetric_vcycle(prec.levels[:-1], lambda r: prec._coarse @ r, b)
+        assert np.array_equal(prec._vcycle(b), want)
+        assert prec._level_tensors and len(prec._level_tensors) == len(prec.levels) - 1
+    assert not np.array_equal(amg.reweighted(m1)._vcycle(b), amg._vcycle(b))
+
+
+@requires_extension
 @pytest.mark.parametrize("index_dtype", [np.int32, np.int64])
 def test_compiled_level_is_gauss_seidel_and_the_residual(index_dtype):
     # One level by hand: forward sweep x_i = (b_i - sum_{j != i} a_ij x_j) / a_ii in row

@@ -265,6 +265,7 @@ class AMGPreconditioner:
             np.random.set_state(state)
         self.levels = [(lv.A.tocsr(), _csr_or_none(getattr(lv, "P", None)),
                         _csr_or_none(getattr(lv, "R", None))) for lv in ml.levels]
+        self._level_tensors = None
         self._coarse = _coarse_inverse(self.levels[-1][0].toarray())
         self.operator_complexity = float(ml.operator_complexity())
         self._schur(a)
@@ -322,7 +323,7 @@ class AMGPreconditioner:
             a = (r @ a @ p).tocsr()
         a.sort_indices()
         levels.append((a, None, None))
-        new.levels = levels
+        new.levels, new._level_tensors = levels, None
         new._coarse = _coarse_inverse(a.toarray())
         new._schur(fine)
         return new
@@ -351,7 +352,16 @@ class AMGPreconditioner:
         return w
 
     def _vcycle(self, b: np.ndarray) -> np.ndarray:
-        """One V-cycle from zero for (n, q) ``b``; returns (n, q) float64."""
+        """One V-cycle from zero for (n, q) ``b``; returns (n, q) float64.  The compiled
+        path takes the levels' arrays as tensors made once (the same cycle as
+        :func:`symmetric_vcycle`'s, without converting them at every application)."""
+        kernels = _vcycle_kernels()
+        if kernels is not None and 0 < np.shape(b)[1] <= 16:
+            if self._level_tensors is None:
+                self._level_tensors = _level_tensors(self.levels[:-1]) or ()
+            if self._level_tensors or len(self.levels) == 1:
+                return _vcycle_compiled(kernels, self._level_tensors,
+                                        lambda r: self._coarse @ r, b, self.sweeps)
         return symmetric_vcycle(self.levels[:-1], lambda r: self._coarse @ r, b, self.sweeps)
 
     def solve(self, b: np.ndarray) -> np.ndarray:
@@ -366,7 +376,9 @@ class AMGPreconditioner:
         u = self._vcycle(bi)
         rhs = b[self.dense] - self._c.T @ u
         y = np.linalg.solve(self._s_chol.T, np.linalg.solve(self._s_chol, rhs))
-        x = u - self._w @ y
+        # One dense row (a fitted h): w y is an outer product, the same numbers as the
+        # matrix product without its overhead.
+        x = u - (self._w * y if y.shape[0] == 1 else self._w @ y)
         x[self.dense] = y
         return x
 
@@ -394,9 +406,10 @@ def symmetric_vcycle(levels, coarse_solve, b: np.ndarray, sweeps: int = 1) -> np
     (n, q) C-contiguous float64.
     """
     kernels = _vcycle_kernels()
-    if kernels is not None and 0 < np.shape(b)[1] <= 16 and all(
-            _csr_ok(m) for level in levels for m in level):
-        return _vcycle_compiled(kernels, levels, coarse_solve, b, sweeps)
+    if kernels is not None and 0 < np.shape(b)[1] <= 16:
+        tensors = _level_tensors(levels)
+        if tensors is not None:
+            return _vcycle_compiled(kernels, tensors, coarse_solve, b, sweeps)
     return _vcycle_python(levels, coarse_solve, b, sweeps)
 
 
@@ -491,18 +504,28 @@ def _csr_tensors(m):
     return tuple(_tensor(a) for a in (m.indptr, m.indices, m.data))
 
 
+def _level_tensors(levels):
+    """``[(A, P, R), ...]`` with each matrix as its three CSR tensors
+    (:func:`_csr_tensors`), or None where some matrix is not a CSR the kernels take."""
+    if not all(_csr_ok(m) for level in levels for m in level):
+        return None
+    return [tuple(_csr_tensors(m) for m in level) for level in levels]
+
+
 def _vcycle_compiled(kernels, levels, coarse_solve, b, sweeps):
+    """The V-cycle of :func:`symmetric_vcycle` with the compiled kernels; ``levels`` as
+    :func:`_level_tensors` gives them."""
     import torch
     down, up = kernels
     rhs = [_tensor(np.ascontiguousarray(b, dtype=np.float64))]
     xs = []
     for a, _, r in levels:
-        x, rc = down(*_csr_tensors(a), *_csr_tensors(r), rhs[-1], int(sweeps))
+        x, rc = down(*a, *r, rhs[-1], int(sweeps))
         xs.append(x)
         rhs.append(rc)
     e = torch.from_numpy(np.ascontiguousarray(coarse_solve(rhs[-1].numpy()), dtype=np.float64))
     for (a, p, _), x, bb in zip(reversed(levels), reversed(xs), reversed(rhs[:-1])):
-        e = up(*_csr_tensors(a), *_csr_tensors(p), x, e, bb, int(sweeps))
+        e = up(*a, *p, x, e, bb, int(sweeps))
     return e.numpy()
 
 

@@ -71,13 +71,16 @@ void smooth(const index_t* ap, const index_t* aj, const double* ax, double* x,
 // elementwise operation.
 enum class Combine { kSet, kBaseMinus, kBasePlus };
 
-template <typename index_t>
-void csr_product(const index_t* mp, const index_t* mj, const double* mx, const double* xin,
-                 int64_t cols, const double* base, double* y, int64_t rows, int64_t q,
-                 Combine how, const char* what) {
+template <int Q, typename index_t>
+void csr_product_q(const index_t* mp, const index_t* mj, const double* mx, const double* xin,
+                   int64_t cols, const double* base, double* y, int64_t rows, int64_t q_rt,
+                   Combine how, const char* what) {
+  const int64_t q = Q > 0 ? Q : q_rt;
   at::parallel_for(0, rows, kRowGrain, [&](int64_t r0, int64_t r1) {
-    double acc[16];
+    double acc_rt[16];
     for (int64_t i = r0; i < r1; ++i) {
+      double acc_c[Q > 0 ? Q : 1];
+      double* acc = Q > 0 ? acc_c : acc_rt;
       for (int64_t k = 0; k < q; ++k) acc[k] = 0.0;
       for (index_t jj = mp[i]; jj < mp[i + 1]; ++jj) {
         const double a = mx[jj];
@@ -94,6 +97,18 @@ void csr_product(const index_t* mp, const index_t* mj, const double* mx, const d
                 : how == Combine::kBaseMinus ? bi[k] - acc[k] : bi[k] + acc[k];
     }
   });
+}
+
+// The q columns' count fixed at compile time for the common q = 3 (x, y, z): the same
+// operations, with the accumulators in registers.
+template <typename index_t>
+void csr_product(const index_t* mp, const index_t* mj, const double* mx, const double* xin,
+                 int64_t cols, const double* base, double* y, int64_t rows, int64_t q,
+                 Combine how, const char* what) {
+  if (q == 3)
+    csr_product_q<3>(mp, mj, mx, xin, cols, base, y, rows, q, how, what);
+  else
+    csr_product_q<0>(mp, mj, mx, xin, cols, base, y, rows, q, how, what);
 }
 
 constexpr const char* kOp = "amg_vcycle";
