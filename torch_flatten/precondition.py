@@ -297,6 +297,8 @@ class AMGPreconditioner:
             self._c = sp.csr_matrix(self._c.shape)
             self._w = np.zeros_like(self._w)
             self._s_chol = np.linalg.cholesky(self._d)
+        self._ct = self._c.T.tocsr()               # C^T once: a transpose per solve costs
+        self._ct.sort_indices()                    # more than its product
 
     def reweighted(self, m: sp.spmatrix) -> "AMGPreconditioner":
         """The same V-cycle for a new matrix ``m`` of the same size and sparsity: this
@@ -374,13 +376,18 @@ class AMGPreconditioner:
         bi = b.copy()
         bi[self.dense] = 0.0
         u = self._vcycle(bi)
-        rhs = b[self.dense] - self._c.T @ u
+        rhs = b[self.dense] - self._ct @ u
         y = np.linalg.solve(self._s_chol.T, np.linalg.solve(self._s_chol, rhs))
-        # One dense row (a fitted h): w y is an outer product, the same numbers as the
-        # matrix product without its overhead.
-        x = u - (self._w * y if y.shape[0] == 1 else self._w @ y)
-        x[self.dense] = y
-        return x
+        if y.shape[0] == 1:
+            # One dense row (a fitted h): w y is an outer product, the numbers of the
+            # matrix product, taken column by column into u (the cycle's own array).
+            w = self._w[:, 0]
+            for j in range(u.shape[1]):
+                u[:, j] -= w * y[0, j]
+        else:
+            u = u - self._w @ y
+        u[self.dense] = y
+        return u
 
 
 def symmetric_vcycle(levels, coarse_solve, b: np.ndarray, sweeps: int = 1) -> np.ndarray:
