@@ -290,6 +290,38 @@ def test_compiled_v_cycle_equals_the_python_one(bowl, monkeypatch, q, sweeps):
     np.testing.assert_allclose(fast, slow, rtol=1e-12, atol=1e-14 * np.abs(slow).max())
 
 
+@pytest.mark.parametrize("max_coarse, max_levels", [(16, 10), (16, 2), (4096, 10)])
+def test_a_hierarchy_built_a_level_a_call_is_pyamgs_in_one(bowl, max_coarse, max_levels):
+    # pyamg's own smoothed_aggregation_solver on the same matrix with the same options is
+    # the reference: every level's A, P and R the same to the bit (sorted CSR), with more
+    # levels than the default gives (max_coarse 16), a level cap, and a single level.
+    import pyamg
+    m = _metric(*bowl[:2], fit_h=True)
+    a = pc.AMGPreconditioner(m).levels[0][0]          # the fine matrix, dense row split off
+    sa = dict(symmetry="hermitian", max_coarse=max_coarse, coarse_solver="pinv",
+              smooth=("jacobi", {"omega": 4.0 / 3.0, "weighting": "local"}))
+    got = pc._sa_levels(a, sa, max_levels=max_levels)
+    ref = pyamg.smoothed_aggregation_solver(a, max_levels=max_levels, **sa).levels
+    assert len(got) == len(ref) == (1 if max_coarse > a.shape[0] else
+                                    min(max_levels, len(ref))) and len(ref) <= max_levels
+    if max_coarse == 16 and max_levels == 10:
+        assert len(got) >= 3                          # coarse levels built from products
+
+    def canon(x):
+        x = sp.csr_matrix(x)
+        x.sum_duplicates()
+        x.sort_indices()
+        return x
+
+    for (ga, gp, gr), lv in zip(got, ref):
+        pairs = [(ga, lv.A)] + ([(gp, lv.P), (gr, lv.R)] if hasattr(lv, "P") else [])
+        assert (gp is None) == (not hasattr(lv, "P"))
+        for x, y in pairs:
+            x, y = canon(x), canon(y)
+            assert x.shape == y.shape and np.array_equal(x.indptr, y.indptr)
+            assert np.array_equal(x.indices, y.indices) and np.array_equal(x.data, y.data)
+
+
 @requires_extension
 def test_the_cycle_on_tensors_made_once_is_symmetric_vcycles(bowl):
     # The preconditioner converts its levels to tensors on the first application and

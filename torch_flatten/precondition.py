@@ -260,14 +260,18 @@ class AMGPreconditioner:
         state = np.random.get_state()
         np.random.seed(0)
         try:
-            ml = pyamg.smoothed_aggregation_solver(a, **sa)
+            if options:
+                ml = pyamg.smoothed_aggregation_solver(a, **sa)
+                self.levels = [(lv.A.tocsr(), _csr_or_none(getattr(lv, "P", None)),
+                                _csr_or_none(getattr(lv, "R", None))) for lv in ml.levels]
+            else:
+                self.levels = _sa_levels(a, sa)
         finally:
             np.random.set_state(state)
-        self.levels = [(lv.A.tocsr(), _csr_or_none(getattr(lv, "P", None)),
-                        _csr_or_none(getattr(lv, "R", None))) for lv in ml.levels]
         self._level_tensors = None
         self._coarse = _coarse_inverse(self.levels[-1][0].toarray())
-        self.operator_complexity = float(ml.operator_complexity())
+        self.operator_complexity = (sum(lv[0].nnz for lv in self.levels)
+                                    / max(self.levels[0][0].nnz, 1))
         self._schur(a)
 
     def _split(self, m):
@@ -388,6 +392,50 @@ class AMGPreconditioner:
             u = u - self._w @ y
         u[self.dense] = y
         return u
+
+
+def _sa_levels(a: sp.csr_matrix, sa: dict, max_levels: int = 10):
+    """pyamg's ``smoothed_aggregation_solver(a, **sa)`` hierarchy (its default strength,
+    aggregation, candidates and ``max_levels``) as ``[(A, P, R), ...]`` in CSR, the same
+    matrices to the bit, built one coarse level per call.
+
+    In one call, each coarse level's Galerkin product is a BSR matrix that scipy does not
+    mark canonical, and the Jacobi smoother's ``abs`` of it then runs scipy's BSR
+    ``sum_duplicates``, a Python loop over its entries (scipy 1.17): 37 % of the set-up at
+    289k tets.  Here a coarse level's strength and aggregates are found from the product
+    as it comes, as the one call finds them, and pyamg smooths the prolongation of a
+    canonical copy (the matrix the loop would have made: sorted, nothing to sum).
+    """
+    import pyamg
+    from pyamg.aggregation.aggregate import standard_aggregation
+    from pyamg.strength import symmetric_strength_of_connection
+    opts = dict(sa, max_levels=2)
+    max_coarse = sa["max_coarse"]
+    levels, fine, cand = [], a, None
+    while True:
+        if levels:
+            product = fine
+            fine = product.tocsr()
+            fine.sum_duplicates()
+            fine.sort_indices()
+            if fine.shape[0] <= max_coarse or len(levels) + 1 >= max_levels:
+                break
+            strength = symmetric_strength_of_connection(product)
+            agg, _ = standard_aggregation(strength)
+            fine = fine.tobsr(blocksize=(1, 1))
+            ml = pyamg.smoothed_aggregation_solver(
+                fine, B=cand, improve_candidates=None,
+                strength=("predefined", {"C": strength}),
+                aggregate=("predefined", {"AggOp": agg}), **opts)
+        else:
+            ml = pyamg.smoothed_aggregation_solver(fine, **opts)
+        if len(ml.levels) == 1:
+            break
+        top, below = ml.levels
+        levels.append((top.A.tocsr(), _csr_or_none(top.P), _csr_or_none(top.R)))
+        fine, cand = below.A, below.B
+    levels.append((fine.tocsr(), None, None))
+    return levels
 
 
 def symmetric_vcycle(levels, coarse_solve, b: np.ndarray, sweeps: int = 1) -> np.ndarray:
