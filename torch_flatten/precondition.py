@@ -363,9 +363,10 @@ class AMGPreconditioner:
         :func:`symmetric_vcycle`'s, without converting them at every application)."""
         kernels = _vcycle_kernels()
         if kernels is not None and 0 < np.shape(b)[1] <= 16:
-            if self._level_tensors is None:
-                self._level_tensors = _level_tensors(self.levels[:-1]) or ()
-            if self._level_tensors or len(self.levels) == 1:
+            if self._level_tensors is None:       # False: a level the kernels do not take
+                tensors = _level_tensors(self.levels[:-1])
+                self._level_tensors = False if tensors is None else tensors
+            if self._level_tensors is not False:
                 return _vcycle_compiled(kernels, self._level_tensors,
                                         lambda r: self._coarse @ r, b, self.sweeps)
         return symmetric_vcycle(self.levels[:-1], lambda r: self._coarse @ r, b, self.sweeps)
