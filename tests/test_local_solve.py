@@ -2,6 +2,7 @@
 brute-force answers, the restricted energy against the whole one, and the solver with and
 without them on a mesh where they run (a spur phantom through the pipeline) and on ones
 where they must not."""
+import dataclasses
 import warnings
 
 import numpy as np
@@ -11,7 +12,8 @@ import torch
 import torch_flatten as tf
 from torch_flatten import phantoms as P
 from torch_flatten.errors import ArgumentError
-from torch_flatten.local_solve import _solve, concentrated_vertices, grow_region
+from torch_flatten.local_solve import (LocalSolver, _solve, concentrated_vertices,
+                                       grow_region)
 from torch_flatten.mesh import tet_signed_volumes
 from torch_flatten.optim import FlipFreeGD, NewtonDirection
 
@@ -181,6 +183,62 @@ def test_in_a_batch_only_the_crawling_mesh_gets_local_solves(spur_input):
     assert abs(on[1].metrics["energy"] - off[1].metrics["energy"]) < 2e-5
     assert abs(on[0].metrics["energy"] - off[0].metrics["energy"]) < 1e-6
     assert all(r.metrics["flipped_tets"] == 0 for r in on)
+
+
+def _local_solver_with(share):
+    """:class:`LocalSolver` with ``small_region = share`` (FlipFreeGD builds its own)."""
+    @dataclasses.dataclass
+    class WithSmallRegion(LocalSolver):
+        small_region: float = share
+    return WithSmallRegion
+
+
+def test_a_small_region_is_solved_before_the_crawl(spur_input, monkeypatch):
+    """Without the slowness test (every region counting as small), the spur's local solve
+    comes before its gradient stops halving: fewer whole iterations, the same minimum.
+    With the default share its regions (a fifth of its 1,500 tets and more) are not small,
+    and the solve is the one without the rule, bitwise."""
+    from torch_flatten import optim
+    runs = {}
+    for name, share in (("never", 0.0), ("default", None), ("every", 1.0)):
+        with monkeypatch.context() as mp:
+            if share is not None:
+                mp.setattr(optim, "LocalSolver", _local_solver_with(share))
+            runs[name] = tf.flatten_mesh(**spur_input)
+    never, default, every = runs["never"], runs["default"], runs["every"]
+    assert np.array_equal(default.verts, never.verts)
+    assert every.iterations < never.iterations, (every.iterations, never.iterations)
+    assert every.converged and every.grad_norm < 1e-4 and every.metrics["flipped_tets"] == 0
+    assert abs(every.metrics["energy"] - never.metrics["energy"]) < 2e-5
+    assert tet_signed_volumes(every.verts, every.tets).min() > 0
+
+
+def test_a_region_counts_as_small_by_its_share_of_its_meshs_tets():
+    """``_small_enough`` keeps a mesh there only for a small region when its region's tets
+    are at most ``small_region`` of its tets (counted here by hand), takes a larger one out
+    of the region and does not try it again for ``gap`` iterations; a crawling mesh stays
+    whatever its region."""
+    e = slab_energy(False, n_meshes=2)
+    solver = LocalSolver(e, 1e-4)
+    tm, vm = e.tet_mesh, e.vert_mesh
+    per_mesh = torch.bincount(tm, minlength=2)
+    first = [int(torch.nonzero(vm == b)[0]) for b in range(2)]
+    seeds = torch.zeros(e.n_verts, dtype=torch.bool)
+    seeds[first] = True
+    free, touch = grow_region(e.tets, seeds, 0)
+    share = [float(touch[tm == b].sum()) / float(per_mesh[b]) for b in range(2)]
+    assert 0 < share[0] < 0.5 and 0 < share[1] < 0.5
+    its = torch.tensor([5, 5])
+    early = torch.tensor([True, True])
+    solver.small_region = max(share) * 1.01                       # both small
+    assert solver._small_enough([0, 1], early, free.clone(), touch.clone(), its) == [0, 1]
+    solver.small_region = min(share) * 0.99                       # neither
+    f, t = free.clone(), touch.clone()
+    assert solver._small_enough([0, 1], early, f, t, its) == []
+    assert not f.any() and not t.any() and solver._refused.tolist() == [5, 5]
+    f, t = free.clone(), touch.clone()                           # mesh 0 is crawling
+    assert solver._small_enough([0, 1], torch.tensor([False, True]), f, t, its) == [0]
+    assert torch.equal(t, touch & (tm == 0)) and torch.equal(f, free & (vm == 0))
 
 
 # ---- the inner loop ------------------------------------------------------------------------

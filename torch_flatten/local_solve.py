@@ -86,7 +86,10 @@ class LocalSolver:
     - it has done ``min_iterations`` whole iterations, and ``gap`` since its last local
       solve;
     - its gradient norm fell by less than a factor ``slow`` over the last iteration
-      (Newton is crawling, not converging);
+      (Newton is crawling, not converging), or its region (below) holds at most
+      ``small_region`` of its tets (a local solve then costs a small part of a whole
+      iteration, so it pays before the crawl too; a mesh refused for a larger region is
+      tried again ``gap`` iterations later);
     - the last iteration lowered its energy by at most ``crawl`` times what the solve has
       lowered it so far (the crawl, not the first steps);
     - the vertices holding ``share`` of its squared gradient are at most ``max_fraction``
@@ -118,6 +121,7 @@ class LocalSolver:
     max_fraction: float = 0.1
     rings: int = 2
     slow: float = 0.5
+    small_region: float = 0.05
     min_iterations: int = 3
     gap: int = 2
     crawl: float = 0.02
@@ -132,6 +136,7 @@ class LocalSolver:
         self.solves = torch.zeros(b, dtype=torch.int64)
         self.seconds = 0.0
         self._last = torch.full((b,), -(10 ** 9), dtype=torch.int64)
+        self._refused = torch.full((b,), -(10 ** 9), dtype=torch.int64)
         # Rows outside every tet (a fitted h) never seed a region.
         self._in_tet = torch.zeros(e.n_verts, dtype=torch.bool, device=dev)
         self._in_tet[e.tets.reshape(-1)] = True
@@ -146,17 +151,41 @@ class LocalSolver:
                 and callable(getattr(energy, "restrict", None)))
 
     def _candidates(self, opt, energy, gnorm, active):
-        """(B,) bool: the meshes that pass the iteration, gap, slowness and crawl tests."""
+        """(B,) bool twice: the meshes that pass the iteration, gap and crawl tests and
+        the slowness test, and those that pass all but the slowness test (candidates for
+        a small region only)."""
         if not opt.history:
-            return torch.zeros_like(active)
+            none = torch.zeros_like(active).cpu()
+            return none, none
         prev_g = opt.history[-1]["grad_norm"]
         its = opt.iterations.cpu()
         e = energy.detach().cpu()
         drop = opt.history[-1]["energy"] - e
         total = opt.history[0]["energy"] - e
-        return (active.cpu() & (its >= self.min_iterations)
-                & (its - self._last >= self.gap) & (gnorm.cpu() > self.slow * prev_g)
-                & (drop <= self.crawl * total))
+        base = (active.cpu() & (its >= self.min_iterations)
+                & (its - self._last >= self.gap) & (drop <= self.crawl * total))
+        slow = gnorm.cpu() > self.slow * prev_g
+        early = (base & ~slow & (its - self._refused >= self.gap)
+                 if self.small_region > 0 else torch.zeros_like(base))
+        return base & slow, early
+
+    def _small_enough(self, chosen, early, free, touch, its):
+        """``chosen`` without the meshes there only for a small region (``early``) whose
+        region holds more than ``small_region`` of their tets; those are taken out of
+        ``free`` and ``touch`` in place and not tried again for ``gap`` iterations."""
+        e = self.energy
+        only_early = [b for b in chosen if bool(early[b])]
+        if not only_early:
+            return chosen
+        tm = e.tet_mesh
+        n = e.n_meshes
+        region = torch.bincount(tm[touch], minlength=n).cpu()
+        whole = torch.bincount(tm, minlength=n).cpu()
+        drop = [b for b in only_early if int(region[b]) > self.small_region * int(whole[b])]
+        if drop:
+            _drop_meshes(free, touch, e.vert_mesh, tm, drop)
+            self._refused[torch.as_tensor(drop, dtype=torch.int64)] = its[drop]
+        return [b for b in chosen if b not in drop]
 
     def __call__(self, opt, x: torch.Tensor, g: torch.Tensor, gnorm: torch.Tensor,
                  energy: torch.Tensor, active: torch.Tensor) -> bool:
@@ -167,15 +196,15 @@ class LocalSolver:
         bool active meshes.  Returns whether ``x`` moved (then the caller evaluates
         again).
         """
-        cand = self._candidates(opt, energy, gnorm, active)
-        if not bool(cand.any()):
+        crawling, early = self._candidates(opt, energy, gnorm, active)
+        if not bool((crawling | early).any()):
             return False
         e = self.energy
         vm = e.vert_mesh
         g2 = (g.detach().double() ** 2).sum(1) * self._in_tet
         seeds = torch.zeros(e.n_verts, dtype=torch.bool, device=x.device)
         chosen = []
-        for b in torch.nonzero(cand).reshape(-1).tolist():
+        for b in torch.nonzero(crawling | early).reshape(-1).tolist():
             idx = torch.nonzero(vm == b).reshape(-1)
             top = concentrated_vertices(g2[idx], self.share)
             if top.numel() <= self.max_fraction * int(self._in_tet[idx].sum()):
@@ -185,6 +214,10 @@ class LocalSolver:
             return False
         t0 = time.perf_counter()
         free, touch = grow_region(e.tets, seeds, self.rings)
+        chosen = self._small_enough(chosen, early, free, touch, opt.iterations.cpu())
+        if not chosen:
+            self.seconds += time.perf_counter() - t0
+            return False
         if self.fixed is not None:
             free[self.fixed] = False
         sub, verts = e.restrict(x.detach(), touch)
@@ -202,6 +235,13 @@ class LocalSolver:
         self._last[meshes] = opt.iterations.cpu()[meshes]
         self.seconds += time.perf_counter() - t0
         return True
+
+
+def _drop_meshes(free, touch, vert_mesh, tet_mesh, drop):
+    """Take the meshes ``drop`` (a list) out of a grown region, in place."""
+    for b in drop:
+        free[vert_mesh == b] = False
+        touch[tet_mesh == b] = False
 
 
 def _solve(sub, x0, fixed, *, tol, max_iter, preconditioner, direct_dofs=0):
