@@ -202,7 +202,7 @@ class LaplacianDirection:
         """``P = lap + T + eps I`` (identity rows at fixed vertices), CSR."""
         n = lap.shape[0]
         if self._eps is None:                 # x/y translations are free: keep P regular
-            self._eps = 1e-9 * float(self.scale * self.ctx.rest_laplacian().diagonal().mean())
+            self._eps = 1e-9 * float((self.ctx.rest_laplacian().diagonal() * self.scale).mean())
         m = (lap + self._tpl + sp.diags(np.full(n, self._eps))).tocsr()
         if self.ctx.fixed is not None:
             m = _identity_rows(m, self.ctx.fixed)
