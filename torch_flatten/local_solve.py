@@ -137,6 +137,7 @@ class LocalSolver:
         self.seconds = 0.0
         self._last = torch.full((b,), -(10 ** 9), dtype=torch.int64)
         self._refused = torch.full((b,), -(10 ** 9), dtype=torch.int64)
+        self._mesh_tets = torch.bincount(e.tet_mesh, minlength=b).cpu()
         # Rows outside every tet (a fitted h) never seed a region.
         self._in_tet = torch.zeros(e.n_verts, dtype=torch.bool, device=dev)
         self._in_tet[e.tets.reshape(-1)] = True
@@ -178,10 +179,9 @@ class LocalSolver:
         if not only_early:
             return chosen
         tm = e.tet_mesh
-        n = e.n_meshes
-        region = torch.bincount(tm[touch], minlength=n).cpu()
-        whole = torch.bincount(tm, minlength=n).cpu()
-        drop = [b for b in only_early if int(region[b]) > self.small_region * int(whole[b])]
+        region = torch.bincount(tm[touch], minlength=e.n_meshes).cpu()
+        drop = [b for b in only_early
+                if int(region[b]) > self.small_region * int(self._mesh_tets[b])]
         if drop:
             _drop_meshes(free, touch, e.vert_mesh, tm, drop)
             self._refused[torch.as_tensor(drop, dtype=torch.int64)] = its[drop]
@@ -197,14 +197,15 @@ class LocalSolver:
         again).
         """
         crawling, early = self._candidates(opt, energy, gnorm, active)
-        if not bool((crawling | early).any()):
+        cand = crawling | early
+        if not bool(cand.any()):
             return False
         e = self.energy
         vm = e.vert_mesh
         g2 = (g.detach().double() ** 2).sum(1) * self._in_tet
         seeds = torch.zeros(e.n_verts, dtype=torch.bool, device=x.device)
         chosen = []
-        for b in torch.nonzero(crawling | early).reshape(-1).tolist():
+        for b in torch.nonzero(cand).reshape(-1).tolist():
             idx = torch.nonzero(vm == b).reshape(-1)
             top = concentrated_vertices(g2[idx], self.share)
             if top.numel() <= self.max_fraction * int(self._in_tet[idx].sum()):
