@@ -39,6 +39,11 @@ TORCH_LIBRARY(torch_flatten_C, m) {
         "Tensor vert_mesh, Tensor gn, Tensor eta, Tensor l_indptr, Tensor l_indices, "
         "Tensor l_data, Tensor u_indptr, Tensor u_indices, Tensor u_data, Tensor u_diag, "
         "Tensor perm_r, Tensor perm_c, int cg_max, float model_stop) -> (Tensor, Tensor)");
+  m.def("newton_pcg_amg(Tensor g, Tensor tets, Tensor u, Tensor rv, Tensor lam_sym, "
+        "Tensor lam_anti, Tensor t_indptr, Tensor t_indices, Tensor t_data, Tensor fixed, "
+        "Tensor vert_mesh, Tensor gn, Tensor eta, Tensor[] levels, Tensor coarse, "
+        "Tensor dense, Tensor ct_indptr, Tensor ct_indices, Tensor ct_data, Tensor w, "
+        "Tensor s_chol, int sweeps, int cg_max, float model_stop) -> (Tensor, Tensor)");
   m.def("ldl_factor(Tensor indptr, Tensor indices, Tensor data, Tensor order) -> (Tensor, "
         "Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor)");
   m.def("nd_order(Tensor indptr, Tensor indices, Tensor last, int leaf) -> Tensor");

@@ -275,7 +275,7 @@ def test_one_mesh_cg_is_the_batched_cg_bitwise(rule, monkeypatch):
     compiled ``newton_pcg`` does not) takes the same step as the per-mesh masked CG,
     bitwise, on a bent start where CG runs many iterations, whichever test stops it."""
     from torch_flatten import optim
-    monkeypatch.setattr(optim, "_newton_pcg_kernel", lambda: None)
+    monkeypatch.setattr(optim, "_newton_pcg_kernel", lambda *_: None)
     e = slab_energy(True)
     x = e.rest.clone()
     x[:, 2] += 0.05 * x[:, 0] ** 2                     # bend it

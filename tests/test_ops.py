@@ -381,7 +381,15 @@ def _raw_kernel_args(name, device):
             "newton_pcg": (x.double(), tets, *(f.double() for f in frames), *none_n,
                            torch.zeros(0, dtype=torch.int64), torch.zeros(n, dtype=torch.int64),
                            torch.ones(1, dtype=torch.float64), torch.zeros(1, dtype=torch.float64),
-                           *identity_lu, 5, 0.05)}[name]
+                           *identity_lu, 5, 0.05),
+            "newton_pcg_amg": (x.double(), tets, *(f.double() for f in frames), *none_n,
+                               torch.zeros(0, dtype=torch.int64), torch.zeros(n, dtype=torch.int64),
+                               torch.ones(1, dtype=torch.float64), torch.zeros(1, dtype=torch.float64),
+                               [], torch.eye(n, dtype=torch.float64),     # one level: the inverse
+                               torch.zeros(0, dtype=torch.int64), torch.zeros(1, dtype=torch.int32),
+                               torch.zeros(0, dtype=torch.int32), torch.zeros(0, dtype=torch.float64),
+                               torch.zeros(n, 0, dtype=torch.float64),
+                               torch.zeros(0, 0, dtype=torch.float64), 1, 5, 0.05)}[name]
     return tuple(a.to(device) if isinstance(a, torch.Tensor) else a for a in args)
 
 

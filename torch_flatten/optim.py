@@ -649,16 +649,20 @@ class NewtonDirection(LaplacianDirection):
         return p, its
 
     def _compiled_cg_args(self, g, eig):
-        """``(kernel, operands, factor)`` for the compiled CG (:meth:`_cg_compiled`):
+        """``(kernel, operands, preconditioner)`` for the compiled CG (:meth:`_cg_compiled`):
         ``operands`` the template term in CSR, the fixed vertices and ``vert_mesh``,
-        ``factor`` the LU factor's tensors; or None where it does not apply (no
-        extension, CUDA, a float32 model or solve, an AMG preconditioner)."""
-        kernel = _newton_pcg_kernel()
-        if (kernel is None or g.device.type != "cpu" or g.dtype != torch.float64
-                or eig[0].dtype != torch.float64):
+        ``preconditioner`` the LU factor's tensors (``newton_pcg``) or the multigrid's
+        (``newton_pcg_amg``); or None where it does not apply (no extension, CUDA, a
+        float32 model or solve, a preconditioner without compiled arguments)."""
+        if g.device.type != "cpu" or g.dtype != torch.float64 or eig[0].dtype != torch.float64:
             return None
         factor = getattr(self.preconditioner, "factor_tensors", None)
-        if factor is None:
+        if factor is not None:
+            kernel = _newton_pcg_kernel("lu")
+        else:
+            factor = getattr(self.preconditioner, "cycle_tensors", None)
+            kernel = None if factor is None else _newton_pcg_kernel("amg")
+        if kernel is None:
             return None
         if self._pcg_operands is None:
             fixed = (torch.zeros(0, dtype=torch.int64) if self.fixed_t is None
@@ -671,8 +675,8 @@ class NewtonDirection(LaplacianDirection):
 
     def _cg_compiled(self, args, g, eig, gn, eta):
         """:meth:`_cg_batched`'s loop (:meth:`_cg_one`'s for one mesh) as one call of
-        ``newton_pcg`` (``args`` from :meth:`_compiled_cg_args`): the same operations,
-        its sums in another order, so the same step to rounding."""
+        ``newton_pcg`` or ``newton_pcg_amg`` (``args`` from :meth:`_compiled_cg_args`): the
+        same operations, its sums in another order, so the same step to rounding."""
         t0 = time.perf_counter()
         kernel, operands, factor = args
         p, its = kernel(g.contiguous(), self.tets, *eig, *operands, gn.contiguous(),
@@ -725,10 +729,12 @@ class NewtonDirection(LaplacianDirection):
         return p, its
 
 
-def _newton_pcg_kernel():
-    """The extension's ``newton_pcg`` (CPU), or None without it."""
+def _newton_pcg_kernel(preconditioner: str = "lu"):
+    """The extension's compiled Newton CG (CPU) for the ``"lu"`` preconditioner
+    (``newton_pcg``) or the ``"amg"`` one (``newton_pcg_amg``), or None without it."""
     from . import _ext
-    return _ext.kernel("newton_pcg", torch.device("cpu"))
+    name = {"lu": "newton_pcg", "amg": "newton_pcg_amg"}[preconditioner]
+    return _ext.kernel(name, torch.device("cpu"))
 
 
 DIRECTIONS = {"gd": GradientDirection, "preconditioned": LaplacianDirection,

@@ -268,7 +268,7 @@ class AMGPreconditioner:
                 self.levels = _sa_levels(a, sa)
         finally:
             np.random.set_state(state)
-        self._level_tensors = None
+        self._level_tensors, self._cycle = None, None
         self._coarse = _coarse_inverse(self.levels[-1][0].toarray())
         self.operator_complexity = (sum(lv[0].nnz for lv in self.levels)
                                     / max(self.levels[0][0].nnz, 1))
@@ -304,6 +304,40 @@ class AMGPreconditioner:
         self._ct = self._c.T.tocsr()               # C^T once: a transpose per solve costs
         self._ct.sort_indices()                    # more than its product
 
+    @property
+    def cycle_tensors(self):
+        """:meth:`solve` as the arguments of the compiled Newton CG's ``newton_pcg_amg``
+        (``csrc/newton_pcg/newton_pcg.h``): the levels above the coarsest, nine CSR tensors
+        a level (A, P, R), the coarsest level's inverse, the dense rows, ``C^T`` in CSR,
+        ``M C``, the Schur complement's Cholesky factor and the sweeps; or None without the
+        extension or where a level is not a CSR the kernels take.  Made on first use and
+        kept (a hierarchy does not change)."""
+        if self._cycle is None:
+            self._cycle = False
+            if _vcycle_kernels() is not None:
+                if self._level_tensors is None:
+                    tensors = _level_tensors(self.levels[:-1])
+                    self._level_tensors = False if tensors is None else tensors
+                ct = getattr(self, "_ct", None)
+                if ct is None:                # no dense rows: an empty C^T of no rows
+                    ct = sp.csr_matrix((0, self.n))
+                    ct.indptr = ct.indptr.astype(np.int32)
+                    ct.indices = ct.indices.astype(np.int32)
+                if self._level_tensors is not False and _csr_ok(ct):
+                    import torch
+                    k = len(self.dense)
+                    w = self._w if k else np.zeros((self.n, 0))
+                    s_chol = self._s_chol if k else np.zeros((0, 0))
+                    self._cycle = (
+                        [t for level in self._level_tensors for m in level for t in m],
+                        *(_tensor(np.ascontiguousarray(a, dtype=np.float64))
+                          for a in (self._coarse,)),
+                        torch.from_numpy(np.asarray(self.dense, dtype=np.int64)),
+                        *_csr_tensors(ct),
+                        *(_tensor(np.ascontiguousarray(a, dtype=np.float64)) for a in (w, s_chol)),
+                        self.sweeps)
+        return self._cycle or None
+
     def reweighted(self, m: sp.spmatrix) -> "AMGPreconditioner":
         """The same V-cycle for a new matrix ``m`` of the same size and sparsity: this
         hierarchy's aggregates, prolongations and restrictions kept, only the levels'
@@ -329,7 +363,7 @@ class AMGPreconditioner:
             a = (r @ a @ p).tocsr()
         a.sort_indices()
         levels.append((a, None, None))
-        new.levels, new._level_tensors = levels, None
+        new.levels, new._level_tensors, new._cycle = levels, None, None
         new._coarse = _coarse_inverse(a.toarray())
         new._schur(fine)
         return new

@@ -3,6 +3,7 @@
 // Method operators only (no ATen/Functions.h): keeps the compile light.
 #define TORCH_ASSERT_ONLY_METHOD_OPERATORS
 #include "amg_vcycle/amg_vcycle.h"
+#include "amg_vcycle/amg_vcycle_cpu.h"
 
 #include <ATen/Parallel.h>
 #include <ATen/ops/empty.h>
@@ -15,101 +16,9 @@
 namespace torch_flatten {
 namespace {
 
-// Rows per parallel task of the products (a level below it runs on one thread).
-constexpr int64_t kRowGrain = 32768;
-
-// Sweeps of Gauss-Seidel over rows [first, last) stepping `step` (+1 forward, -1
-// backward), all q columns of x (rows, q) at once.  Q > 0: the column count at compile
-// time (the common q = 3); Q == 0: q at run time.
-template <int Q, typename index_t>
-void gauss_seidel(const index_t* ap, const index_t* aj, const double* ax, double* x,
-                  const double* b, int64_t n, int64_t q_rt, bool forward, int64_t sweeps) {
-  const uint64_t cols = static_cast<uint64_t>(n);
-  const int64_t q = Q > 0 ? Q : q_rt;
-  double rsum_rt[16];
-  for (int64_t s = 0; s < sweeps; ++s) {
-    for (int64_t step = 0; step < n; ++step) {
-      const int64_t i = forward ? step : n - 1 - step;
-      double rsum[Q > 0 ? Q : 1];
-      double* rs = Q > 0 ? rsum : rsum_rt;
-      for (int64_t k = 0; k < q; ++k) rs[k] = 0.0;
-      double diag = 0.0;
-      for (index_t jj = ap[i]; jj < ap[i + 1]; ++jj) {
-        const int64_t j = aj[jj];
-        const double a = ax[jj];
-        TORCH_CHECK(static_cast<uint64_t>(j) < cols, "amg_vcycle: A has a column index ", j,
-                    " outside [0, ", n, ")");
-        if (j == i) {
-          diag = a;
-        } else {
-          const double* xj = x + q * j;
-          for (int64_t k = 0; k < q; ++k) rs[k] += a * xj[k];
-        }
-      }
-      if (diag != 0.0) {
-        double* xi = x + q * i;
-        const double* bi = b + q * i;
-        for (int64_t k = 0; k < q; ++k) xi[k] = (bi[k] - rs[k]) / diag;
-      }
-    }
-  }
-}
-
-template <typename index_t>
-void smooth(const index_t* ap, const index_t* aj, const double* ax, double* x,
-            const double* b, int64_t n, int64_t q, bool forward, int64_t sweeps) {
-  switch (q) {
-    case 1: gauss_seidel<1>(ap, aj, ax, x, b, n, q, forward, sweeps); break;
-    case 2: gauss_seidel<2>(ap, aj, ax, x, b, n, q, forward, sweeps); break;
-    case 3: gauss_seidel<3>(ap, aj, ax, x, b, n, q, forward, sweeps); break;
-    default: gauss_seidel<0>(ap, aj, ax, x, b, n, q, forward, sweeps); break;
-  }
-}
-
-// y (rows, q) = M x, or y = base - M x (minus), or y = base + M x (plus): per row, the
-// products summed in index order first, as scipy's CSR product followed by the
-// elementwise operation.
-enum class Combine { kSet, kBaseMinus, kBasePlus };
-
-template <int Q, typename index_t>
-void csr_product_q(const index_t* mp, const index_t* mj, const double* mx, const double* xin,
-                   int64_t cols, const double* base, double* y, int64_t rows, int64_t q_rt,
-                   Combine how, const char* what) {
-  const int64_t q = Q > 0 ? Q : q_rt;
-  at::parallel_for(0, rows, kRowGrain, [&](int64_t r0, int64_t r1) {
-    double acc_rt[16];
-    for (int64_t i = r0; i < r1; ++i) {
-      double acc_c[Q > 0 ? Q : 1];
-      double* acc = Q > 0 ? acc_c : acc_rt;
-      for (int64_t k = 0; k < q; ++k) acc[k] = 0.0;
-      for (index_t jj = mp[i]; jj < mp[i + 1]; ++jj) {
-        const double a = mx[jj];
-        const int64_t j = mj[jj];
-        TORCH_CHECK(static_cast<uint64_t>(j) < static_cast<uint64_t>(cols), "amg_vcycle: ",
-                    what, " has a column index ", j, " outside [0, ", cols, ")");
-        const double* xj = xin + q * j;
-        for (int64_t k = 0; k < q; ++k) acc[k] += a * xj[k];
-      }
-      double* yi = y + q * i;
-      const double* bi = base + q * i;
-      for (int64_t k = 0; k < q; ++k)
-        yi[k] = how == Combine::kSet ? acc[k]
-                : how == Combine::kBaseMinus ? bi[k] - acc[k] : bi[k] + acc[k];
-    }
-  });
-}
-
-// The q columns' count fixed at compile time for the common q = 3 (x, y, z): the same
-// operations, with the accumulators in registers.
-template <typename index_t>
-void csr_product(const index_t* mp, const index_t* mj, const double* mx, const double* xin,
-                 int64_t cols, const double* base, double* y, int64_t rows, int64_t q,
-                 Combine how, const char* what) {
-  if (q == 3)
-    csr_product_q<3>(mp, mj, mx, xin, cols, base, y, rows, q, how, what);
-  else
-    csr_product_q<0>(mp, mj, mx, xin, cols, base, y, rows, q, how, what);
-}
+using amg_cpu::Combine;
+using amg_cpu::csr_product;
+using amg_cpu::smooth;
 
 constexpr const char* kOp = "amg_vcycle";
 

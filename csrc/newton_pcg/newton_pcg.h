@@ -1,5 +1,5 @@
-// The projected Newton step's preconditioned CG on the CPU with the LU preconditioner, for
-// one mesh or a batch: the loop of torch_flatten/optim.py::NewtonDirection._cg_batched
+// The projected Newton step's preconditioned CG on the CPU with the LU or the multigrid
+// preconditioner, for one mesh or a batch: the loop of torch_flatten/optim.py::NewtonDirection._cg_batched
 // (and of _cg_one, the same arithmetic for one mesh), operation for operation, in one call
 // (in Python each iteration is about 20 tensor operations, a third of an iteration's time
 // on a mesh of a few thousand tets).  CPU only, float64; the schema is in ext.cpp and
@@ -21,4 +21,18 @@
 // (i dQ >= model_stop Q; model_stop 0: off); all after cg_max iterations.  Returns p
 // (N, 3) and the iterations run (int64, 0-dim; the loop's, whichever mesh stopped last).
 // Inner products are float64 sums in vertex order; deterministic, one thread.
+//
+//   newton_pcg_amg(g, tets, u, rv, lam_sym, lam_anti, t_indptr, t_indices, t_data, fixed,
+//                  vert_mesh, gn, eta, levels, coarse, dense, ct_indptr, ct_indices,
+//                  ct_data, w, s_chol, sweeps, cg_max, model_stop) -> (p, its)
+//
+// The same loop with the preconditioner of precondition.py::AMGPreconditioner.solve
+// (amg_vcycle_cpu.h): `levels` the CSR arrays of A, P and R of every level above the
+// coarsest, nine tensors a level (A n x n from n = N down, P n x n_c, R n_c x n); `coarse`
+// the coarsest level's dense inverse (n_L x n_L); the k split-off dense rows as their
+// indices `dense` (k,) int64, C^T (k x N CSR), w = M C (N x k) and the lower Cholesky
+// factor `s_chol` (k x k) of the Schur complement D - C^T w; `sweeps` Gauss-Seidel sweeps
+// down and up.  Its V-cycle runs the level kernels' operations (amg_vcycle.h); the coarse
+// and dense-row products are plain loops, so the step agrees with the Python loop's to
+// rounding.
 #pragma once

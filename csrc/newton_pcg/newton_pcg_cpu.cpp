@@ -15,6 +15,7 @@
 #include <vector>
 
 #include "common/csr.h"
+#include "amg_vcycle/amg_vcycle_cpu.h"
 #include "lu_solve/lu_solve_cpu.h"
 #include "sd_hessian_vector/sd_hessian_vector.h"
 #include "sd_hessian_vector/sd_hessian_vector_cpu.h"
@@ -58,24 +59,16 @@ void mesh_dots(const double* a, const double* b, const int64_t* mesh, int64_t n,
     out[mesh[i]] += a[3 * i] * b[3 * i] + a[3 * i + 1] * b[3 * i + 1] + a[3 * i + 2] * b[3 * i + 2];
 }
 
-std::tuple<at::Tensor, at::Tensor> newton_pcg_cpu(
+// The checked inputs of both kernels other than the preconditioner, and the loop itself:
+// `precond(r, z)` writes z = P^-1 r for (N, 3) fields.
+template <typename Precond>
+std::tuple<at::Tensor, at::Tensor> pcg(
     const at::Tensor& g_, const at::Tensor& tets_, const at::Tensor& u_, const at::Tensor& rv_,
     const at::Tensor& lam_sym_, const at::Tensor& lam_anti_, const at::Tensor& t_indptr,
     const at::Tensor& t_indices, const at::Tensor& t_data, const at::Tensor& fixed_,
     const at::Tensor& vert_mesh_, const at::Tensor& gn_, const at::Tensor& eta_,
-    const at::Tensor& l_indptr, const at::Tensor& l_indices, const at::Tensor& l_data,
-    const at::Tensor& u_indptr, const at::Tensor& u_indices, const at::Tensor& u_data,
-    const at::Tensor& u_diag, const at::Tensor& perm_r, const at::Tensor& perm_c,
-    int64_t cg_max, double model_stop) {
-  TORCH_CHECK(g_.scalar_type() == at::kDouble && g_.device().is_cpu(), kOp,
-              ": g and the frames must be float64 on the CPU");
-  check_hvp_args(g_, tets_, u_, rv_, lam_sym_, lam_anti_, kOp);
+    int64_t cg_max, double model_stop, Precond&& precond) {
   const int64_t n = g_.size(0);
-  TORCH_CHECK(l_indptr.dim() == 1 && l_indptr.size(0) == n + 1, kOp,
-              ": the factor must have ", n, " rows (one per vertex)");
-  const lu_cpu::Factor lu = lu_cpu::factor_inputs(l_indptr, l_indices, l_data, u_indptr,
-                                                  u_indices, u_data, u_diag, perm_r, perm_c,
-                                                  kOp);
   const Csr tpl = csr_inputs(t_indptr, t_indices, t_data, n, kOp, "template");
   with_index(tpl, [&](auto* mp, auto* mj) {
     for (int64_t jj = 0; jj < mp[n]; ++jj)
@@ -124,7 +117,7 @@ std::tuple<at::Tensor, at::Tensor> newton_pcg_cpu(
   auto p_t = at::zeros_like(g);
   double* p = p_t.data_ptr<double>();
   const double* gp = g.data_ptr<double>();
-  std::vector<double> r(m), z(m), d(m), hd(m), w(m);
+  std::vector<double> r(m), z(m), d(m), hd(m);
   std::vector<double> rz(nb), rz_new(nb), dhd(nb), rr(nb), q(nb, 0.0), alpha(nb), beta(nb),
       stop(nb);
   std::vector<char> active(nb), ok(nb);
@@ -133,7 +126,7 @@ std::tuple<at::Tensor, at::Tensor> newton_pcg_cpu(
     stop[b] = eta[b] * gn[b];
   }
   for (int64_t i = 0; i < m; ++i) r[i] = -gp[i];
-  lu_cpu::solve(lu, r.data(), z.data(), w.data(), 3);
+  precond(r.data(), z.data());
   d = z;
   mesh_dots(r.data(), z.data(), mesh, n, rz);
   int64_t its = 0;
@@ -165,7 +158,7 @@ std::tuple<at::Tensor, at::Tensor> newton_pcg_cpu(
         any = any || active[b];
       }
       if (!any) break;
-      lu_cpu::solve(lu, r.data(), z.data(), w.data(), 3);
+      precond(r.data(), z.data());
       mesh_dots(r.data(), z.data(), mesh, n, rz_new);
       for (size_t b = 0; b < nb; ++b)
         beta[b] = active[b] ? rz_new[b] / (rz[b] != 0 ? rz[b] : 1.0) : 0.0;
@@ -182,9 +175,62 @@ std::tuple<at::Tensor, at::Tensor> newton_pcg_cpu(
   return {p_t, at::scalar_tensor(static_cast<double>(its), g.options().dtype(at::kLong))};
 }
 
+
+void check_step_args(const at::Tensor& g, const at::Tensor& tets, const at::Tensor& u,
+                     const at::Tensor& rv, const at::Tensor& lam_sym,
+                     const at::Tensor& lam_anti) {
+  TORCH_CHECK(g.scalar_type() == at::kDouble && g.device().is_cpu(), kOp,
+              ": g and the frames must be float64 on the CPU");
+  check_hvp_args(g, tets, u, rv, lam_sym, lam_anti, kOp);
+}
+
+std::tuple<at::Tensor, at::Tensor> newton_pcg_cpu(
+    const at::Tensor& g, const at::Tensor& tets, const at::Tensor& u, const at::Tensor& rv,
+    const at::Tensor& lam_sym, const at::Tensor& lam_anti, const at::Tensor& t_indptr,
+    const at::Tensor& t_indices, const at::Tensor& t_data, const at::Tensor& fixed,
+    const at::Tensor& vert_mesh, const at::Tensor& gn, const at::Tensor& eta,
+    const at::Tensor& l_indptr, const at::Tensor& l_indices, const at::Tensor& l_data,
+    const at::Tensor& u_indptr, const at::Tensor& u_indices, const at::Tensor& u_data,
+    const at::Tensor& u_diag, const at::Tensor& perm_r, const at::Tensor& perm_c,
+    int64_t cg_max, double model_stop) {
+  check_step_args(g, tets, u, rv, lam_sym, lam_anti);
+  const int64_t n = g.size(0);
+  TORCH_CHECK(l_indptr.dim() == 1 && l_indptr.size(0) == n + 1, kOp,
+              ": the factor must have ", n, " rows (one per vertex)");
+  const lu_cpu::Factor lu = lu_cpu::factor_inputs(l_indptr, l_indices, l_data, u_indptr,
+                                                  u_indices, u_data, u_diag, perm_r, perm_c,
+                                                  kOp);
+  std::vector<double> w(3 * n);
+  return pcg(g, tets, u, rv, lam_sym, lam_anti, t_indptr, t_indices, t_data, fixed, vert_mesh,
+             gn, eta, cg_max, model_stop, [&](const double* r, double* z) {
+               lu_cpu::solve(lu, r, z, w.data(), 3);
+             });
+}
+
+std::tuple<at::Tensor, at::Tensor> newton_pcg_amg_cpu(
+    const at::Tensor& g, const at::Tensor& tets, const at::Tensor& u, const at::Tensor& rv,
+    const at::Tensor& lam_sym, const at::Tensor& lam_anti, const at::Tensor& t_indptr,
+    const at::Tensor& t_indices, const at::Tensor& t_data, const at::Tensor& fixed,
+    const at::Tensor& vert_mesh, const at::Tensor& gn, const at::Tensor& eta,
+    at::TensorList levels, const at::Tensor& coarse, const at::Tensor& dense,
+    const at::Tensor& ct_indptr, const at::Tensor& ct_indices, const at::Tensor& ct_data,
+    const at::Tensor& w, const at::Tensor& s_chol, int64_t sweeps, int64_t cg_max,
+    double model_stop) {
+  check_step_args(g, tets, u, rv, lam_sym, lam_anti);
+  const amg_cpu::Hierarchy h = amg_cpu::hierarchy_inputs(
+      levels.vec(), coarse, dense, ct_indptr, ct_indices, ct_data, w, s_chol, sweeps,
+      g.size(0), kOp);
+  amg_cpu::Work work(h);
+  return pcg(g, tets, u, rv, lam_sym, lam_anti, t_indptr, t_indices, t_data, fixed, vert_mesh,
+             gn, eta, cg_max, model_stop, [&](const double* r, double* z) {
+               amg_cpu::solve(h, r, z, work);
+             });
+}
+
 }  // namespace
 }  // namespace torch_flatten
 
 TORCH_LIBRARY_IMPL(torch_flatten_C, CPU, m) {
   m.impl("newton_pcg", &torch_flatten::newton_pcg_cpu);
+  m.impl("newton_pcg_amg", &torch_flatten::newton_pcg_amg_cpu);
 }
