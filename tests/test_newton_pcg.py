@@ -266,7 +266,7 @@ def test_amg_kernel_refuses_bad_input():
     refused(0, args[0].float(), "float64")
 
 
-def test_amg_kernel_without_dense_rows_or_levels():
+def test_amg_kernel_without_dense_rows_or_levels(monkeypatch):
     """No dense row (no fitted h) and a single level (the coarse inverse alone): the
     compiled step equals the Python loop's."""
     e = _energy(False, "amg")
@@ -274,24 +274,18 @@ def test_amg_kernel_without_dense_rows_or_levels():
     for max_coarse in (64, 10 ** 6):
         steps = []
         for compiled in (False, True):
-            optim_kernel = KERNEL if compiled else _python_loop
-            import torch_flatten.optim as om
-            om_orig = om._newton_pcg_kernel
-            om._newton_pcg_kernel = optim_kernel
-            try:
-                d = NewtonDirection(model_stop=0.0, forcing=1e-6)
-                y = x.clone().requires_grad_(True)
-                FlipFreeGD([y], e.tets, d, energy=e, tol=1e-6, local_solve=False,
-                           preconditioner="amg")
+            monkeypatch.setattr(optim, "_newton_pcg_kernel", KERNEL if compiled else _python_loop)
+            d = NewtonDirection(model_stop=0.0, forcing=1e-6)
+            y = x.clone().requires_grad_(True)
+            FlipFreeGD([y], e.tets, d, energy=e, tol=1e-6, local_solve=False,
+                       preconditioner="amg")
+            if max_coarse > 64:               # the same matrix as one dense level
                 pcd = d.preconditioner
-                if max_coarse > 64:           # the same matrix as one dense level
-                    d.preconditioner = type(pcd)(pcd.levels[0][0], max_coarse=max_coarse)
-                assert len(d.preconditioner.dense) == 0
-                assert (len(d.preconditioner.levels) == 1) == (max_coarse > 64)
-                _, g = e.energy_and_grad(x)
-                steps.append((d(x, g), d.cg_iterations[-1]))
-            finally:
-                om._newton_pcg_kernel = om_orig
+                d.preconditioner = type(pcd)(pcd.levels[0][0], max_coarse=max_coarse)
+            assert len(d.preconditioner.dense) == 0
+            assert (len(d.preconditioner.levels) == 1) == (max_coarse > 64)
+            _, g = e.energy_and_grad(x)
+            steps.append((d(x, g), d.cg_iterations[-1]))
         (want, its_py), (got, its) = steps
         assert its == its_py > 1
         assert float((got - want).abs().max()) <= 1e-10 * float(want.abs().max())

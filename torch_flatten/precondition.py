@@ -312,31 +312,35 @@ class AMGPreconditioner:
         ``M C``, the Schur complement's Cholesky factor and the sweeps; or None without the
         extension or where a level is not a CSR the kernels take.  Made on first use and
         kept (a hierarchy does not change)."""
+        if _vcycle_kernels() is None:
+            return None
         if self._cycle is None:
-            self._cycle = False
-            if _vcycle_kernels() is not None:
-                if self._level_tensors is None:
-                    tensors = _level_tensors(self.levels[:-1])
-                    self._level_tensors = False if tensors is None else tensors
-                ct = getattr(self, "_ct", None)
-                if ct is None:                # no dense rows: an empty C^T of no rows
-                    ct = sp.csr_matrix((0, self.n))
-                    ct.indptr = ct.indptr.astype(np.int32)
-                    ct.indices = ct.indices.astype(np.int32)
-                if self._level_tensors is not False and _csr_ok(ct):
-                    import torch
-                    k = len(self.dense)
-                    w = self._w if k else np.zeros((self.n, 0))
-                    s_chol = self._s_chol if k else np.zeros((0, 0))
-                    self._cycle = (
-                        [t for level in self._level_tensors for m in level for t in m],
-                        *(_tensor(np.ascontiguousarray(a, dtype=np.float64))
-                          for a in (self._coarse,)),
-                        torch.from_numpy(np.asarray(self.dense, dtype=np.int64)),
-                        *_csr_tensors(ct),
-                        *(_tensor(np.ascontiguousarray(a, dtype=np.float64)) for a in (w, s_chol)),
-                        self.sweeps)
+            self._cycle = self._cycle_arguments() or False
         return self._cycle or None
+
+    def _cycle_arguments(self):
+        import torch
+        levels = self._kernel_levels()
+        k = len(self.dense)
+        ct = self._ct if k else sp.csr_matrix(                 # no dense rows: C^T of none
+            (np.zeros(0), np.zeros(0, np.int32), np.zeros(1, np.int32)), shape=(0, self.n))
+        if levels is False or not _csr_ok(ct):
+            return None
+
+        def dense(a):
+            return _tensor(np.ascontiguousarray(a, dtype=np.float64))
+        return ([t for level in levels for m in level for t in m], dense(self._coarse),
+                torch.from_numpy(np.asarray(self.dense, dtype=np.int64)), *_csr_tensors(ct),
+                dense(self._w if k else np.zeros((self.n, 0))),
+                dense(self._s_chol if k else np.zeros((0, 0))), self.sweeps)
+
+    def _kernel_levels(self):
+        """The levels above the coarsest as the kernels' tensors (:func:`_level_tensors`),
+        made once; False where a level is not a CSR they take."""
+        if self._level_tensors is None:
+            tensors = _level_tensors(self.levels[:-1])
+            self._level_tensors = False if tensors is None else tensors
+        return self._level_tensors
 
     def reweighted(self, m: sp.spmatrix) -> "AMGPreconditioner":
         """The same V-cycle for a new matrix ``m`` of the same size and sparsity: this
@@ -396,13 +400,9 @@ class AMGPreconditioner:
         path takes the levels' arrays as tensors made once (the same cycle as
         :func:`symmetric_vcycle`'s, without converting them at every application)."""
         kernels = _vcycle_kernels()
-        if kernels is not None and 0 < np.shape(b)[1] <= 16:
-            if self._level_tensors is None:       # False: a level the kernels do not take
-                tensors = _level_tensors(self.levels[:-1])
-                self._level_tensors = False if tensors is None else tensors
-            if self._level_tensors is not False:
-                return _vcycle_compiled(kernels, self._level_tensors,
-                                        lambda r: self._coarse @ r, b, self.sweeps)
+        if kernels is not None and 0 < np.shape(b)[1] <= 16 and self._kernel_levels() is not False:
+            return _vcycle_compiled(kernels, self._level_tensors,
+                                    lambda r: self._coarse @ r, b, self.sweeps)
         return symmetric_vcycle(self.levels[:-1], lambda r: self._coarse @ r, b, self.sweeps)
 
     def solve(self, b: np.ndarray) -> np.ndarray:
