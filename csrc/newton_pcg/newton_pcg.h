@@ -1,6 +1,7 @@
 // The projected Newton step's preconditioned CG on the CPU with the LU or the multigrid
-// preconditioner, for one mesh or a batch: the loop of torch_flatten/optim.py::NewtonDirection._cg_batched
-// (and of _cg_one, the same arithmetic for one mesh), operation for operation, in one call
+// preconditioner, for one mesh or a batch: the loop of
+// torch_flatten/optim.py::NewtonDirection._cg_batched (and of _cg_one, the same arithmetic
+// for one mesh), operation for operation, in one call
 // (in Python each iteration is about 20 tensor operations, a third of an iteration's time
 // on a mesh of a few thousand tets).  CPU only, float64; the schema is in ext.cpp and
 // newton_pcg_cpu.cpp registers the kernel.
@@ -34,5 +35,6 @@
 // factor `s_chol` (k x k) of the Schur complement D - C^T w; `sweeps` Gauss-Seidel sweeps
 // down and up.  Its V-cycle runs the level kernels' operations (amg_vcycle.h); the coarse
 // and dense-row products are plain loops, so the step agrees with the Python loop's to
-// rounding.
+// rounding.  A level of at least 32,768 rows runs its products on the intra-op threads,
+// row by row, so the step does not depend on the thread count.
 #pragma once
