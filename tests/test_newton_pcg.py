@@ -175,13 +175,15 @@ def test_float32_model_keeps_the_python_loop(monkeypatch):
     assert calls == []
 
 
-def _kernel_args(n_fixed=0):
-    """The raw kernel's arguments on the slab at a deformed start."""
-    e = _energy(True)
+def _kernel_args(preconditioner="lu", n_fixed=0):
+    """The raw ``newton_pcg`` (LU, on the slab) or ``newton_pcg_amg`` (on the bowl, its
+    fitted h one dense row) arguments at a deformed start."""
+    e = _energy(True, preconditioner)
     x = _deformed(e, seed=2)
     d = NewtonDirection()
     y = x.clone().requires_grad_(True)
-    FlipFreeGD([y], e.tets, d, energy=e, tol=1e-6, local_solve=False)
+    FlipFreeGD([y], e.tets, d, energy=e, tol=1e-6, local_solve=False,
+               preconditioner=preconditioner)
     _, g = e.energy_and_grad(x)
     frames = ops.sd_hessian_frames(x, e.tets, e.rest_inv, e.tet_weight)
     _, (t_ip, t_ix, t_x, _, vm), factor = d._compiled_cg_args(g, frames)
@@ -226,23 +228,8 @@ def test_kernel_refuses_bad_input():
     refused(22, 0, "cg_max must be >= 1")
 
 
-def _amg_kernel_args():
-    """The raw ``newton_pcg_amg`` arguments on the bowl (fitted h: one dense row)."""
-    e = _energy(True, "amg")
-    x = _deformed(e, seed=2)
-    d = NewtonDirection()
-    y = x.clone().requires_grad_(True)
-    FlipFreeGD([y], e.tets, d, energy=e, tol=1e-6, local_solve=False, preconditioner="amg")
-    _, g = e.energy_and_grad(x)
-    frames = ops.sd_hessian_frames(x, e.tets, e.rest_inv, e.tet_weight)
-    _, (t_ip, t_ix, t_x, fixed, vm), cycle = d._compiled_cg_args(g, frames)
-    gn = torch.sqrt((g * g).sum()).reshape(1)
-    return [g, e.tets, *frames, t_ip, t_ix, t_x, fixed, vm, gn, torch.full_like(gn, 1e-8),
-            *cycle, 60, 0.05]
-
-
 def test_amg_kernel_refuses_bad_input():
-    args = _amg_kernel_args()
+    args = _kernel_args("amg")
     n = args[0].shape[0]
     levels, coarse, dense, w, s_chol = args[13], args[14], args[15], args[19], args[20]
     assert len(levels) >= 9 and len(dense) == 1

@@ -150,9 +150,9 @@ inline Hierarchy hierarchy_inputs(const std::vector<at::Tensor>& levels,
     Level lv;
     lv.n = rows;
     lv.a = csr_inputs(levels[i], levels[i + 1], levels[i + 2], rows, op, "A");
-    TORCH_CHECK(levels[i + 3].dim() == 1 && levels[i + 6].dim() == 1, op,
-                ": P and R indptr must be 1-D");
     lv.p = csr_inputs(levels[i + 3], levels[i + 4], levels[i + 5], rows, op, "P");
+    // R's rows come from its indptr, read before csr_inputs checks it.
+    TORCH_CHECK(levels[i + 6].dim() == 1, op, ": R indptr must be 1-D");
     lv.nc = levels[i + 6].size(0) - 1;
     TORCH_CHECK(lv.nc >= 0, op, ": R indptr must have at least one entry");
     lv.r = csr_inputs(levels[i + 6], levels[i + 7], levels[i + 8], lv.nc, op, "R");
