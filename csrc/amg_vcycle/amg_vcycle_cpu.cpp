@@ -16,10 +16,6 @@
 namespace torch_flatten {
 namespace {
 
-using amg_cpu::Combine;
-using amg_cpu::csr_product;
-using amg_cpu::smooth;
-
 constexpr const char* kOp = "amg_vcycle";
 
 std::tuple<at::Tensor, at::Tensor> amg_smooth_down_cpu(
@@ -37,16 +33,8 @@ std::tuple<at::Tensor, at::Tensor> amg_smooth_down_cpu(
   auto x = at::zeros({n, q}, b.options());
   auto res = at::empty({n, q}, b.options());
   auto rc = at::empty({nc, q}, b.options());
-  with_index(a, [&](auto* ap, auto* aj) {
-    smooth(ap, aj, a.data.data_ptr<double>(), x.data_ptr<double>(), b.data_ptr<double>(),
-           n, q, true, sweeps);
-    csr_product(ap, aj, a.data.data_ptr<double>(), x.data_ptr<double>(), n,
-                b.data_ptr<double>(), res.data_ptr<double>(), n, q, Combine::kBaseMinus, "A");
-  });
-  with_index(r, [&](auto* rp, auto* rj) {
-    csr_product(rp, rj, r.data.data_ptr<double>(), res.data_ptr<double>(), n, nullptr,
-                rc.data_ptr<double>(), nc, q, Combine::kSet, "R");
-  });
+  amg_cpu::level_down(a, r, n, nc, b.data_ptr<double>(), x.data_ptr<double>(),
+                      res.data_ptr<double>(), rc.data_ptr<double>(), q, sweeps);
   return {x, rc};
 }
 
@@ -69,14 +57,8 @@ at::Tensor amg_smooth_up_cpu(const at::Tensor& a_indptr, const at::Tensor& a_ind
   const Csr p = csr_inputs(p_indptr, p_indices, p_data, n, kOp, "P");
   auto x0 = x_.contiguous(), e = e_.contiguous(), b = b_.contiguous();
   auto x = at::empty({n, q}, b.options());
-  with_index(p, [&](auto* pp, auto* pj) {
-    csr_product(pp, pj, p.data.data_ptr<double>(), e.data_ptr<double>(), nc,
-                x0.data_ptr<double>(), x.data_ptr<double>(), n, q, Combine::kBasePlus, "P");
-  });
-  with_index(a, [&](auto* ap, auto* aj) {
-    smooth(ap, aj, a.data.data_ptr<double>(), x.data_ptr<double>(), b.data_ptr<double>(),
-           n, q, false, sweeps);
-  });
+  amg_cpu::level_up(a, p, n, nc, x0.data_ptr<double>(), e.data_ptr<double>(),
+                    b.data_ptr<double>(), x.data_ptr<double>(), q, sweeps);
   return x;
 }
 

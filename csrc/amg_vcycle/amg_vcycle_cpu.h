@@ -111,6 +111,34 @@ void csr_product(const index_t* mp, const index_t* mj, const double* mx, const d
     csr_product_q<0>(mp, mj, mx, xin, cols, base, y, rows, q, how, what);
 }
 
+// The way down one level (q columns): `sweeps` forward Gauss-Seidel sweeps on A x = b
+// from the x given (zero), res = b - A x, rc = R res.  A is n x n, R n_c x n.
+inline void level_down(const Csr& a, const Csr& r, int64_t n, int64_t nc, const double* b,
+                       double* x, double* res, double* rc, int64_t q, int64_t sweeps) {
+  with_index(a, [&](auto* ap, auto* aj) {
+    const double* ax = a.data.data_ptr<double>();
+    smooth(ap, aj, ax, x, b, n, q, true, sweeps);
+    csr_product(ap, aj, ax, x, n, b, res, n, q, Combine::kBaseMinus, "A");
+  });
+  with_index(r, [&](auto* rp, auto* rj) {
+    csr_product(rp, rj, r.data.data_ptr<double>(), res, n, nullptr, rc, nc, q, Combine::kSet,
+                "R");
+  });
+}
+
+// The way up one level: x = x0 + P e, then `sweeps` backward Gauss-Seidel sweeps on
+// A x = b.  P is n x n_c; x may not alias x0 or e.
+inline void level_up(const Csr& a, const Csr& p, int64_t n, int64_t nc, const double* x0,
+                     const double* e, const double* b, double* x, int64_t q, int64_t sweeps) {
+  with_index(p, [&](auto* pp, auto* pj) {
+    csr_product(pp, pj, p.data.data_ptr<double>(), e, nc, x0, x, n, q, Combine::kBasePlus,
+                "P");
+  });
+  with_index(a, [&](auto* ap, auto* aj) {
+    smooth(ap, aj, a.data.data_ptr<double>(), x, b, n, q, false, sweeps);
+  });
+}
+
 // One level of a hierarchy: A (n x n), P (n x n_c), R (n_c x n), checked and contiguous.
 struct Level {
   Csr a, p, r;
@@ -211,18 +239,9 @@ inline void vcycle(const Hierarchy& h, const double* b, double* e, Work& wk) {
   const double* rhs = b;
   for (size_t l = 0; l < nl; ++l) {
     const Level& lv = h.levels[l];
-    double* x = wk.x[l].data();
     std::fill(wk.x[l].begin(), wk.x[l].end(), 0.0);
-    with_index(lv.a, [&](auto* ap, auto* aj) {
-      const double* ax = lv.a.data.data_ptr<double>();
-      smooth(ap, aj, ax, x, rhs, lv.n, 3, true, h.sweeps);
-      csr_product(ap, aj, ax, x, lv.n, rhs, wk.res[l].data(), lv.n, 3, Combine::kBaseMinus,
-                  "A");
-    });
-    with_index(lv.r, [&](auto* rp, auto* rj) {
-      csr_product(rp, rj, lv.r.data.data_ptr<double>(), wk.res[l].data(), lv.n, nullptr,
-                  wk.rhs[l].data(), lv.nc, 3, Combine::kSet, "R");
-    });
+    level_down(lv.a, lv.r, lv.n, lv.nc, rhs, wk.x[l].data(), wk.res[l].data(),
+               wk.rhs[l].data(), 3, h.sweeps);
     rhs = wk.rhs[l].data();
   }
   // The coarsest level: e_c = coarse rhs (e itself for a single level).
@@ -241,13 +260,7 @@ inline void vcycle(const Hierarchy& h, const double* b, double* e, Work& wk) {
     const Level& lv = h.levels[l];
     const double* lb = l ? wk.rhs[l - 1].data() : b;
     double* out = l ? wk.res[l].data() : e;
-    with_index(lv.p, [&](auto* pp, auto* pj) {
-      csr_product(pp, pj, lv.p.data.data_ptr<double>(), ec, lv.nc, wk.x[l].data(), out, lv.n,
-                  3, Combine::kBasePlus, "P");
-    });
-    with_index(lv.a, [&](auto* ap, auto* aj) {
-      smooth(ap, aj, lv.a.data.data_ptr<double>(), out, lb, lv.n, 3, false, h.sweeps);
-    });
+    level_up(lv.a, lv.p, lv.n, lv.nc, wk.x[l].data(), ec, lb, out, 3, h.sweeps);
     ec = out;
   }
 }
