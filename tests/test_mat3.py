@@ -142,6 +142,32 @@ def test_rest_laplacian_against_the_textbook_assembly():
     assert np.isclose(x @ (got @ x), (c @ c) * w.sum(), rtol=1e-12)
 
 
+def test_rest_laplacian_keeps_an_edge_whose_sum_is_zero():
+    # A fan of right-angled tets around one axis: some edges sum to exactly zero.  The
+    # pattern keeps them (an entry for every tet edge), and the Hessian-weighted Laplacian,
+    # which maps each tet edge to its entry of that pattern, stays right.
+    from torch_flatten.energy import WeightedLaplacian, rest_laplacian
+    ring = 40
+    a = np.linspace(0, 2 * np.pi, ring, endpoint=False)
+    v = np.concatenate([[[0.0, 0.0, 0.0], [0.0, 0.0, 1.0]],
+                        np.stack([np.cos(a), np.sin(a), np.zeros(ring)], 1)])
+    i = np.arange(ring)
+    t = np.stack([np.zeros(ring, int), 2 + i, 2 + (i + 1) % ring, np.ones(ring, int)], 1)
+    t = t[np.random.default_rng(1).permutation(ring)]
+    rest_inv = np.linalg.inv((v[t[:, 1:]] - v[t[:, :1]]).transpose(0, 2, 1))
+    ri, tt = torch.from_numpy(rest_inv), torch.from_numpy(t)
+    for seed in (0, 1):
+        w = np.random.default_rng(seed).random(len(t)) + 0.5
+        ref = _laplacian_reference(rest_inv, t, w, len(v))
+        assert (ref.data == 0).any()
+        for got in (rest_laplacian(ri, tt, torch.from_numpy(w), len(v)),
+                    WeightedLaplacian(ri, tt, len(v))(torch.from_numpy(w))):
+            assert np.array_equal(got.indptr, ref.indptr)
+            assert np.array_equal(got.indices, ref.indices)
+            np.testing.assert_allclose(got.data, ref.data, rtol=1e-13,
+                                       atol=1e-14 * np.abs(ref.data).max())
+
+
 def test_weighted_percentile_equals_a_full_sort():
     from torch_flatten.metrics import _weighted_percentile
 

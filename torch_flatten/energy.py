@@ -327,9 +327,14 @@ def rest_laplacian(rest_inv, tets, weights, n_verts) -> sp.csr_matrix:
     j = np.concatenate([t[:, b] for _, b in pairs])
     lo, hi = np.minimum(i, j), np.maximum(i, j)
     del i, j
-    upper = sp.coo_matrix((vals, (lo, hi)), shape=(n_verts, n_verts)).tocsr()
-    d = sp.csr_matrix((diag[idx], (idx, idx)), shape=(n_verts, n_verts))
-    out = (upper + upper.T.tocsr() + d).tocsr()
+    upper = sp.coo_matrix((vals, (lo, hi)), shape=(n_verts, n_verts)).tocsr().tocoo()
+    # One COO of distinct entries (the upper sums, their mirror, the diagonal): scipy's
+    # sparse sum would drop an edge whose sum is exactly zero, and WeightedLaplacian maps
+    # every tet edge to its entry of this pattern.
+    out = sp.coo_matrix((np.concatenate([upper.data, upper.data, diag[idx]]),
+                         (np.concatenate([upper.row, upper.col, idx]),
+                          np.concatenate([upper.col, upper.row, idx]))),
+                        shape=(n_verts, n_verts)).tocsr()
     out.sort_indices()
     return out
 
