@@ -23,6 +23,7 @@ TORCH_LIBRARY(torch_flatten_C, m) {
   m.def("sd_energy_and_grad(Tensor verts, Tensor tets, Tensor rest_inv, Tensor weights) "
         "-> (Tensor, Tensor)");
   m.def("flip_free_step(Tensor verts, Tensor direction, Tensor tets) -> Tensor");
+  m.def("flip_free_step_min(Tensor verts, Tensor direction, Tensor tets) -> Tensor");
   m.def("sd_hessian_vector(Tensor v, Tensor tets, Tensor u, Tensor rv, Tensor lam_sym, "
         "Tensor lam_anti) -> Tensor");
   m.def("sd_hessian_frames(Tensor verts, Tensor tets, Tensor rest_inv, Tensor weights, "

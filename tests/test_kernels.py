@@ -304,6 +304,96 @@ def test_flip_free_step_mixed_dtypes_and_bound_is_tight(device):
     assert (det_t.abs() <= 1e-10 * size).all()
 
 
+# ---- flip_free_step_min (CPU only) --------------------------------------------------------
+def _least_step(x, p, tets):
+    """The independent expectation: the per-tet kernel's steps and their minimum."""
+    s = C.flip_free_step(x, p, tets)
+    return s.amin().item() if len(s) else math.inf
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("kind", KINDS)
+def test_flip_free_step_min_is_the_least_per_tet_step(kind, dtype):
+    """Bitwise the minimum of flip_free_step, whatever tet holds it: the tets are put in
+    an order where the least step comes first, last and in between, so that the roots
+    skipped against the running minimum vary, and directions from tiny (no root below
+    many tets' steps) to large (most tets inverted early)."""
+    x, tets, _ = make_case(kind, dtype, "cpu")
+    g = torch.Generator().manual_seed(3)
+    scale = (x.double().max(0).values - x.double().min(0).values).max().item()
+    for amount in (1e-3, 0.05, 1.0):
+        p = (amount * scale * torch.randn(x.shape, generator=g, dtype=torch.float64)).to(dtype)
+        per_tet = C.flip_free_step(x, p, tets)
+        order = torch.argsort(per_tet)                       # least first
+        for perm in (order, order.flip(0), torch.randperm(len(tets), generator=g)):
+            t = tets[perm]
+            got = C.flip_free_step_min(x, p, t)
+            assert got.dtype == torch.float64 and got.shape == ()
+            assert got.item() == _least_step(x, p, t)
+
+
+def test_flip_free_step_min_where_steps_sit_just_above_the_least():
+    """det(I + t diag(b)): tet k has its step at 1 + k * 1e-9 (b = -1 / step in x), so
+    every root after the first lies within rounding of the running minimum and none
+    may be skipped wrongly; a tet with no positive root (all b >= 0) and one whose
+    negative terms are small against 1 at the minimum are skipped rightly."""
+    steps = 1.0 + 1e-9 * torch.arange(64, dtype=torch.float64)
+    b = torch.zeros(66, 3, dtype=torch.float64)
+    b[:64, 0] = -1.0 / steps
+    b[:64, 1:] = torch.rand(64, 2, dtype=torch.float64)
+    b[64] = torch.tensor([0.5, 0.0, 2.0])                  # no positive root: inf
+    b[65] = torch.tensor([-1e-3, 0.3, -1e-4])              # step ~1e3
+    k = b.shape[0]
+    x = torch.zeros(4 * k, 3, dtype=torch.float64)
+    p = torch.zeros(4 * k, 3, dtype=torch.float64)
+    for j in range(3):
+        x[4 * torch.arange(k) + j + 1, j] = 1.0
+        p[4 * torch.arange(k) + j + 1, j] = b[:, j]
+    tets = torch.arange(4 * k).reshape(k, 4)
+    for perm in (torch.arange(k), torch.arange(k).flip(0)):
+        got = C.flip_free_step_min(x, p, tets[perm]).item()
+        assert got == _least_step(x, p, tets[perm])
+        assert got == pytest.approx(1.0, rel=1e-12)
+    assert C.flip_free_step_min(x, p, tets[64:]).item() == _least_step(x, p, tets[64:])
+    assert C.flip_free_step_min(x, p, tets[64:65]).item() == math.inf
+
+
+def test_flip_free_step_min_inverted_empty_nan_and_threads():
+    """0 where a tet is inverted (wherever it sits), inf for no tet, NaN directions as the
+    per-tet kernel has them; the same number on one thread and on two over a mesh of
+    several tasks (the kernel's grain is 32,768 tets); bad indices raise."""
+    rest, tets = kuhn_grid(n=(18, 18, 18))                  # 34,992 tets
+    x = deformed(rest)
+    g = torch.Generator().manual_seed(2)
+    p = 0.05 * torch.randn(x.shape, generator=g, dtype=torch.float64)
+    n = torch.get_num_threads()
+    try:
+        got = []
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            got.append(C.flip_free_step_min(x, p, tets).item())
+    finally:
+        torch.set_num_threads(n)
+    assert got[0] == got[1] == _least_step(x, p, tets)
+    flipped = tets.clone()
+    flipped[-1, 2], flipped[-1, 3] = tets[-1, 3], tets[-1, 2]
+    assert C.flip_free_step_min(x, p, flipped).item() == 0.0
+    assert C.flip_free_step_min(x, p, flipped.flip(0)).item() == 0.0
+    assert C.flip_free_step_min(x, p, tets[:0]).item() == math.inf
+    q = p.clone()
+    q[tets[5]] = math.nan
+    assert C.flip_free_step_min(x, q, tets).item() == _least_step(x, q, tets)
+    bad = tets.clone()
+    bad[-1, 0] = x.shape[0]
+    with pytest.raises(RuntimeError, match="outside"):
+        C.flip_free_step_min(x, p, bad)
+    # The custom op: the kernel here, and the reference's minimum without the extension.
+    assert ops.flip_free_step_min(x, p, tets).item() == got[0]
+    assert ops.flip_free_step_min(x.float(), p, tets).item() == _least_step(x.float(), p, tets)
+    xt, pt = x.t().contiguous().t(), p.t().contiguous().t()
+    assert ops.flip_free_step_min(xt, pt, tets[::2]).item() == _least_step(x, p, tets[::2])
+
+
 # ---- empty and non-contiguous -----------------------------------------------------------
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("dtype", DTYPES)
@@ -380,6 +470,8 @@ def test_opcheck_custom_ops_with_extension(device):
     torch.library.opcheck(torch.ops.torch_flatten.sd_density_backward.default,
                           (gd, x.detach(), tets, ri))
     torch.library.opcheck(torch.ops.torch_flatten.flip_free_step.default,
+                          (x.detach(), p, tets))
+    torch.library.opcheck(torch.ops.torch_flatten.flip_free_step_min.default,
                           (x.detach(), p, tets))
     torch.library.opcheck(torch.ops.torch_flatten.sd_energy_fused.default,
                           (x, tets, ri, w.requires_grad_(True)))

@@ -344,6 +344,21 @@ def test_bound_infinite_without_positive_root():
     assert ops.flip_free_step(x, p, tets).item() == pytest.approx(1.0, rel=1e-12)
 
 
+def test_least_bound_is_the_per_tet_minimum():
+    # The solver's bound for one mesh, with the kernel or the reference: the per-tet
+    # op's minimum exactly, inf for no tet, 0 with an inverted tet.
+    x, tets, _, _ = random_mesh(k=200, seed=4)
+    p = torch.randn_like(x)
+    least = ops.flip_free_step_min(x, p, tets)
+    assert least.shape == () and least.dtype == torch.float64
+    assert least.item() == ops.flip_free_step(x, p, tets).amin().item()
+    assert math.isinf(ops.flip_free_step_min(x, p, tets[:0]).item())
+    assert math.isinf(ops.flip_free_step_min(x, x, tets).item())          # growing
+    inverted = tets.clone()
+    inverted[7, 2], inverted[7, 3] = tets[7, 3], tets[7, 2]
+    assert ops.flip_free_step_min(x, p, inverted).item() == 0.0
+
+
 def test_bound_float32_positions_computed_in_float64():
     x, tets, _, _ = random_mesh(k=200, seed=5)
     p = torch.randn_like(x)
@@ -374,7 +389,8 @@ def _raw_kernel_args(name, device):
             "lu_solve": (*empty, *empty, torch.ones(2, dtype=torch.float64), perm, perm, b),
             "sd_density": (x, tets, rinv), "sd_density_backward": (w, x, tets, rinv),
             "sd_energy_fused": (x, tets, rinv, w), "sd_energy_and_grad": (x, tets, rinv, w),
-            "flip_free_step": (x, x, tets), "sd_hessian_vector": (x, tets, *frames),
+            "flip_free_step": (x, x, tets), "flip_free_step_min": (x, x, tets),
+            "sd_hessian_vector": (x, tets, *frames),
             "sd_hessian_frames": (x, tets, rinv, w, True),
             "sd_hessian_blocks": frames,
             "ldl_factor": (*csr, perm), "nd_order": (*csr[:2], torch.zeros(0, dtype=torch.int64), 8),

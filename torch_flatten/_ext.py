@@ -20,17 +20,20 @@ log = logging.getLogger("torch_flatten")
 
 # The schemas of csrc/ext.cpp.
 KERNELS = ("sd_density", "sd_density_backward", "sd_energy_fused", "sd_energy_and_grad",
-           "flip_free_step", "sd_hessian_vector", "sd_hessian_frames", "amg_smooth_down",
-           "amg_smooth_up", "lu_solve", "newton_pcg", "newton_pcg_amg", "ldl_factor",
-           "nd_order", "sd_hessian_blocks")
+           "flip_free_step", "flip_free_step_min", "sd_hessian_vector", "sd_hessian_frames",
+           "amg_smooth_down", "amg_smooth_up", "lu_solve", "newton_pcg", "newton_pcg_amg",
+           "ldl_factor", "nd_order", "sd_hessian_blocks")
 
 # Kernels with a CPU implementation only: the preconditioner's multigrid levels, LU
 # factorisation and substitution, which run on the CPU whatever the solver's device
 # (csrc/amg_vcycle, csrc/ldl_factor, csrc/lu_solve), the Newton CG on the CPU with
 # that LU or that multigrid (csrc/newton_pcg), and the per-tet Hessian blocks of the
-# direct Newton steps, which are CPU-only (csrc/sd_hessian_blocks).
-CPU_ONLY_KERNELS = ("amg_smooth_down", "amg_smooth_up", "lu_solve", "newton_pcg",
-                    "newton_pcg_amg", "ldl_factor", "nd_order", "sd_hessian_blocks")
+# direct Newton steps, which are CPU-only (csrc/sd_hessian_blocks); and the least
+# flip-free step, whose skipped roots pay in a sequential loop (on other devices the
+# per-tet kernel and its minimum run).
+CPU_ONLY_KERNELS = ("flip_free_step_min", "amg_smooth_down", "amg_smooth_up", "lu_solve",
+                    "newton_pcg", "newton_pcg_amg", "ldl_factor", "nd_order",
+                    "sd_hessian_blocks")
 
 _loaded = None
 

@@ -13,6 +13,7 @@ of the same dtype as ``verts``.
 """
 from __future__ import annotations
 
+import math
 import sys
 import weakref
 
@@ -27,8 +28,8 @@ from .symmetric_dirichlet import (sd_density_backward_reference, sd_density_refe
 from .template import template_density_backward_reference, template_density_reference
 
 __all__ = ["sd_density", "sd_density_backward", "template_density", "flip_free_step",
-           "sd_energy", "sd_hessian_vector", "sd_hessian_frames", "sd_energy_fused",
-           "sd_energy_and_grad"]
+           "flip_free_step_min", "sd_energy", "sd_hessian_vector", "sd_hessian_frames",
+           "sd_energy_fused", "sd_energy_and_grad"]
 
 
 def _check(cond, message):
@@ -299,6 +300,35 @@ def _(verts, direction, tets):
     return verts.new_empty(tets.shape[0], dtype=torch.float64)
 
 
+@torch.library.custom_op("torch_flatten::flip_free_step_min", mutates_args=())
+def flip_free_step_min(verts: Tensor, direction: Tensor, tets: Tensor) -> Tensor:
+    """() float64 least :func:`flip_free_step` over the tets, ``inf`` for none.
+
+    Equal to ``flip_free_step(verts, direction, tets).amin()``.  The CPU kernel finds
+    the cubic's root only where the tet's step may be below the least found so far, 4-6x
+    faster on Newton directions; other devices take the per-tet op and its minimum.
+    """
+    _check_mesh_args("flip_free_step_min", verts, tets, any_float=True)
+    _check(direction.shape == verts.shape,
+                 lambda: "flip_free_step_min: direction must have verts' shape")
+    _check(direction.dtype.is_floating_point,
+                 lambda: "flip_free_step_min: verts and direction must be floating point")
+    _check(direction.device == verts.device,
+                 lambda: "flip_free_step_min: all tensors must be on one device")
+    k = _kernel("flip_free_step_min", verts.device)
+    if k is not None:
+        return k(verts.contiguous(), direction.contiguous(), tets.contiguous())
+    per_tet = flip_free_step(verts, direction, tets)
+    if per_tet.numel() == 0:
+        return per_tet.new_full((), math.inf)
+    return per_tet.amin()
+
+
+@flip_free_step_min.register_fake
+def _(verts, direction, tets):
+    return verts.new_empty((), dtype=torch.float64)
+
+
 # ---- projected Newton: Hessian-vector product -------------------------------------------
 @torch.library.custom_op("torch_flatten::sd_hessian_vector", mutates_args=())
 def sd_hessian_vector(v: Tensor, tets: Tensor, u: Tensor, rv: Tensor, lam_sym: Tensor,
@@ -419,6 +449,7 @@ def _defer_dynamo_import(op) -> None:
 
 #: Every ``torch.library.custom_op`` of this module.
 _CUSTOM_OPS = (sd_density, sd_density_backward, sd_energy_fused, sd_energy_and_grad,
-               template_density, flip_free_step, sd_hessian_vector, sd_hessian_frames)
+               template_density, flip_free_step, flip_free_step_min, sd_hessian_vector,
+               sd_hessian_frames)
 for _op in _CUSTOM_OPS:
     _defer_dynamo_import(_op)

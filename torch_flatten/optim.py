@@ -1086,10 +1086,10 @@ class FlipFreeGD(torch.optim.Optimizer):
             slope = torch.where(bad, -gnorm ** 2, slope)
         if not bool(active.all()):
             p = torch.where(active[vm, None], p, torch.zeros_like(p))
-        bound_k = ops.flip_free_step(x.detach(), p, self.tets)
-        if b == 1 and len(bound_k):
-            bound = bound_k.amin().reshape(1)
+        if b == 1:
+            bound = ops.flip_free_step_min(x.detach(), p, self.tets).reshape(1)
         else:
+            bound_k = ops.flip_free_step(x.detach(), p, self.tets)
             bound = torch.full((b,), math.inf, dtype=torch.float64, device=x.device)
             bound = bound.scatter_reduce(0, self.tet_mesh, bound_k, reduce="amin")
         t0 = self._tick("bound", t0)

@@ -211,9 +211,9 @@ TF_HD double largest_real_root_monic_cubic(double c1, double c2, double c3) {
   return u;
 }
 
-// Smallest positive root t of d0 + d1 t + d2 t^2 + d3 t^3 = det(A + t B) (A, B 3x3 double),
-// inf when none is positive, 0 where d0 <= 0: smallest_positive_root(det_cubic_coefficients).
-TF_HD double flip_free_step_of(const double a[3][3], const double b[3][3]) {
+// det(A + tB) / det(A) = 1 + c1 t + c2 t^2 + c3 t^3 (A, B 3x3 double): writes c and
+// returns true, or returns false where det(A) <= 0 (or NaN).  det_cubic_coefficients.
+TF_HD bool flip_free_cubic(const double a[3][3], const double b[3][3], double c[3]) {
   double adj_a[3][3], adj_b[3][3];
   adjugate3(a, adj_a);
   adjugate3(b, adj_b);
@@ -227,14 +227,43 @@ TF_HD double flip_free_step_of(const double a[3][3], const double b[3][3]) {
       d1 += adj_a[j][i] * b[i][j];
       d2 += adj_b[j][i] * a[i][j];
     }
-  if (!(d0 > 0.0)) return 0.0;  // inverted or collapsed (or NaN): 0, as the reference
-  const double c1 = d1 / d0, c2 = d2 / d0, c3 = d3 / d0;
+  if (!(d0 > 0.0)) return false;  // inverted or collapsed (or NaN)
+  c[0] = d1 / d0;
+  c[1] = d2 / d0;
+  c[2] = d3 / d0;
+  return true;
+}
+
+// Smallest positive root t of 1 + c1 t + c2 t^2 + c3 t^3, inf when none is positive:
+// smallest_positive_root.
+TF_HD double flip_free_root(const double c[3]) {
+  const double c1 = c[0], c2 = c[1], c3 = c[2];
   const double u = largest_real_root_monic_cubic(c1, c2, c3);
   // A root within rounding of u = 0 means t = inf (same rule as step_bound.py ROOT_EPS).
   // The scale is >= 0 (or NaN, comparing false), so it is needed only when u > 0.
   const bool positive =
       u > 0.0 && u > 1e-7 * (std::fabs(c1) + std::sqrt(std::fabs(c2)) + std::cbrt(std::fabs(c3)));
   return positive ? 1.0 / u : std::numeric_limits<double>::infinity();
+}
+
+// Smallest positive root t of det(A + tB) (A, B 3x3 double), inf when none is positive,
+// 0 where det(A) <= 0: smallest_positive_root(det_cubic_coefficients).
+TF_HD double flip_free_step_of(const double a[3][3], const double b[3][3]) {
+  double c[3];
+  return flip_free_cubic(a, b, c) ? flip_free_root(c) : 0.0;
+}
+
+// True when 1 + c1 t + c2 t^2 + c3 t^3 has no root in (0, m] with room to spare, so that
+// flip_free_root(c) > m: no coefficient negative (Descartes: no positive root), or the
+// negative terms alone at t = m take less than 0.99 of the 1 (each is largest at m on
+// [0, m]).  The margin keeps the decision away from a root at m within rounding.  NaN
+// coefficients compare false and are never excluded.
+TF_HD bool flip_free_root_above(const double c[3], double m) {
+  const double n1 = c[0] < 0.0 ? -c[0] : 0.0, n2 = c[1] < 0.0 ? -c[1] : 0.0,
+               n3 = c[2] < 0.0 ? -c[2] : 0.0;
+  if (c[0] >= 0.0 && c[1] >= 0.0 && c[2] >= 0.0) return true;
+  if (!(m < std::numeric_limits<double>::infinity())) return false;  // 0 * inf
+  return ((n3 * m + n2) * m + n1) * m < 0.99;
 }
 
 }  // namespace tet

@@ -1,6 +1,6 @@
 // Per-tet largest flip-free step along a direction (Smith & Schaefer 2015).  The schema
 // is in ext.cpp; flip_free_step_cpu.cpp registers the CPU kernel under the CPU dispatch
-// key and flip_free_step.cu the CUDA one under CUDA.
+// key and flip_free_step.cu the CUDA one under CUDA (flip_free_step_min has none).
 //
 // Shapes: verts (N, 3) and direction (N, 3) float32/float64 (computed in float64 whatever
 // the input precision; mixed dtypes are promoted to float64), tets (K, 4) int64 in [0, N),
@@ -10,6 +10,10 @@
 // det(A + tB) = d0 + d1 t + d2 t^2 + d3 t^3; the result is the smallest positive root
 // (from the largest real root u of the monic cubic in u = 1/t), +inf when none is
 // positive, 0 where d0 <= 0 (tet already inverted or collapsed).
+//   flip_free_step_min(verts, direction, tets) -> () float64, CPU only
+// The least of those steps (inf for no tet), equal to flip_free_step(...).amin(): the
+// solver's bound for one mesh, skipping the root of every tet whose step provably
+// exceeds the least found so far (flip_free_root_above in common/tet_math.h).
 #pragma once
 
 #include <ATen/core/Tensor.h>

@@ -7,7 +7,10 @@
 #include <ATen/Dispatch.h>
 #include <ATen/Parallel.h>
 #include <ATen/ops/empty.h>
+#include <ATen/ops/scalar_tensor.h>
 #include <torch/library.h>
+
+#include <limits>
 
 #include "common/gather.h"
 #include "common/tet_math.h"
@@ -50,9 +53,55 @@ at::Tensor flip_free_step_cpu(const at::Tensor& verts_, const at::Tensor& direct
   return out;
 }
 
+// The least flip_free_step over the tets (inf for none), without the cubic's root where
+// flip_free_root_above shows that the tet's step exceeds the least one found so far: 5–25 %
+// of a Newton direction's tets need their root.  The least of the computed steps is the
+// same number whatever the order or the split into tasks, so the result is the one
+// flip_free_step(...).amin() gives.
+at::Tensor flip_free_step_min_cpu(const at::Tensor& verts_, const at::Tensor& direction_,
+                                  const at::Tensor& tets_) {
+  auto [v, d] = flip_free_step_inputs(verts_, direction_, tets_);
+  auto verts = v.contiguous();
+  auto direction = d.contiguous();
+  auto tets = tets_.contiguous();
+  const int64_t n_tets = tets.size(0), n_verts = verts.size(0);
+  constexpr double kInf = std::numeric_limits<double>::infinity();
+  double least = kInf;
+  AT_DISPATCH_FLOATING_TYPES(verts.scalar_type(), "flip_free_step_min_cpu", [&] {
+    const scalar_t* x = verts.data_ptr<scalar_t>();
+    const scalar_t* p = direction.data_ptr<scalar_t>();
+    const int64_t* tp = tets.data_ptr<int64_t>();
+    least = at::parallel_reduce(
+        0, n_tets, kGrain, kInf,
+        [&](int64_t k0, int64_t k1, double m) {
+          for (int64_t k = k0; k < k1; ++k) {
+            const int64_t* t = tp + 4 * k;
+            check_tet_indices(t, n_verts, k);
+            if (m == 0.0) continue;  // no step is below 0: only the indices are left
+            double a[3][3], b[3][3], c[3];
+            for (int j = 0; j < 3; ++j)
+              for (int i = 0; i < 3; ++i) {
+                a[i][j] = static_cast<double>(x[3 * t[j + 1] + i]) - static_cast<double>(x[3 * t[0] + i]);
+                b[i][j] = static_cast<double>(p[3 * t[j + 1] + i]) - static_cast<double>(p[3 * t[0] + i]);
+              }
+            if (!tet::flip_free_cubic(a, b, c)) {
+              m = 0.0;
+            } else if (!tet::flip_free_root_above(c, m)) {
+              const double s = tet::flip_free_root(c);
+              if (s < m) m = s;
+            }
+          }
+          return m;
+        },
+        [](double a, double b) { return a < b ? a : b; });
+  });
+  return at::scalar_tensor(least, verts.options().dtype(at::kDouble));
+}
+
 }  // namespace
 }  // namespace torch_flatten
 
 TORCH_LIBRARY_IMPL(torch_flatten_C, CPU, m) {
   m.impl("flip_free_step", &torch_flatten::flip_free_step_cpu);
+  m.impl("flip_free_step_min", &torch_flatten::flip_free_step_min_cpu);
 }
