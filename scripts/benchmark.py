@@ -248,7 +248,7 @@ def _relax_profile(start, tets, rest, target, method, args):
     sec, calls = _cum(st, "energy_and_grad")
     grads = sec * (calls - 1) / max(calls, 1)          # the last one is at the returned point
     line = cum("_evaluate", "optim") - grads
-    bound = cum("flip_free_step", "ops")
+    bound = max(cum("flip_free_step_min", "ops"), cum("flip_free_step", "ops"))
     solves = cum("apply_inverse", "optim")
     direction = cum("__call__", "optim")
     per_it = {"it_energy_grad_ms": grads, "it_line_search_ms": line, "it_bound_ms": bound,
@@ -428,11 +428,14 @@ def cmd_profile(args):
             "compiled_cg": ("_cg_compiled", "optim"),           # products and solves in C++
             "factorisation": ("splu",),                        # LU only (older trees)
             "preconditioner_setup": ("make_preconditioner",),
-            "bound": ("flip_free_step", "ops"),
+            "bound": ("flip_free_step", "ops"),               # batches (and older trees)
+            "bound_least": ("flip_free_step_min", "ops"),     # one mesh; holds the above
             "evaluations": ("_evaluate",),
             "direction": ("__call__", "optim"),
             "steps": ("step", "optim"),
         }.items()}
+        # The least step's reference calls the per-tet op: the larger is the bound.
+        ph["bound"] = max(ph["bound"], ph.pop("bound_least"))
         # The set-up of the preconditioner, LU or AMG; older trees only have splu.
         ph["factorisation"] = max(ph["factorisation"], ph.pop("preconditioner_setup"))
         ph["cg_other"] = ph["direction"] - ph["eigensystem"] - ph["cg_hessian_vector"] \
