@@ -662,6 +662,15 @@ def main(argv=None):
         return bench_kernels.main(rest)
     if rest:
         p.error(f"unrecognised arguments: {' '.join(rest)}")
+    # Comma lists of named phantoms: a wrong name is an argument error, not a KeyError
+    # after the warm-up.
+    for opt, known in (("sizes", SIZES), ("gd_sizes", SIZES), ("shapes", SHAPES),
+                       ("shape", SHAPES), ("methods", METHODS), ("method", METHODS)):
+        value = getattr(args, opt, None)
+        unknown = [x for x in (value.split(",") if value else []) if x not in known]
+        if unknown:
+            p.error(f"--{opt.replace('_', '-')}: unknown {', '.join(unknown)}; choose from "
+                    f"{', '.join(known)}")
     if args.cmd == "firstcall":
         rows = cmd_firstcall(args)
         if args.json:
