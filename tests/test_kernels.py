@@ -253,6 +253,18 @@ def test_flip_free_step_matches_reference(kind, dtype, device):
     rel_close(got, exp, RTOL[torch.float64], "flip_free_step")   # inf at the same tets too
 
 
+def diagonal_cubic_tets(b):
+    """One disjoint unit-corner tet per row of ``b`` (k, 3) with the direction diag(b):
+    det(I + t diag(b)) = prod(1 + t b_i).  Returns (x, p, tets)."""
+    k = b.shape[0]
+    x = torch.zeros(4 * k, 3, dtype=torch.float64)
+    p = torch.zeros(4 * k, 3, dtype=torch.float64)
+    for j in range(3):
+        x[4 * torch.arange(k) + j + 1, j] = 1.0
+        p[4 * torch.arange(k) + j + 1, j] = b[:, j]
+    return x, p, torch.arange(4 * k).reshape(k, 4)
+
+
 @pytest.mark.parametrize("device", DEVICES)
 def test_flip_free_step_degenerate_cubics(device):
     """det(I + t diag(b)) = prod(1 + t b_i): simple, double (tangent) and triple roots,
@@ -266,15 +278,9 @@ def test_flip_free_step_degenerate_cubics(device):
                       [0.5, 0.5, 0.5],       # all roots negative: inf
                       [-2.0, -1e-9, 3.0]],   # nearly quadratic: t = 0.5
                      dtype=torch.float64)
-    k = b.shape[0]
-    x = torch.zeros(4 * k, 3, dtype=torch.float64)
-    p = torch.zeros(4 * k, 3, dtype=torch.float64)
-    for j in range(3):
-        x[4 * torch.arange(k) + j + 1, j] = 1.0
-        p[4 * torch.arange(k) + j + 1, j] = b[:, j]
+    x, p, tets = diagonal_cubic_tets(b)
     off = torch.randn(1, 3, dtype=torch.float64)      # translation changes nothing
-    x, p = (x + off).to(device), p.to(device)
-    tets = torch.arange(4 * k, device=device).reshape(k, 4)
+    x, p, tets = (x + off).to(device), p.to(device), tets.to(device)
     got = C.flip_free_step(x, p, tets)
     exp = flip_free_step_reference(x, p, tets)
     known = torch.tensor([1.0, 2.0, 1.0, 4.0, math.inf, math.inf, math.inf, 0.5],
@@ -344,12 +350,7 @@ def test_flip_free_step_min_where_steps_sit_just_above_the_least():
     b[64] = torch.tensor([0.5, 0.0, 2.0])                  # no positive root: inf
     b[65] = torch.tensor([-1e-3, 0.3, -1e-4])              # step ~1e3
     k = b.shape[0]
-    x = torch.zeros(4 * k, 3, dtype=torch.float64)
-    p = torch.zeros(4 * k, 3, dtype=torch.float64)
-    for j in range(3):
-        x[4 * torch.arange(k) + j + 1, j] = 1.0
-        p[4 * torch.arange(k) + j + 1, j] = b[:, j]
-    tets = torch.arange(4 * k).reshape(k, 4)
+    x, p, tets = diagonal_cubic_tets(b)
     for perm in (torch.arange(k), torch.arange(k).flip(0)):
         got = C.flip_free_step_min(x, p, tets[perm]).item()
         assert got == _least_step(x, p, tets[perm])

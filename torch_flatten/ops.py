@@ -275,6 +275,16 @@ template_density.register_autograd(_tpl_backward, setup_context=_tpl_setup)
 
 
 # ---- flip-free step bound ----------------------------------------------------------------
+def _check_step_args(op, verts, direction, tets):
+    """The checks of the flip-free step ops: the mesh's, and ``direction`` like ``verts``."""
+    _check_mesh_args(op, verts, tets, any_float=True)
+    _check(direction.shape == verts.shape, lambda: f"{op}: direction must have verts' shape")
+    _check(direction.dtype.is_floating_point,
+           lambda: f"{op}: verts and direction must be floating point")
+    _check(direction.device == verts.device,
+           lambda: f"{op}: all tensors must be on one device")
+
+
 @torch.library.custom_op("torch_flatten::flip_free_step", mutates_args=())
 def flip_free_step(verts: Tensor, direction: Tensor, tets: Tensor) -> Tensor:
     """(K,) float64 largest step ``t`` keeping ``det(X_k B + s P_k B) > 0`` on ``[0, t)``.
@@ -282,13 +292,7 @@ def flip_free_step(verts: Tensor, direction: Tensor, tets: Tensor) -> Tensor:
     ``inf`` where the cubic has no positive root, ``0`` for tets already inverted.
     Computed in float64 whatever the input precision.
     """
-    _check_mesh_args("flip_free_step", verts, tets, any_float=True)
-    _check(direction.shape == verts.shape,
-                 lambda: "flip_free_step: direction must have verts' shape")
-    _check(direction.dtype.is_floating_point,
-                 lambda: "flip_free_step: verts and direction must be floating point")
-    _check(direction.device == verts.device,
-                 lambda: "flip_free_step: all tensors must be on one device")
+    _check_step_args("flip_free_step", verts, direction, tets)
     k = _kernel("flip_free_step", verts.device)
     if k is not None:
         return k(verts.contiguous(), direction.contiguous(), tets.contiguous())
@@ -308,13 +312,7 @@ def flip_free_step_min(verts: Tensor, direction: Tensor, tets: Tensor) -> Tensor
     the cubic's root only where the tet's step may be below the least found so far, 4-6x
     faster on Newton directions; other devices take the per-tet op and its minimum.
     """
-    _check_mesh_args("flip_free_step_min", verts, tets, any_float=True)
-    _check(direction.shape == verts.shape,
-                 lambda: "flip_free_step_min: direction must have verts' shape")
-    _check(direction.dtype.is_floating_point,
-                 lambda: "flip_free_step_min: verts and direction must be floating point")
-    _check(direction.device == verts.device,
-                 lambda: "flip_free_step_min: all tensors must be on one device")
+    _check_step_args("flip_free_step_min", verts, direction, tets)
     k = _kernel("flip_free_step_min", verts.device)
     if k is not None:
         return k(verts.contiguous(), direction.contiguous(), tets.contiguous())

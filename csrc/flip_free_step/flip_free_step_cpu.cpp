@@ -11,6 +11,7 @@
 #include <torch/library.h>
 
 #include <limits>
+#include <tuple>
 
 #include "common/gather.h"
 #include "common/tet_math.h"
@@ -23,12 +24,30 @@ namespace {
 // saves (docs/solver.md, "relax against SLIM").
 constexpr int64_t kGrain = 32768;
 
+// The checked inputs as the loops read them: verts and direction of one floating dtype
+// (flip_free_step_inputs), and tets, all contiguous.
+std::tuple<at::Tensor, at::Tensor, at::Tensor> step_inputs(const at::Tensor& verts,
+                                                           const at::Tensor& direction,
+                                                           const at::Tensor& tets) {
+  auto [v, d] = flip_free_step_inputs(verts, direction, tets);
+  return {v.contiguous(), d.contiguous(), tets.contiguous()};
+}
+
+// The edge matrices of tet t in float64: a of the positions x, b of the direction p.
+template <typename scalar_t>
+inline void step_edges(const scalar_t* x, const scalar_t* p, const int64_t* t, double a[3][3],
+                       double b[3][3]) {
+  for (int j = 0; j < 3; ++j)
+    for (int i = 0; i < 3; ++i) {
+      a[i][j] = static_cast<double>(x[3 * t[j + 1] + i]) - static_cast<double>(x[3 * t[0] + i]);
+      b[i][j] = static_cast<double>(p[3 * t[j + 1] + i]) - static_cast<double>(p[3 * t[0] + i]);
+    }
+}
+
 at::Tensor flip_free_step_cpu(const at::Tensor& verts_, const at::Tensor& direction_,
                               const at::Tensor& tets_) {
-  auto [v, d] = flip_free_step_inputs(verts_, direction_, tets_);
-  auto verts = v.contiguous();
-  auto direction = d.contiguous();
-  auto tets = tets_.contiguous();
+  at::Tensor verts, direction, tets;
+  std::tie(verts, direction, tets) = step_inputs(verts_, direction_, tets_);
   const int64_t n_tets = tets.size(0), n_verts = verts.size(0);
   auto out = at::empty({n_tets}, verts.options().dtype(at::kDouble));
   AT_DISPATCH_FLOATING_TYPES(verts.scalar_type(), "flip_free_step_cpu", [&] {
@@ -41,11 +60,7 @@ at::Tensor flip_free_step_cpu(const at::Tensor& verts_, const at::Tensor& direct
         const int64_t* t = tp + 4 * k;
         check_tet_indices(t, n_verts, k);
         double a[3][3], b[3][3];
-        for (int j = 0; j < 3; ++j)
-          for (int i = 0; i < 3; ++i) {
-            a[i][j] = static_cast<double>(x[3 * t[j + 1] + i]) - static_cast<double>(x[3 * t[0] + i]);
-            b[i][j] = static_cast<double>(p[3 * t[j + 1] + i]) - static_cast<double>(p[3 * t[0] + i]);
-          }
+        step_edges(x, p, t, a, b);
         o[k] = tet::flip_free_step_of(a, b);
       }
     });
@@ -60,10 +75,8 @@ at::Tensor flip_free_step_cpu(const at::Tensor& verts_, const at::Tensor& direct
 // flip_free_step(...).amin() gives.
 at::Tensor flip_free_step_min_cpu(const at::Tensor& verts_, const at::Tensor& direction_,
                                   const at::Tensor& tets_) {
-  auto [v, d] = flip_free_step_inputs(verts_, direction_, tets_);
-  auto verts = v.contiguous();
-  auto direction = d.contiguous();
-  auto tets = tets_.contiguous();
+  at::Tensor verts, direction, tets;
+  std::tie(verts, direction, tets) = step_inputs(verts_, direction_, tets_);
   const int64_t n_tets = tets.size(0), n_verts = verts.size(0);
   constexpr double kInf = std::numeric_limits<double>::infinity();
   double least = kInf;
@@ -79,11 +92,7 @@ at::Tensor flip_free_step_min_cpu(const at::Tensor& verts_, const at::Tensor& di
             check_tet_indices(t, n_verts, k);
             if (m == 0.0) continue;  // no step is below 0: only the indices are left
             double a[3][3], b[3][3], c[3];
-            for (int j = 0; j < 3; ++j)
-              for (int i = 0; i < 3; ++i) {
-                a[i][j] = static_cast<double>(x[3 * t[j + 1] + i]) - static_cast<double>(x[3 * t[0] + i]);
-                b[i][j] = static_cast<double>(p[3 * t[j + 1] + i]) - static_cast<double>(p[3 * t[0] + i]);
-              }
+            step_edges(x, p, t, a, b);
             if (!tet::flip_free_cubic(a, b, c)) {
               m = 0.0;
             } else if (!tet::flip_free_root_above(c, m)) {
