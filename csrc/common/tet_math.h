@@ -257,7 +257,8 @@ TF_HD double flip_free_step_of(const double a[3][3], const double b[3][3]) {
 // flip_free_root(c) > m: no coefficient negative (Descartes: no positive root), or the
 // negative terms alone at t = m take less than 0.99 of the 1 (each is largest at m on
 // [0, m]).  The margin keeps the decision away from a root at m within rounding.  NaN
-// coefficients compare false and are never excluded.
+// coefficients count as not negative, so once m is finite such a tet is excluded; its
+// flip_free_root is inf, so the least step is the same.
 TF_HD bool flip_free_root_above(const double c[3], double m) {
   const double n1 = c[0] < 0.0 ? -c[0] : 0.0, n2 = c[1] < 0.0 ? -c[1] : 0.0,
                n3 = c[2] < 0.0 ? -c[2] : 0.0;
