@@ -344,10 +344,13 @@ def test_bound_infinite_without_positive_root():
     assert ops.flip_free_step(x, p, tets).item() == pytest.approx(1.0, rel=1e-12)
 
 
-def test_least_bound_is_the_per_tet_minimum():
-    # The solver's bound for one mesh, with the kernel or the reference: the per-tet
-    # op's minimum exactly, inf for no tet, 0 with an inverted tet.
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_least_bound_is_the_per_tet_minimum(backend, monkeypatch):
+    # The solver's bound for one mesh on every backend (the CPU kernel; elsewhere the
+    # per-tet op's minimum): that minimum exactly, inf for no tet, 0 with an inverted tet.
+    device = use_backend(backend, monkeypatch)
     x, tets, _, _ = random_mesh(k=200, seed=4)
+    x, tets = x.to(device), tets.to(device)
     p = torch.randn_like(x)
     least = ops.flip_free_step_min(x, p, tets)
     assert least.shape == () and least.dtype == torch.float64
