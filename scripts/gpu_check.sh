@@ -8,8 +8,9 @@
 # kernels (amg_smooth_down, amg_smooth_up, nd_order, ldl_factor, lu_solve) and the
 # CPU Newton CG with that LU (newton_pcg) are CPU-only: the preconditioner runs on the CPU,
 # and a CUDA solve runs its CG in torch.  So are the Hessian blocks of the direct Newton
-# steps (sd_hessian_blocks), which only a CPU solve takes.  Logs and results go to $OUT (default
-# ./gpu_check_out).
+# steps (sd_hessian_blocks), which only a CPU solve takes, and the least flip-free step
+# (flip_free_step_min: on CUDA its op takes flip_free_step's minimum).  Logs and results go
+# to $OUT (default ./gpu_check_out).
 # Usage: OUT=/some/dir bash scripts/gpu_check.sh
 set -uo pipefail
 cd "$(dirname "$0")/.."
