@@ -309,8 +309,9 @@ def flip_free_step_min(verts: Tensor, direction: Tensor, tets: Tensor) -> Tensor
     """() float64 least :func:`flip_free_step` over the tets, ``inf`` for none.
 
     Equal to ``flip_free_step(verts, direction, tets).amin()``.  The CPU kernel finds
-    the cubic's root only where the tet's step may be below the least found so far, 4-6x
-    faster on Newton directions; other devices take the per-tet op and its minimum.
+    the cubic's root only where the tet's step may be below the least found so far
+    (3.6-5.9x faster on the Newton directions measured); other devices take the per-tet
+    op and its minimum.
     """
     _check_step_args("flip_free_step_min", verts, direction, tets)
     k = _kernel("flip_free_step_min", verts.device)

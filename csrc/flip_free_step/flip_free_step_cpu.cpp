@@ -69,10 +69,10 @@ at::Tensor flip_free_step_cpu(const at::Tensor& verts_, const at::Tensor& direct
 }
 
 // The least flip_free_step over the tets (inf for none), without the cubic's root where
-// flip_free_root_above shows that the tet's step exceeds the least one found so far: 5–25 %
-// of a Newton direction's tets need their root.  The least of the computed steps is the
-// same number whatever the order or the split into tasks, so the result is the one
-// flip_free_step(...).amin() gives.
+// flip_free_root_above shows that the tet's step exceeds the least one found so far (on the
+// family meshes' Newton directions 0.1–26 % of the tets needed it).  The least of the
+// computed steps is the same number whatever the order or the split into tasks, so the
+// result is the one flip_free_step(...).amin() gives.
 at::Tensor flip_free_step_min_cpu(const at::Tensor& verts_, const at::Tensor& direction_,
                                   const at::Tensor& tets_) {
   at::Tensor verts, direction, tets;
