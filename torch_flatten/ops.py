@@ -293,6 +293,11 @@ def flip_free_step(verts: Tensor, direction: Tensor, tets: Tensor) -> Tensor:
     Computed in float64 whatever the input precision.
     """
     _check_step_args("flip_free_step", verts, direction, tets)
+    return _flip_free_steps(verts, direction, tets)
+
+
+def _flip_free_steps(verts, direction, tets):
+    """:func:`flip_free_step` of checked arguments: the kernel, else the reference."""
     k = _kernel("flip_free_step", verts.device)
     if k is not None:
         return k(verts.contiguous(), direction.contiguous(), tets.contiguous())
@@ -317,7 +322,7 @@ def flip_free_step_min(verts: Tensor, direction: Tensor, tets: Tensor) -> Tensor
     k = _kernel("flip_free_step_min", verts.device)
     if k is not None:
         return k(verts.contiguous(), direction.contiguous(), tets.contiguous())
-    per_tet = flip_free_step(verts, direction, tets)
+    per_tet = _flip_free_steps(verts, direction, tets)     # checked above
     if per_tet.numel() == 0:
         return per_tet.new_full((), math.inf)
     return per_tet.amin()
